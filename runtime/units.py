@@ -1,0 +1,69 @@
+"""Unit conversion at the edges: files and plots may use bar, degrees, litres; code uses SI.
+
+Each quantity declares its SI unit (a canonical string such as ``"Pa"``); a file value
+names its unit and is converted with :func:`to_si`. Gauge pressure (``"bar_g"``) is
+converted to absolute with the standard atmosphere.
+"""
+
+from __future__ import annotations
+
+import math
+
+from runtime.errors import ConfigError
+
+P_ATM = 101325.0  # Pa, standard atmosphere used for gauge pressures
+BAR = 1e5  # Pa
+DEG = math.pi / 180.0
+
+# SI unit -> {accepted unit: (factor, offset)}; value_si = value * factor + offset
+_CONVERSIONS: dict[str, dict[str, tuple[float, float]]] = {
+    "Pa": {
+        "Pa": (1.0, 0.0),
+        "kPa": (1e3, 0.0),
+        "bar": (BAR, 0.0),
+        "bar_g": (BAR, P_ATM),
+        "Pa_g": (1.0, P_ATM),
+    },
+    "Pa/rad": {"Pa/rad": (1.0, 0.0), "bar/rad": (BAR, 0.0), "bar/deg": (BAR / DEG, 0.0)},
+    "Pa*s/rad": {"Pa*s/rad": (1.0, 0.0), "bar*s/rad": (BAR, 0.0)},
+    "rad": {"rad": (1.0, 0.0), "deg": (DEG, 0.0)},
+    "rad/s": {"rad/s": (1.0, 0.0), "deg/s": (DEG, 0.0)},
+    "rad/Pa": {"rad/Pa": (1.0, 0.0), "rad/bar": (1.0 / BAR, 0.0)},
+    "m3": {"m3": (1.0, 0.0), "l": (1e-3, 0.0), "cm3": (1e-6, 0.0)},
+    "m3/rad": {"m3/rad": (1.0, 0.0), "l/rad": (1e-3, 0.0)},
+    "m3/rad2": {"m3/rad2": (1.0, 0.0), "l/rad2": (1e-3, 0.0)},
+    "m3/(s*Pa)": {"m3/(s*Pa)": (1.0, 0.0), "l/(s*bar)": (1e-3 / BAR, 0.0)},
+    "s": {"s": (1.0, 0.0), "ms": (1e-3, 0.0)},
+    "Hz": {"Hz": (1.0, 0.0)},
+    "1/s": {"1/s": (1.0, 0.0), "rad/s": (1.0, 0.0)},
+    "s/kg": {"s/kg": (1.0, 0.0)},
+    "K": {"K": (1.0, 0.0)},
+    "kg/m3": {"kg/m3": (1.0, 0.0)},
+    "J/(kg*K)": {"J/(kg*K)": (1.0, 0.0)},
+    "kg*m2": {"kg*m2": (1.0, 0.0)},
+    "kg": {"kg": (1.0, 0.0), "g": (1e-3, 0.0)},
+    "m": {"m": (1.0, 0.0), "mm": (1e-3, 0.0)},
+    "m/s2": {"m/s2": (1.0, 0.0)},
+    "N*m*s/rad": {"N*m*s/rad": (1.0, 0.0)},
+    "1": {"1": (1.0, 0.0)},
+}
+
+
+def to_si(key: str, value: float, unit: str, si_unit: str) -> float:
+    """Convert ``value`` given in ``unit`` to ``si_unit``.
+
+    Raises:
+        ConfigError: naming ``key`` when the unit is not one accepted for that quantity.
+    """
+    accepted = _CONVERSIONS[si_unit]
+    if unit not in accepted:
+        raise ConfigError(
+            key, f"unit {unit!r} is not allowed here; use one of {sorted(accepted)}"
+        )
+    factor, offset = accepted[unit]
+    return float(value) * factor + offset
+
+
+def accepted_units(si_unit: str) -> list[str]:
+    """The units a file may use for a quantity whose SI unit is ``si_unit``."""
+    return sorted(_CONVERSIONS[si_unit])
