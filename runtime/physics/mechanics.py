@@ -5,17 +5,27 @@ from __future__ import annotations
 from typing import Any
 
 
-def lugre(velocity, z, friction, *, xp: Any):
+def lugre(velocity, z, friction, *, xp: Any, dt: float = 0.0):
     """LuGre friction as an equivalent pressure difference.
+
+    The bristle state obeys dz/dt = v - lam z with lam = sigma0 |v| / g(v) and
+    g(v) = Fc + (Fs - Fc) exp(-(v/vs)^2); force = sigma0 z + sigma1 dz/dt. At sliding
+    speed lam reaches 1e4 1/s, far beyond the stability limit of an explicit step, so with
+    ``dt > 0`` (the integrator step) the relaxation rate is replaced by
+    lam_eff = (1 - exp(-lam dt)) / dt, the rate of the exact exponential relaxation over
+    one step: equal to lam to first order where lam dt << 1 (stiction, the regime that
+    matters), bounded by 1/dt while sliding, where z sits at its steady state anyway.
 
     Args:
         velocity: joint angular velocity [rad/s]; z: bristle deflection [rad].
     Returns:
-        (force [Pa], dz/dt [rad/s]) with force = sigma0 z + sigma1 dz/dt and
-        dz/dt = v - sigma0 |v| z / g(v), g(v) = Fc + (Fs - Fc) exp(-(v/vs)^2).
+        (force [Pa], dz/dt [rad/s]).
     """
     g = friction.Fc + (friction.Fs - friction.Fc) * xp.exp(-((velocity / friction.vs) ** 2))
-    z_rate = velocity - friction.sigma0 * xp.abs(velocity) * z / g
+    lam = friction.sigma0 * xp.abs(velocity) / g
+    lam_eff = -xp.expm1(-lam * dt) / dt if dt > 0.0 else lam
+    z_steady = xp.sign(velocity) * g / friction.sigma0
+    z_rate = lam_eff * (z_steady - z)
     return friction.sigma0 * z + friction.sigma1 * z_rate, z_rate
 
 

@@ -55,7 +55,7 @@ class StepConfig:
     """
 
     tick_rate: float = 200.0
-    substeps: int = 40
+    substeps: int = 20
     history: int = 64
     pwm: str = "averaged"
 
@@ -106,7 +106,9 @@ def restriction_flows(params: PlantParams, p_a, p_b, *, xp: Any):
     return iso6358_flow(upstream, downstream, conductance, ratio, v.r_lam, gas, xp=xp)
 
 
-def plant_rhs(params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, pneumatics=True):
+def plant_rhs(
+    params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, pneumatics=True, dt: float = 0.0
+):
     """dx/dt of the full plant.
 
     Args:
@@ -114,6 +116,7 @@ def plant_rhs(params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, pne
         dp_delayed: (...) pressure difference acting on the arm now, i.e. p_a - p_b taken
             one transport delay ago [Pa].
         pneumatics: False freezes the pressures (ideal actuator: Delta p imposed).
+        dt: integrator step [s] bounding the LuGre relaxation rate (see ``lugre``); 0 = exact.
     """
     alpha, alpha_rate = x[..., ALPHA], x[..., ALPHA_RATE]
     beta, beta_rate = x[..., BETA], x[..., BETA_RATE]
@@ -130,7 +133,7 @@ def plant_rhs(params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, pne
         mdot_src = flows[..., 0] + flows[..., 2]
     else:
         dp_a = dp_b = mdot_a = mdot_b = mdot_src = zero
-    friction, z_rate = lugre(alpha_rate, x[..., Z], params.friction, xp=xp)
+    friction, z_rate = lugre(alpha_rate, x[..., Z], params.friction, xp=xp, dt=dt)
     alpha_acc = arm_acceleration(alpha, alpha_rate, dp_delayed - friction, params.arm)
     alpha_acc = alpha_acc + end_stop_acceleration(alpha, alpha_rate, params.arm, xp=xp)
     beta_acc = pendulum_acceleration(beta, beta_rate, alpha_rate, alpha_acc, params.pendulum, xp=xp)
@@ -141,11 +144,19 @@ def plant_rhs(params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, pne
 
 
 def _history_value(dp_history, steps_back, *, xp: Any):
-    """Linear interpolation of the Delta-p buffer at a fractional number of sub-steps back."""
+    """Linear interpolation of the Delta-p buffer at a fractional number of sub-steps back.
+
+    Written with floor and one-hot taps (no ``abs``) so the derivative with respect to the
+    delay is the slope of the interpolant (one-sided, from above, at whole sub-steps).
+    """
     n = dp_history.shape[-1]
-    pos = xp.clip(steps_back, 0.0, n - 1.0)
+    pos = xp.clip(steps_back, 0.0, n - 1.0 - 1e-9)
+    j = xp.floor(pos)
+    w = pos - j
     taps = xp.arange(n, dtype=dp_history.dtype)
-    weights = xp.maximum(0.0, 1.0 - xp.abs(taps - pos[..., None]))
+    weights = xp.where(taps == j[..., None], 1.0 - w[..., None], 0.0) + xp.where(
+        taps == j[..., None] + 1.0, w[..., None], 0.0
+    )
     return xp.sum(dp_history * weights, axis=-1)
 
 
@@ -191,7 +202,9 @@ def plant_substep(
         delayed = xp.where(
             steps_back <= 0.0, dp_now, _history_value(state.dp_history, steps_back, xp=xp)
         )
-        return plant_rhs(params, x_stage, fraction, delayed, xp=xp, pneumatics=imposed_dp is None)
+        return plant_rhs(
+            params, x_stage, fraction, delayed, xp=xp, pneumatics=imposed_dp is None, dt=dt
+        )
 
     x_next = rk4_step(f, x, dt)
     newest = stage_dp(x_next, 1.0)

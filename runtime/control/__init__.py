@@ -1,0 +1,1 @@
+"""Controller laws as (init, update) pairs on explicit state, array-namespace generic."""

@@ -1,0 +1,448 @@
+"""Pressure-limited MPC on the outer-loop LTI model, solved by OSQP (runtime: numpy + osqp).
+
+The problem, in the paper's normalised units (Sec. III-C: x = (alpha, alpha', beta, beta')
+/ (pi, 10 pi, pi, 10 pi) [, Delta p / p_bar], u = Delta p_des / p_bar)::
+
+    min   sum_{k=0}^{N-1} (x_k' Q x_k + R u_k^2) + x_N' P x_N + sum_{k=1}^{N} (w1 s_k + w2 s_k^2)
+    s.t.  x_{k+1} = A_d x_k + B_d u_k,            x_0 = the current state estimate
+          u_min <= u_k <= u_max,                  (reachable pressure difference)
+          |u_k - u_{k-1}| <= du_max,              (u_{-1} = the input applied last tick)
+          |x_{k,1}| <= x1_max + s_k,  s_k >= 0    (soft limit on alpha / pi)
+
+It is condensed with LQR pre-stabilisation, u_k = -K x_k + v_k. With P the DARE solution and
+K the LQR gain of (A_d, B_d, Q, R), the cost telescopes to x_0' P x_0 + h |v|^2 with the
+scalar h = R + B_d' P B_d: the Hessian is h I, the linear term is constant, and without an
+active constraint v = 0, i.e. the MPC is the LQR. Every constraint row is affine in
+(x_0, u_prev) through its bounds only, so the OSQP problem is set up once and each tick
+updates the bound vectors ``l``, ``u`` and warm starts from the previous solution.
+
+:func:`predict` and :func:`condense` are array-namespace generic (``xp``), so the jax QP
+of the synthesis side is built from the same code. The QP variables are z = (v, s) with
+v, s in R^N; the 5 N constraint rows are, in order: u_k (N), u_k - u_{k-1} (N),
+x_{k+1,1} - s_k (N), x_{k+1,1} + s_k (N), s_k (N).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, fields
+from typing import Any, NamedTuple
+
+import numpy as np
+import osqp
+import scipy.sparse as sparse
+
+from runtime.errors import ConfigError
+
+OSQP_INFINITY = 1e30  # OSQP's own bound for "no bound" (OSQP_INFTY)
+CONSISTENCY_RTOL = 1e-7  # relative tolerance of the DARE / LQR consistency check
+MATRIX_FIELDS = ("A_d", "B_d", "Q", "R", "P", "K")
+SCALAR_FIELDS = ("u_min", "u_max", "du_max", "x1_max", "slack_linear", "slack_quadratic")
+
+
+@dataclass(frozen=True)
+class MpcParams:
+    """The MPC as plain arrays and floats (normalised units), as stored in an artifact.
+
+    Attributes:
+        A_d: (n, n) state transition over one outer tick.
+        B_d: (n, 1) input matrix of the zero-order-hold model.
+        Q: (n, n) stage state weight (symmetric, PSD).
+        R: (1, 1) stage input weight (> 0).
+        P: (n, n) terminal weight, the DARE solution of (A_d, B_d, Q, R).
+        K: (1, n) the matching LQR gain (u = -K x), used for pre-stabilisation.
+        horizon: N, number of predicted inputs (>= 1).
+        u_min, u_max: input bounds [normalised, Delta p / p_bar], u_min < u_max.
+        du_max: largest change of u between consecutive outer ticks (> 0).
+        x1_max: soft bound on |x_1| = |alpha| / pi (> 0).
+        slack_linear, slack_quadratic: weights w1 (> 0) and w2 (>= 0) of the slack s on
+            the x_1 bound, in cost units per normalised unit (squared for w2).
+    """
+
+    A_d: np.ndarray
+    B_d: np.ndarray
+    Q: np.ndarray
+    R: np.ndarray
+    P: np.ndarray
+    K: np.ndarray
+    horizon: int
+    u_min: float
+    u_max: float
+    du_max: float
+    x1_max: float
+    slack_linear: float
+    slack_quadratic: float
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Every field as a numpy array (scalars 0-d), e.g. for ``np.savez``."""
+        return {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, Any]) -> MpcParams:
+        """Rebuild and validate (:func:`validate_mpc_params`) from :meth:`to_arrays` output.
+
+        Raises:
+            ConfigError: on a missing or unknown key, or any check of the validation.
+        """
+        names = {f.name for f in fields(cls)}
+        missing, unknown = names - set(arrays), set(arrays) - names
+        if missing or unknown:
+            raise ConfigError(
+                "mpc",
+                f"missing keys {sorted(missing)}, unknown keys {sorted(unknown)}; "
+                f"expected exactly {sorted(names)}",
+            )
+        horizon = np.asarray(arrays["horizon"])
+        if horizon.shape != () or not np.issubdtype(horizon.dtype, np.integer):
+            raise ConfigError("mpc.horizon", f"must be an integer scalar, got {horizon!r}")
+        values = {name: np.array(arrays[name], dtype=float) for name in MATRIX_FIELDS}
+        for name in SCALAR_FIELDS:
+            value = np.asarray(arrays[name], dtype=float)
+            if value.shape != ():
+                raise ConfigError(f"mpc.{name}", f"must be a scalar, got shape {value.shape}")
+            values[name] = float(value)
+        params = cls(horizon=int(horizon), **values)
+        validate_mpc_params(params)
+        return params
+
+
+@dataclass(frozen=True)
+class OsqpSettings:
+    """OSQP settings of the runtime problem (JSON-friendly; see the OSQP documentation).
+
+    The defaults were chosen by measurement (``synthesize bench mpc``): termination checked
+    every iteration, since warm-started closed-loop solves usually converge in a few; the
+    default ``check_termination = 25`` rounds every solve up to a multiple of 25 iterations.
+
+    Attributes:
+        eps_abs, eps_rel: absolute and relative residual tolerances.
+        max_iter: iteration limit; reaching it makes the tick not ok.
+        check_termination: iterations between termination checks.
+        polishing: refine the solution on the guessed active set.
+        time_limit: wall-clock limit of one solve [s]; reaching it makes the tick not ok.
+    """
+
+    eps_abs: float = 1e-4
+    eps_rel: float = 1e-4
+    max_iter: int = 4000
+    check_termination: int = 1
+    polishing: bool = False
+    time_limit: float = 2e-3
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> OsqpSettings:
+        """Build from :meth:`to_dict` output; unknown keys raise ``ConfigError``."""
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ConfigError("mpc.osqp", f"unknown settings {sorted(unknown)}")
+        settings = cls(**data)
+        _check_settings(settings)
+        return settings
+
+
+def _check_settings(settings: OsqpSettings) -> None:
+    for name in ("eps_abs", "eps_rel", "time_limit"):
+        value = getattr(settings, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            raise ConfigError(f"mpc.osqp.{name}", f"must be a finite number >= 0, got {value!r}")
+    for name in ("max_iter", "check_termination"):
+        value = getattr(settings, name)
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            raise ConfigError(f"mpc.osqp.{name}", f"must be an integer >= 1, got {value!r}")
+    if not isinstance(settings.polishing, bool):
+        raise ConfigError(
+            "mpc.osqp.polishing", f"must be true or false, got {settings.polishing!r}"
+        )
+
+
+def check_limits(
+    prefix: str,
+    *,
+    horizon: Any,
+    u_min: Any,
+    u_max: Any,
+    du_max: Any,
+    x1_max: Any,
+    slack_linear: Any,
+    slack_quadratic: Any,
+) -> None:
+    """Check that the constraint set and slack weights describe a feasible, sensible QP.
+
+    Raises:
+        ConfigError: naming ``<prefix>.<field>``, the value and what is allowed.
+    """
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 1:
+        raise ConfigError(f"{prefix}.horizon", f"must be an integer >= 1, got {horizon!r}")
+    scalars = {
+        "u_min": u_min,
+        "u_max": u_max,
+        "du_max": du_max,
+        "x1_max": x1_max,
+        "slack_linear": slack_linear,
+        "slack_quadratic": slack_quadratic,
+    }
+    for name, value in scalars.items():
+        if not (isinstance(value, int | float | np.floating) and math.isfinite(value)):
+            raise ConfigError(f"{prefix}.{name}", f"must be a finite number, got {value!r}")
+    if not u_min < u_max:
+        raise ConfigError(
+            f"{prefix}.u_min", f"must be < u_max = {u_max!r} (empty input range), got {u_min!r}"
+        )
+    for name in ("du_max", "x1_max", "slack_linear"):
+        if not scalars[name] > 0:
+            raise ConfigError(f"{prefix}.{name}", f"must be > 0, got {scalars[name]!r}")
+    if not slack_quadratic >= 0:
+        raise ConfigError(f"{prefix}.slack_quadratic", f"must be >= 0, got {slack_quadratic!r}")
+
+
+def validate_mpc_params(params: MpcParams) -> None:
+    """Check shapes, finiteness, limits and that (P, K) are the DARE / LQR pair.
+
+    The last check is the known answer behind the condensed QP: the condensed Hessian must
+    equal h I and the cross term with x_0 must vanish (relative tolerance 1e-7).
+
+    Raises:
+        ConfigError: naming the first offending field (``mpc.<field>``).
+    """
+    n = np.shape(params.A_d)[0] if np.ndim(params.A_d) == 2 else -1
+    shapes = {"A_d": (n, n), "B_d": (n, 1), "Q": (n, n), "R": (1, 1), "P": (n, n), "K": (1, n)}
+    for name, shape in shapes.items():
+        value = np.asarray(getattr(params, name))
+        if n < 1 or value.shape != shape:
+            raise ConfigError(
+                f"mpc.{name}", f"expected shape {shape} (n states), got {value.shape}"
+            )
+        if not np.all(np.isfinite(value)):
+            raise ConfigError(f"mpc.{name}", f"contains non-finite entries: {value}")
+    check_limits("mpc", **{name: getattr(params, name) for name in ("horizon", *SCALAR_FIELDS)})
+    hessian, cross = condensed_cost(params)
+    h = hessian_scale(params)
+    scale = h + float(np.max(np.abs(params.P)))
+    if not (
+        h > 0 and np.max(np.abs(hessian - h * np.eye(params.horizon))) <= CONSISTENCY_RTOL * scale
+    ):
+        raise ConfigError(
+            "mpc.P",
+            "is not the DARE solution matching K, Q, R: the condensed Hessian is not "
+            "(R + B' P B) I; design P and K with synthesis.mpc",
+        )
+    if np.max(np.abs(cross)) > CONSISTENCY_RTOL * scale:
+        raise ConfigError(
+            "mpc.K",
+            "is not the LQR gain of (A_d, B_d, Q, R) for P: the condensed cost has a "
+            "cross term with x_0; design P and K with synthesis.mpc",
+        )
+
+
+def hessian_scale(params: MpcParams) -> float:
+    """h = R + B_d' P B_d, the cost per squared unit of the input correction v."""
+    return float((params.R + params.B_d.T @ params.P @ params.B_d)[0, 0])
+
+
+def predict(a, b, k, horizon: int, *, xp: Any):
+    """Predicted states under u_j = -K x_j + v_j: x_j = phi[j] x_0 + gamma[j] v.
+
+    Args:
+        a: (n, n), b: (n, 1), k: (1, n) model and pre-stabilising gain.
+        horizon: N.
+
+    Returns:
+        (phi, gamma) of shapes (N + 1, n, n) and (N + 1, n, N).
+    """
+    n = a.shape[0]
+    a_cl = a - b @ k
+    unit = xp.eye(horizon)
+    phi, gamma = [xp.eye(n)], [xp.zeros((n, horizon))]
+    for j in range(horizon):
+        phi.append(a_cl @ phi[-1])
+        gamma.append(a_cl @ gamma[-1] + b @ unit[j : j + 1])
+    return xp.stack(phi), xp.stack(gamma)
+
+
+class Condensed(NamedTuple):
+    """The constrained quantities as affine maps of (x_0, v) (shapes for N steps, n states).
+
+    u = f_u x_0 + g_u v and x1 = f_x1 x_0 + g_x1 v, where x1[j] is the first state of
+    x_{j+1}: f_u, f_x1 (N, n); g_u, g_x1 (N, N).
+    """
+
+    f_u: Any
+    g_u: Any
+    f_x1: Any
+    g_x1: Any
+
+
+def condense(a, b, k, horizon: int, *, xp: Any) -> Condensed:
+    """Affine maps from (x_0, v) to the predicted inputs and first states (:class:`Condensed`)."""
+    phi, gamma = predict(a, b, k, horizon, xp=xp)
+    k_row = k[0]
+    return Condensed(
+        f_u=-xp.einsum("i,jik->jk", k_row, phi[:-1]),
+        g_u=xp.eye(horizon) - xp.einsum("i,jik->jk", k_row, gamma[:-1]),
+        f_x1=phi[1:, 0, :],
+        g_x1=gamma[1:, 0, :],
+    )
+
+
+def condensed_cost(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
+    """Quadratic and cross terms of the cost in v: cost = v' H v + 2 v' X x_0 + x_0' (.) x_0.
+
+    Returns:
+        (H (N, N), X (N, n)).
+    """
+    phi, gamma = predict(params.A_d, params.B_d, params.K, params.horizon, xp=np)
+    c = condense(params.A_d, params.B_d, params.K, params.horizon, xp=np)
+    weights = [params.Q] * params.horizon + [params.P]
+    hessian = params.R[0, 0] * c.g_u.T @ c.g_u
+    cross = params.R[0, 0] * c.g_u.T @ c.f_u
+    for w, ph, ga in zip(weights, phi, gamma, strict=True):
+        hessian = hessian + ga.T @ w @ ga
+        cross = cross + ga.T @ w @ ph
+    return hessian, cross
+
+
+class OsqpData(NamedTuple):
+    """The OSQP problem min 1/2 z'Hz + q'z s.t. l <= C z <= u, with l, u affine in (x_0, u_prev).
+
+    hessian: (2N, 2N) sparse diagonal, linear: (2N,), constraints: (5N, 2N) sparse,
+    lower, upper: (5N,) bounds at x_0 = 0, u_prev = 0, offset: (5N, n + 1) so that the
+    bounds at (x_0, u_prev) are ``lower - offset @ [x_0, u_prev]`` (same for upper).
+    """
+
+    hessian: sparse.csc_matrix
+    linear: np.ndarray
+    constraints: sparse.csc_matrix
+    lower: np.ndarray
+    upper: np.ndarray
+    offset: np.ndarray
+
+
+def constraint_rows(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
+    """The 3 N constrained quantities w = g v + f @ [x_0, u_prev]: u_k, u_k - u_{k-1}, x_{k+1,1}.
+
+    Returns:
+        (g (3N, N), f (3N, n + 1)).
+    """
+    n_h = params.horizon
+    c = condense(params.A_d, params.B_d, params.K, n_h, xp=np)
+    diff = np.eye(n_h) - np.eye(n_h, k=-1)
+    previous = np.zeros((n_h, 1))
+    previous[0, 0] = -1.0
+    no_input = np.zeros((n_h, 1))
+    g = np.vstack([c.g_u, diff @ c.g_u, c.g_x1])
+    f = np.block([[c.f_u, no_input], [diff @ c.f_u, previous], [c.f_x1, no_input]])
+    return g, f
+
+
+def osqp_data(params: MpcParams) -> OsqpData:
+    """Assemble the condensed QP of :class:`MpcParams` (rows as in the module docstring)."""
+    n_h = params.horizon
+    g, f = constraint_rows(params)
+    g_x1, f_x1 = g[2 * n_h :], f[2 * n_h :]
+    eye, zero = np.eye(n_h), np.zeros((n_h, n_h))
+    constraints = np.block(
+        [[g[: 2 * n_h], np.zeros((2 * n_h, n_h))], [g_x1, -eye], [g_x1, eye], [zero, eye]]
+    )
+    offset = np.vstack([f, f_x1, np.zeros_like(f_x1)])
+    full = np.ones(n_h)
+    big, p = OSQP_INFINITY * full, params
+    lower = np.concatenate([p.u_min * full, -p.du_max * full, -big, -p.x1_max * full, 0 * full])
+    upper = np.concatenate([p.u_max * full, p.du_max * full, p.x1_max * full, big, big])
+    h = hessian_scale(params)
+    hessian = sparse.diags(np.concatenate([2 * h * full, 2 * p.slack_quadratic * full]))
+    return OsqpData(
+        hessian=sparse.csc_matrix(hessian),
+        linear=np.concatenate([0 * full, p.slack_linear * full]),
+        constraints=sparse.csc_matrix(constraints),
+        lower=lower,
+        upper=upper,
+        offset=offset,
+    )
+
+
+class MpcSolver:
+    """The runtime MPC: one OSQP problem built once; :meth:`solve` per outer tick.
+
+    Args:
+        params: the MPC (validated here).
+        settings: OSQP settings (keyword-only); defaults of :class:`OsqpSettings`.
+    """
+
+    def __init__(self, params: MpcParams, *, settings: OsqpSettings | None = None):
+        validate_mpc_params(params)
+        self.settings = OsqpSettings() if settings is None else settings
+        _check_settings(self.settings)
+        self.params = params
+        data = osqp_data(params)
+        self._offset = data.offset
+        self._lower0, self._upper0 = data.lower, data.upper
+        self._lower, self._upper = data.lower.copy(), data.upper.copy()
+        self._xu = np.zeros(data.offset.shape[1])
+        self._shift = np.empty_like(data.lower)
+        self._k = params.K[0].copy()
+        self._n_vars = data.hessian.shape[0]
+        self._problem = osqp.OSQP()
+        self._problem.setup(
+            data.hessian,
+            data.linear,
+            data.constraints,
+            data.lower,
+            data.upper,
+            verbose=False,
+            warm_starting=True,
+            **self.settings.to_dict(),
+        )
+
+    def reset(self) -> None:
+        """Forget the warm start: the next solve starts from zero (cold)."""
+        self._problem.warm_start(x=np.zeros(self._n_vars), y=np.zeros(self._lower.size))
+
+    def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
+        """One tick: the first input of the MPC plan at state ``x0`` (n,).
+
+        ``u_prev`` (the input applied last tick) is clipped to [u_min, u_max], which keeps
+        the hard constraints feasible. Never raises on bad values or solver failure.
+
+        Returns:
+            (u0, ok, info). ``ok`` is True only when OSQP reports "solved"; otherwise ``u0``
+            is the saturated LQR input -K x0 (clipped to the bounds and the rate limit;
+            ``u_prev`` held for a non-finite state) and the warm start is reset, so the
+            caller can fall back to its LQG. ``info`` holds ``status`` (str),
+            ``iterations`` (int) and ``solve_time_s`` (wall time of this call [s]).
+        """
+        start = time.perf_counter()
+        p = self.params
+        u_prev = min(max(float(u_prev), p.u_min), p.u_max)
+        xu = self._xu
+        xu[:-1] = x0
+        xu[-1] = u_prev
+        if not math.isfinite(float(xu @ xu)):
+            return self._fallback(u_prev, "non-finite input", 0, start)
+        np.matmul(self._offset, xu, out=self._shift)
+        np.subtract(self._lower0, self._shift, out=self._lower)
+        np.subtract(self._upper0, self._shift, out=self._upper)
+        self._problem.update(l=self._lower, u=self._upper)
+        result = self._problem.solve(raise_error=False)
+        info = result.info
+        lqr = -float(self._k @ xu[:-1])
+        if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
+            self.reset()
+            return self._fallback(self._rate_limited(lqr, u_prev), info.status, info.iter, start)
+        u0 = lqr + float(result.x[0])
+        elapsed = time.perf_counter() - start
+        return u0, True, {"status": info.status, "iterations": info.iter, "solve_time_s": elapsed}
+
+    def _rate_limited(self, u: float, u_prev: float) -> float:
+        p = self.params
+        u = min(max(u, u_prev - p.du_max), u_prev + p.du_max)
+        return min(max(u, p.u_min), p.u_max)
+
+    @staticmethod
+    def _fallback(u0: float, status: str, iterations: int, start: float):
+        elapsed = time.perf_counter() - start
+        return u0, False, {"status": status, "iterations": iterations, "solve_time_s": elapsed}

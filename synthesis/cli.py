@@ -1,0 +1,36 @@
+"""The ``synthesize`` command: a thin dispatcher over ``synthesis.commands.*``.
+
+Exit codes: 0 done; 2 bad input (the message names the key, the value and the fix);
+3 a study finished but no candidate met its requirements; 1 an unexpected internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from runtime.cliutil import run_main
+
+# Each module defines ``add_parser(subparsers)``, which registers a sub-command whose
+# ``func(args) -> int`` does the work.
+COMMAND_MODULES = ("simulate", "linearize", "bench", "design")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="synthesize",
+        description="Controller-synthesis workbench for the pneumatic soft arm (seed paper).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(f"synthesis.commands.{name}").add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_main(build_parser(), argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Sub-commands of ``synthesize``; each module has ``add_parser(subparsers)``."""

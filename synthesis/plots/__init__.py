@@ -1,0 +1,5 @@
+"""Pictures (matplotlib, Agg backend): compute modules return numbers, these draw them."""
+
+import matplotlib
+
+matplotlib.use("Agg")

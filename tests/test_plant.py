@@ -1,0 +1,167 @@
+"""The full plant: oracles for the integrator, the two array paths, PWM fidelity, mass,
+gradients and the transport delay."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from runtime.physics.params import reference_params
+from runtime.physics.plant import (
+    ALPHA,
+    BETA,
+    M_A,
+    M_B,
+    P_A,
+    NX,
+    StepConfig,
+    advance_tick_unrolled,
+    initial_state,
+    plant_rhs,
+    restriction_flows,
+    stored_air_mass,
+)
+from runtime.physics.valve import averaged_open_fraction
+from synthesis.simulate import STATUS_NONFINITE, STATUS_OK, initial_state_jax, rollout
+
+P = reference_params()
+HANGING = np.pi - 0.1  # pendulum below the arm: bounded, so trajectories can be compared
+
+
+def constant_duties(n_ticks, duty):
+    return np.tile(np.asarray(duty, dtype=float), (n_ticks, 1))
+
+
+def jax_rollout(params, config, duties, **init):
+    s0 = initial_state_jax(params, config, **init)
+    return jax.jit(lambda p, s, d: rollout(p, s, d, config))(params, s0, jnp.asarray(duties))
+
+
+def test_rk4_matches_solve_ivp_dop853_on_the_same_rhs():
+    """Smooth input (constant duties, averaged PWM, no delay): our fixed-step RK4 against
+    DOP853 at rtol 1e-10 on the very same right-hand side, over 2 s."""
+    params = P.replace(**{"arm.delay": 0.0})
+    config = StepConfig(pwm="averaged", substeps=20)
+    duty = np.array([0.4, 0.35, 0.35, 0.4])  # arm settles near 0.6 rad, clear of the stops
+    n = 400
+    ours = np.asarray(jax_rollout(params, config, constant_duties(n, duty), beta=HANGING).x)
+
+    def f(_t, x):
+        mdot_f0 = np.abs(restriction_flows(params, x[P_A], x[1], xp=np)[:4])
+        frac = averaged_open_fraction(duty, mdot_f0, params.valve, xp=np)
+        return plant_rhs(params, x, frac, x[P_A] - x[1], xp=np, dt=config.dt)
+
+    x0 = initial_state(params, config, xp=np, beta=HANGING).x
+    t_eval = np.arange(n + 1) / 200.0
+    ref = solve_ivp(f, (0, t_eval[-1]), x0, method="DOP853", rtol=1e-10, atol=1e-12, t_eval=t_eval)
+    assert ref.success
+    ref_x = ref.y.T
+    for j in (P_A, 1, ALPHA, BETA):
+        scale = np.max(np.abs(ref_x[:, j] - (x0[j] if j in (P_A, 1) else 0.0))) + 1e-300
+        err = np.max(np.abs(ours[:, j] - ref_x[:, j])) / scale
+        assert err <= 1e-6, (j, err)
+
+
+@pytest.mark.parametrize("pwm", ["averaged", "resolved"])
+def test_numpy_and_jax_paths_agree(pwm):
+    config = StepConfig(pwm=pwm)
+    rng = np.random.default_rng(1)
+    duties = rng.uniform(0.0, 0.8, size=(60, 4))
+    x_jax = np.asarray(jax_rollout(P, config, duties, beta=0.05).x)
+    s = initial_state(P, config, xp=np, beta=0.05)
+    xs = [s.x]
+    for d in duties:
+        s = advance_tick_unrolled(P, s, d, config, xp=np)
+        xs.append(s.x)
+    x_np = np.array(xs)
+    scale = np.max(np.abs(x_np), axis=0) + 1e-30
+    assert np.max(np.abs(x_np - x_jax) / scale) <= 1e-10
+
+
+def test_averaged_and_resolved_pwm_agree_on_mean_pressure_at_steady_duty():
+    duty = [0.4, 0.3, 0.25, 0.35]
+    n = 600  # 3 s; the last second is averaged
+    means = {}
+    for pwm in ("averaged", "resolved"):
+        x = np.asarray(jax_rollout(P, StepConfig(pwm=pwm), constant_duties(n, duty), beta=HANGING).x)
+        means[pwm] = x[-200:, :2].mean(axis=0) - P.gas.p0
+    rel = np.abs(means["resolved"] - means["averaged"]) / np.abs(means["averaged"])
+    assert np.all(rel <= 0.02), rel
+
+
+def test_air_mass_is_conserved():
+    """kappa = 1: integrated net valve flows equal the change of p V / (R T) in the bladders."""
+    params = P.replace(**{"bypass.enabled": 1.0})
+    rng = np.random.default_rng(2)
+    duties = rng.uniform(0.0, 0.7, size=(300, 4))
+    x = np.asarray(jax_rollout(params, StepConfig(pwm="resolved"), duties, beta=HANGING).x)
+    stored = stored_air_mass(params, x, xp=np)
+    moved = x[:, M_A] + x[:, M_B]
+    rel = np.max(np.abs((stored - stored[0]) - moved)) / np.max(np.abs(moved))
+    assert rel <= 1e-6
+
+
+@pytest.mark.parametrize("name", ["arm.k", "valve.C", "bladder.V0", "friction.Fc", "arm.delay"])
+def test_gradient_matches_central_differences(name):
+    config = StepConfig(pwm="averaged")
+    duties = jnp.asarray(constant_duties(60, [0.5, 0.25, 0.3, 0.35]))
+    s0 = initial_state_jax(P, config, beta=HANGING)
+    # The delay enters through a piecewise-linear interpolant of the Delta-p history, whose
+    # derivative is one-sided at whole sub-steps (6 ms is one); test between grid points.
+    value = 0.00612 if name == "arm.delay" else P.as_dict()[name]
+
+    def cost(v):
+        x = rollout(P.replace(**{name: v}), s0, duties, config).x
+        return jnp.mean(x[:, ALPHA] ** 2) + jnp.mean((x[:, P_A] / 1e5) ** 2)
+
+    grad = float(jax.jit(jax.grad(cost))(value))
+    h = 1e-4 * abs(value)
+    fd = (float(cost(value + h)) - float(cost(value - h))) / (2 * h)
+    assert grad == pytest.approx(fd, rel=1e-5)
+
+
+def test_transport_delay_shifts_the_arm_response():
+    """Ideal actuator: with delay T (a whole number of sub-steps) the arm response to a Delta p
+    pulse equals the undelayed response shifted by T (paper eq. (4): e^{-Ts})."""
+    config = StepConfig(substeps=20)
+    n = 120
+    dp = np.zeros(n + 1)
+    dp[10:40] = 0.3e5
+    out = {}
+    for delay in (0.0, 0.005):  # 0.005 s = one 200 Hz tick
+        params = P.replace(**{"arm.delay": delay})
+        s0 = initial_state_jax(params, config, beta=HANGING)
+        r = jax.jit(lambda p, s, d: rollout(p, s, d, config, ideal_actuator=True))(params, s0, jnp.asarray(dp))
+        out[delay] = np.asarray(r.x)[:, ALPHA]
+    scale = np.max(np.abs(out[0.0]))
+    assert scale > 1e-3
+    assert np.max(np.abs(out[0.005][1:] - out[0.0][:-1])) <= 1e-9 * scale
+
+
+def test_failures_are_values_in_a_batch():
+    """A NaN parameter in one batch member flags that member; the others run normally."""
+    config = StepConfig()
+    batch = jax.tree_util.tree_map(lambda a: jnp.asarray([a, a, a]), P)
+    batch = batch.replace(**{"valve.C": jnp.asarray([P.valve.C, jnp.nan, P.valve.C])})
+    duties = jnp.asarray(constant_duties(20, [0.5, 0.2, 0.3, 0.3]))
+    s0 = initial_state_jax(P, config, beta=0.05)
+    r = jax.jit(jax.vmap(lambda p: rollout(p, s0, duties, config)))(batch)
+    status = np.asarray(r.status)
+    assert status.tolist() == [STATUS_OK, STATUS_NONFINITE, STATUS_OK]
+    assert np.asarray(r.failed_tick)[1] == 0
+    assert np.all(np.isfinite(np.asarray(r.x)[[0, 2]]))
+
+
+def test_vmap_over_parameters_matches_single_runs():
+    config = StepConfig()
+    ks = jnp.asarray([1.5e-5, 1.86e-5, 2.2e-5])
+    batch = jax.tree_util.tree_map(lambda a: jnp.full((3,), a), P).replace(**{"arm.k": ks})
+    duties = jnp.asarray(constant_duties(40, [0.5, 0.2, 0.3, 0.3]))
+    s0 = initial_state_jax(P, config, beta=HANGING)
+    sim = jax.jit(lambda p: rollout(p, s0, duties, config).x)
+    batched = np.asarray(jax.vmap(sim)(batch))
+    for i, k in enumerate(np.asarray(ks)):
+        single = np.asarray(sim(P.replace(**{"arm.k": float(k)})))
+        assert np.max(np.abs(batched[i] - single)) <= 1e-12 * np.max(np.abs(single))
+    assert batched.shape == (3, 41, NX)

@@ -1,0 +1,105 @@
+"""ISO 6358 flow and the PWM valve models (paper eq. (2), (3), Fig. 4)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from runtime.physics.params import reference_params
+from runtime.physics.valve import (
+    averaged_open_fraction,
+    dead_band_duty,
+    iso6358_flow,
+    resolved_open_fraction,
+)
+
+P = reference_params()
+V, GAS = P.valve, P.gas
+
+
+def flow(p1, p2, xp=np):
+    return iso6358_flow(p1, p2, V.C, V.b, V.r_lam, GAS, xp=xp)
+
+
+def test_choked_flow_is_iso6358_closed_form():
+    p_up = 4.0e5
+    expected = V.C * GAS.rho0 * p_up * np.sqrt(GAS.T0 / GAS.T)
+    for r in (0.05, 0.2, V.b):
+        assert flow(p_up, r * p_up) == pytest.approx(expected, rel=1e-14)
+
+
+def test_subsonic_flow_has_the_standard_square():
+    # ISO 6358 subsonic term sqrt(1 - ((r - b)/(1 - b))^2); the seed's eq. (2) drops the square
+    p_up, r = 3.0e5, 0.7
+    x = (r - V.b) / (1 - V.b)
+    expected = V.C * GAS.rho0 * p_up * np.sqrt(GAS.T0 / GAS.T) * np.sqrt(1 - x**2)
+    assert flow(p_up, r * p_up) == pytest.approx(expected, rel=1e-14)
+
+
+def test_flow_direction_follows_the_pressures():
+    assert flow(3e5, 2e5) > 0
+    assert flow(2e5, 3e5) == pytest.approx(-flow(3e5, 2e5), rel=1e-15)
+    assert flow(2e5, 2e5) == 0.0
+
+
+@pytest.mark.parametrize("r", [V.b, V.r_lam, 1.0])
+def test_flow_is_c1_with_finite_gradient_at_regime_boundaries(r):
+    p_up = 3.0e5
+
+    def f(p_down):
+        return iso6358_flow(p_up, p_down, V.C, V.b, V.r_lam, GAS, xp=jnp)
+
+    g = jax.grad(f)
+    h = 1e-3  # Pa
+    left, right = float(g(r * p_up - h)), float(g(r * p_up + h))
+    at = float(g(r * p_up))
+    assert np.isfinite(at) and np.isfinite(left) and np.isfinite(right)
+    scale = V.C * GAS.rho0  # characteristic slope d(mdot)/d(p_down) [kg/(s Pa)]
+    assert abs(left - right) <= 1e-3 * scale  # slope continuous across the boundary
+    jump = abs(float(f(r * p_up - h)) - float(f(r * p_up + h)))
+    assert jump <= 2 * h * max(abs(left), abs(right)) * 1.01 + 1e-18
+
+
+def test_flow_is_monotone_in_downstream_pressure():
+    p_down = np.linspace(0.0, 3.0e5, 3001)
+    m = flow(3.0e5, p_down)
+    assert np.all(np.diff(m) <= 0)
+
+
+def test_averaged_dead_band_is_the_straight_line_of_fig4():
+    mdot_f0 = np.linspace(0.0, 5e-3, 11)
+    line = dead_band_duty(mdot_f0, V)
+    assert np.allclose(np.diff(line, 2), 0.0)  # straight line in (dc, mdot_f0)
+    below = averaged_open_fraction(line - 1e-9, mdot_f0, V, xp=np)
+    above = averaged_open_fraction(line + 1e-9, mdot_f0, V, xp=np)
+    assert np.all(below == 0.0)
+    assert np.allclose(above, line + 1e-9)  # eq. (3): mdot = dc * mdot_f0 outside S_db
+
+
+@pytest.mark.parametrize("dc", [0.0, 0.05, 0.2, 0.5, 0.93, 1.0])
+@pytest.mark.parametrize("dc_prev", [0.0, 0.5, 1.0])
+def test_resolved_pulse_averages_to_eq3(dc, dc_prev):
+    """Over a period in steady PWM (dc_prev = dc) the open time is dc*P outside the dead band;
+    with another previous duty, the tail of the previous pulse adds exactly its overhang."""
+    mdot_f0 = 3e-3
+    n = 40
+    edges = np.linspace(0.0, 1.0 / V.f_pwm, n + 1)
+    frac = resolved_open_fraction(dc, dc_prev, mdot_f0, edges[:-1], edges[1:], V, xp=np)
+    mean = frac.mean()
+    threshold = dead_band_duty(mdot_f0, V)
+    own = dc if dc >= threshold else 0.0
+    own_in_period = min(own, 1.0 - threshold) if own > 0 else 0.0
+    tail = max(0.0, threshold + dc_prev - 1.0) if dc_prev >= threshold else 0.0
+    overlap = max(0.0, tail - threshold) if own > 0 else 0.0
+    assert mean == pytest.approx(own_in_period + tail - overlap, abs=1e-12)
+    if dc == dc_prev:  # steady PWM: exactly eq. (3)
+        assert mean == pytest.approx(own, abs=1e-12)
+
+
+def test_resolved_fraction_is_continuous_in_duty_outside_the_dead_band():
+    mdot_f0 = 2e-3
+    edges = np.linspace(0.0, 1.0 / V.f_pwm, 21)
+    dcs = np.linspace(dead_band_duty(mdot_f0, V) + 1e-6, 1.0, 2001)
+    fr = np.array([resolved_open_fraction(d, d, mdot_f0, edges[:-1], edges[1:], V, xp=np) for d in dcs])
+    step = dcs[1] - dcs[0]
+    assert np.max(np.abs(np.diff(fr, axis=0))) <= 20 * step * 1.0001  # Lipschitz: no jumps
