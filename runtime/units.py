@@ -57,9 +57,7 @@ def to_si(key: str, value: float, unit: str, si_unit: str) -> float:
     """
     accepted = _CONVERSIONS[si_unit]
     if unit not in accepted:
-        raise ConfigError(
-            key, f"unit {unit!r} is not allowed here; use one of {sorted(accepted)}"
-        )
+        raise ConfigError(key, f"unit {unit!r} is not allowed here; use one of {sorted(accepted)}")
     factor, offset = accepted[unit]
     return float(value) * factor + offset
 

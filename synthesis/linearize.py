@@ -22,7 +22,12 @@ P_BAR = 1e5  # Pa, input normalisation p_bar (Sec. III-C, eq. (15))
 
 # Eq. (7) and (8) as printed in the paper.
 PAPER_A = np.array(
-    [[0.0, 10.0, 0.0, 0.0], [-50.0, -18.0, 0.0, 0.0], [0.0, 0.0, 0.0, 10.0], [-57.18, -20.59, 2.47, -0.01]]
+    [
+        [0.0, 10.0, 0.0, 0.0],
+        [-50.0, -18.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, 10.0],
+        [-57.18, -20.59, 2.47, -0.01],
+    ]
 )
 PAPER_B = np.array([[0.0], [29.59], [0.0], [33.84]])
 PAPER_C = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
@@ -33,7 +38,9 @@ def arm_pendulum_rhs(params: PlantParams, s, dp):
     """d/dt (alpha, alpha', beta, beta') for Delta p [Pa], frictionless, no delay (jax)."""
     alpha, alpha_rate, beta, beta_rate = s[0], s[1], s[2], s[3]
     alpha_acc = arm_acceleration(alpha, alpha_rate, dp, params.arm)
-    beta_acc = pendulum_acceleration(beta, beta_rate, alpha_rate, alpha_acc, params.pendulum, xp=jnp)
+    beta_acc = pendulum_acceleration(
+        beta, beta_rate, alpha_rate, alpha_acc, params.pendulum, xp=jnp
+    )
     return jnp.stack([alpha_rate, alpha_acc, beta_rate, beta_acc])
 
 

@@ -10,9 +10,9 @@ bound on alpha. Three faces solve it:
   solved with CLARABEL (or any cvxpy solver); an oracle independent of the runtime's
   condensing and of OSQP.
 * :class:`runtime.control.mpc.MpcSolver`: the runtime OSQP problem.
-* :func:`jax_solve`: a fixed-iteration ADMM on the same condensed problem, pure and
-  vmappable over states and over problem data (:class:`JaxQp`), for the closed-loop jax
-  simulation; failures are values (primal and dual residuals are returned).
+* :func:`jax_solve`: a fixed-iteration interior-point method on the same condensed QP,
+  pure and vmappable over states and over problem data (:class:`JaxQp`), for the
+  closed-loop jax simulation; failures are values (residuals and a converged flag).
 
 :func:`design_mpc` validates every input before any solve and raises
 :class:`~runtime.errors.ConfigError` naming the field, the value and what is allowed.
@@ -304,137 +304,221 @@ class CvxpyMpc:
 
 
 class JaxQp(NamedTuple):
-    """The condensed QP for :func:`jax_solve` (a pytree; stack leaves to batch designs).
+    """The runtime's condensed QP in the structured form :func:`jax_solve` uses (a pytree).
 
-    Cost h |v|^2 over v in R^N; rows w = g v + f @ [x_0, u_prev]: u_k (N), u_k - u_{k-1}
-    (N), both boxed by [lower, upper]; x_{k+1,1} (N), penalised by w1 d + w2 d^2 with
-    d = max(0, |w| - x1_max) (the soft bound with its slack minimised out).
+    Over z = (v, s) in R^N x R^N: min h |v|^2 + sum(w1 s + w2 s^2) subject to, with
+    w = g v + f @ [x_0, u_prev] (the rows of :func:`runtime.control.mpc.constraint_rows`),
+    lower <= w[:2N] <= upper (u_k and u_k - u_{k-1}), |w[2N:]| <= x1_max + s and s >= 0.
+    Stack the leaves of several ``JaxQp`` (same N and n) to vmap over designs.
 
     Attributes:
-        g: (3N, N), f: (3N, n + 1), lower, upper: (2N,) bounds of the hard rows.
+        h: scalar Hessian scale R + B' P B. g: (3N, N). f: (3N, n + 1).
+        lower, upper: (2N,). x1_max, slack_linear (w1), slack_quadratic (w2): scalars.
         k: (n,) pre-stabilising gain, u_0 = -k x_0 + v_0.
-        x1_max, slack_linear, slack_quadratic: scalars.
-        hessian: 2 h, the Hessian of 1/2 v' H v is hessian * I.
-        rho: (3N,) ADMM penalties; kkt_inverse: (N, N) inverse of
-            (2 h + sigma) I + g' diag(rho) g; sigma: scalar.
+        u_min, u_max: scalars; u_prev is clipped to them, as in the runtime.
     """
 
-    hessian: Any
+    h: Any
     g: Any
     f: Any
     lower: Any
     upper: Any
-    k: Any
     x1_max: Any
     slack_linear: Any
     slack_quadratic: Any
-    rho: Any
-    kkt_inverse: Any
-    sigma: Any
-
-
-class JaxQpState(NamedTuple):
-    """ADMM iterate (v (N,), w (3N,), y (3N,)): pass it back in to warm start."""
-
-    v: Any
-    w: Any
-    y: Any
+    k: Any
+    u_min: Any
+    u_max: Any
 
 
 class JaxQpResult(NamedTuple):
-    """u0 (scalar), the final iterate, and its primal and dual residuals (inf-norm)."""
+    """Outcome of :func:`jax_solve` (failures are values, nothing raises).
+
+    u0: the first input. v: (N,) the input corrections. kkt_error: largest KKT residual
+    (primal, dual, complementarity) relative to the problem's scale. converged: bool,
+    ``kkt_error <= JAX_TOLERANCE``.
+    """
 
     u0: Any
-    state: JaxQpState
-    primal_residual: Any
-    dual_residual: Any
+    v: Any
+    converged: Any
+    kkt_error: Any
 
 
-JAX_RHO = 1.0  # ADMM penalty relative to the Hessian (per row: / |g_i|^2)
-JAX_SIGMA = 1e-6  # ADMM proximal term, relative to the Hessian
-JAX_ALPHA = 1.6  # ADMM over-relaxation (as OSQP)
+JAX_ITERATIONS = 30  # interior-point iterations (predictor-corrector)
+JAX_TOLERANCE = 1e-11  # relative KKT residual at which the iterate is frozen
+JAX_STEP_FRACTION = 0.99  # fraction of the step to the boundary of t, lambda > 0
 
 
-def jax_qp(params: MpcParams, *, rho: float = JAX_RHO) -> JaxQp:
+def jax_qp(params: MpcParams) -> JaxQp:
     """The :class:`JaxQp` of validated ``params`` (float64 jax arrays)."""
-    n_h = params.horizon
     g, f = constraint_rows(params)
+    n_h = params.horizon
     ones = np.ones(n_h)
-    h2 = 2.0 * hessian_scale(params)
-    rho_rows = rho * h2 / np.sum(g**2, axis=1)
-    sigma = JAX_SIGMA * h2
-    kkt = (h2 + sigma) * np.eye(n_h) + g.T @ (rho_rows[:, None] * g)
     arrays = JaxQp(
-        hessian=h2,
+        h=hessian_scale(params),
         g=g,
         f=f,
         lower=np.concatenate([params.u_min * ones, -params.du_max * ones]),
         upper=np.concatenate([params.u_max * ones, params.du_max * ones]),
-        k=params.K[0],
         x1_max=params.x1_max,
         slack_linear=params.slack_linear,
         slack_quadratic=params.slack_quadratic,
-        rho=rho_rows,
-        kkt_inverse=np.linalg.inv(kkt),
-        sigma=sigma,
+        k=params.K[0],
+        u_min=params.u_min,
+        u_max=params.u_max,
     )
     return JaxQp(*(jnp.asarray(leaf, dtype=jnp.float64) for leaf in arrays))
 
 
-def _soft_prox(p, bound, rho, w1, w2):
-    """argmin_t w1 d(t) + w2 d(t)^2 + rho/2 (t - p)^2, d(t) = max(0, |t| - bound)."""
-    excess = jnp.abs(p) - bound
-    d = jnp.maximum(0.0, (rho * excess - w1) / (rho + 2.0 * w2))
-    return jnp.where(excess > 0.0, jnp.sign(p) * (bound + d), p)
+class _Iterate(NamedTuple):
+    """Interior-point iterate. Inequalities (all as G z + t = b, t >= 0), in blocks:
+    (1) w_h <= upper, (2) -w_h <= -lower, (3) w_x - s <= x1_max, (4) -w_x - s <= x1_max,
+    (5) -s <= 0, where w_h = g[:2N] v + ..., w_x = g[2N:] v + ... ."""
+
+    v: Any  # (N,)
+    s: Any  # (N,)
+    t: Any  # (7N,) slacks of the inequalities, > 0
+    lam: Any  # (7N,) multipliers, > 0
 
 
-def jax_initial_state(qp: JaxQp) -> JaxQpState:
-    """The cold-start iterate (zeros)."""
-    n_rows, n_h = qp.g.shape
-    return JaxQpState(v=jnp.zeros(n_h), w=jnp.zeros(n_rows), y=jnp.zeros(n_rows))
+def _g_times(qp: JaxQp, v, s):
+    """G z for z = (v, s) (see :class:`_Iterate`), shape (7N,)."""
+    n_h = s.shape[0]
+    w = qp.g @ v
+    w_h, w_x = w[: 2 * n_h], w[2 * n_h :]
+    return jnp.concatenate([w_h, -w_h, w_x - s, -w_x - s, -s])
 
 
-def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = 200, init: JaxQpState | None = None):
-    """Fixed-iteration ADMM (OSQP's iteration, fixed rho) on the condensed MPC QP.
+def _gt_times(qp: JaxQp, y):
+    """G' y, returned as the (v, s) parts."""
+    n_h = qp.g.shape[1]
+    y1, y2 = y[: 2 * n_h], y[2 * n_h : 4 * n_h]
+    y3, y4, y5 = y[4 * n_h : 5 * n_h], y[5 * n_h : 6 * n_h], y[6 * n_h :]
+    return qp.g.T @ jnp.concatenate([y1 - y2, y3 - y4]), -y3 - y4 - y5
 
-    Pure and jittable; vmap over ``x0``/``u_prev`` and over a stacked ``qp``. ``u_prev``
-    is clipped to [u_min, u_max] as in the runtime.
+
+def _bounds(qp: JaxQp, x0, u_prev):
+    """Right-hand side b (7N,) of G z <= b at (x0, u_prev)."""
+    n_h = qp.g.shape[1]
+    offset = qp.f @ jnp.concatenate([x0, jnp.reshape(u_prev, (1,))])
+    o_h, o_x = offset[: 2 * n_h], offset[2 * n_h :]
+    bound = jnp.full(n_h, qp.x1_max)
+    return jnp.concatenate(
+        [qp.upper - o_h, o_h - qp.lower, bound - o_x, bound + o_x, jnp.zeros(n_h)]
+    )
+
+
+def _residuals(qp: JaxQp, it: _Iterate, b):
+    """Dual residual (v and s parts), primal residual G z + t - b, mean complementarity."""
+    gt_v, gt_s = _gt_times(qp, it.lam)
+    r_v = 2.0 * qp.h * it.v + gt_v
+    r_s = 2.0 * qp.slack_quadratic * it.s + qp.slack_linear + gt_s
+    r_p = _g_times(qp, it.v, it.s) + it.t - b
+    return r_v, r_s, r_p, jnp.mean(it.t * it.lam)
+
+
+def _kkt_error(qp: JaxQp, it: _Iterate, b):
+    """Largest residual relative to the problem's scale (``JAX_TOLERANCE`` applies)."""
+    r_v, r_s, r_p, gap = _residuals(qp, it, b)
+    scale = 1.0 + qp.slack_linear + jnp.max(jnp.abs(b))
+    worst = jnp.maximum(jnp.max(jnp.abs(r_v)), jnp.max(jnp.abs(r_s)))
+    return jnp.maximum(jnp.maximum(worst, jnp.max(jnp.abs(r_p))), gap) / scale
+
+
+def _step_to_boundary(value, delta):
+    """Largest a in (0, 1] with value + a delta >= 0 (value > 0 elementwise)."""
+    ratio = jnp.where(delta < 0.0, -value / jnp.where(delta < 0.0, delta, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio))
+
+
+class _Normal(NamedTuple):
+    """The normal matrix H + G' D G (D = lambda / t) with s eliminated (diagonal block)."""
+
+    chol: Any  # Cholesky factor of the Schur complement on v, (N, N)
+    coupling: Any  # (N,) d4 - d3: the (s, w_x) coupling
+    m_s: Any  # (N,) diagonal s block 2 w2 + d3 + d4 + d5
+
+
+def _normal(qp: JaxQp, it: _Iterate) -> _Normal:
+    n_h = qp.g.shape[1]
+    d = it.lam / it.t
+    d1, d2 = d[: 2 * n_h], d[2 * n_h : 4 * n_h]
+    d3, d4, d5 = d[4 * n_h : 5 * n_h], d[5 * n_h : 6 * n_h], d[6 * n_h :]
+    coupling = d4 - d3
+    m_s = 2.0 * qp.slack_quadratic + d3 + d4 + d5
+    weights = jnp.concatenate([d1 + d2, d3 + d4 - coupling**2 / m_s])
+    schur = 2.0 * qp.h * jnp.eye(n_h) + qp.g.T @ (weights[:, None] * qp.g)
+    return _Normal(jnp.linalg.cholesky(schur), coupling, m_s)
+
+
+def _newton(qp: JaxQp, it: _Iterate, normal: _Normal, r_v, r_s, r_p, r_c):
+    """Solve the linearised KKT system for (dv, ds, dt, dlam), eliminating dt and dlam.
+
+    With dt = -r_p - G dz and dlam = (r_c + lam r_p + lam G dz) / t, the normal equations
+    are (H + G' D G) dz = -r_d - G' ((r_c + lam r_p) / t).
+    """
+    n_h = qp.g.shape[1]
+    rhs_v, rhs_s = _gt_times(qp, (r_c + it.lam * r_p) / it.t)
+    rhs_v, rhs_s = -r_v - rhs_v, -r_s - rhs_s
+    gx = qp.g[2 * n_h :]
+    reduced = rhs_v - gx.T @ (normal.coupling * rhs_s / normal.m_s)
+    dv = jax.scipy.linalg.cho_solve((normal.chol, True), reduced)
+    ds = (rhs_s - normal.coupling * (gx @ dv)) / normal.m_s
+    g_dz = _g_times(qp, dv, ds)
+    dt = -r_p - g_dz
+    dlam = (r_c + it.lam * r_p + it.lam * g_dz) / it.t
+    return dv, ds, dt, dlam
+
+
+def _ipm_step(qp: JaxQp, it: _Iterate, b) -> _Iterate:
+    """One Mehrotra predictor-corrector step."""
+    r_v, r_s, r_p, mu = _residuals(qp, it, b)
+    normal = _normal(qp, it)
+    _, _, dt_a, dlam_a = _newton(qp, it, normal, r_v, r_s, r_p, -it.t * it.lam)
+    a_aff = jnp.minimum(_step_to_boundary(it.t, dt_a), _step_to_boundary(it.lam, dlam_a))
+    mu_aff = jnp.mean((it.t + a_aff * dt_a) * (it.lam + a_aff * dlam_a))
+    r_c = -it.t * it.lam - dt_a * dlam_a + (mu_aff / mu) ** 3 * mu
+    dv, ds, dt, dlam = _newton(qp, it, normal, r_v, r_s, r_p, r_c)
+    step = JAX_STEP_FRACTION * jnp.minimum(
+        _step_to_boundary(it.t, dt), _step_to_boundary(it.lam, dlam)
+    )
+    return _Iterate(it.v + step * dv, it.s + step * ds, it.t + step * dt, it.lam + step * dlam)
+
+
+def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS) -> JaxQpResult:
+    """Solve the MPC QP at (x0 (n,), u_prev) with a fixed number of interior-point steps.
+
+    A primal-dual interior-point method (Mehrotra predictor-corrector, infeasible start;
+    the slacks s are eliminated, so each step factors one (N, N) matrix): pure, jittable,
+    vmappable over states and over a stacked ``qp``. An iterate that has converged, or
+    whose update is not finite, is frozen, so extra iterations are harmless.
 
     Args:
         qp: :func:`jax_qp`. x0: (n,) state. u_prev: scalar, input applied last tick.
-        iterations: number of ADMM iterations (static).
-        init: warm start (e.g. the previous tick's ``result.state``); zeros if None.
+        iterations: number of steps (static).
 
     Returns:
-        :class:`JaxQpResult`; judge convergence by its residuals (failures are values).
+        :class:`JaxQpResult`.
     """
+    u_prev = jnp.clip(u_prev, qp.u_min, qp.u_max)
+    b = _bounds(qp, x0, u_prev)
     n_h = qp.g.shape[1]
-    u_prev = jnp.clip(u_prev, qp.lower[0], qp.upper[0])
-    offset = qp.f @ jnp.concatenate([x0, jnp.reshape(u_prev, (1,))])
-    lower, upper = qp.lower - offset[: 2 * n_h], qp.upper - offset[: 2 * n_h]
-    soft_offset = offset[2 * n_h :]
-    rho_soft = qp.rho[2 * n_h :]
-    state = jax_initial_state(qp) if init is None else init
+    start = _Iterate(
+        v=jnp.zeros(n_h), s=jnp.zeros(n_h), t=jnp.maximum(b, 1.0), lam=jnp.ones(b.shape[0])
+    )
 
-    def project(p):
-        hard = jnp.clip(p[: 2 * n_h], lower, upper)
-        soft = _soft_prox(
-            p[2 * n_h :] + soft_offset, qp.x1_max, rho_soft, qp.slack_linear, qp.slack_quadratic
-        )
-        return jnp.concatenate([hard, soft - soft_offset])
+    def body(it: _Iterate, _):
+        new = _ipm_step(qp, it, b)
+        finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf)) for leaf in new]))
+        keep = (_kkt_error(qp, it, b) <= JAX_TOLERANCE) | ~finite
+        return jax.tree_util.tree_map(lambda old, nxt: jnp.where(keep, old, nxt), it, new), None
 
-    def step(carry, _):
-        v, w, y = carry
-        v_tilde = qp.kkt_inverse @ (qp.sigma * v + qp.g.T @ (qp.rho * w - y))
-        w_tilde = qp.g @ v_tilde
-        v_next = JAX_ALPHA * v_tilde + (1.0 - JAX_ALPHA) * v
-        w_relaxed = JAX_ALPHA * w_tilde + (1.0 - JAX_ALPHA) * w
-        w_next = project(w_relaxed + y / qp.rho)
-        y_next = y + qp.rho * (w_relaxed - w_next)
-        return JaxQpState(v_next, w_next, y_next), None
-
-    state, _ = jax.lax.scan(step, state, None, length=iterations)
-    primal = jnp.max(jnp.abs(qp.g @ state.v - state.w))
-    dual = jnp.max(jnp.abs(qp.hessian * state.v + qp.g.T @ state.y))
-    u0 = -qp.k @ x0 + state.v[0]
-    return JaxQpResult(u0=u0, state=state, primal_residual=primal, dual_residual=dual)
+    final, _ = jax.lax.scan(body, start, None, length=iterations)
+    error = _kkt_error(qp, final, b)
+    return JaxQpResult(
+        u0=-qp.k @ x0 + final.v[0],
+        v=final.v,
+        converged=error <= JAX_TOLERANCE,
+        kkt_error=error,
+    )

@@ -21,8 +21,15 @@ def register_pytrees() -> None:
     if _REGISTERED:
         return
     for cls in (
-        P.GasParams, P.ValveParams, P.SupplyParams, P.BladderParams, P.BypassParams,
-        P.ArmParams, P.FrictionParams, P.PendulumParams, P.SensorParams,
+        P.GasParams,
+        P.ValveParams,
+        P.SupplyParams,
+        P.BladderParams,
+        P.BypassParams,
+        P.ArmParams,
+        P.FrictionParams,
+        P.PendulumParams,
+        P.SensorParams,
     ):
         names = [f.name for f in dataclasses.fields(cls)]
         jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
@@ -32,3 +39,20 @@ def register_pytrees() -> None:
 
 
 register_pytrees()
+
+
+def _register_controller_params() -> None:
+    """Controller laws' parameter dataclasses: arrays are leaves, periods are static."""
+    from runtime.control.lqg import LqgParams, StateSpaceControllerParams
+    from runtime.control.pressure import PressureLoopParams
+
+    for cls, meta in (
+        (LqgParams, ["dt"]),
+        (StateSpaceControllerParams, ["dt"]),
+        (PressureLoopParams, []),
+    ):
+        names = [f.name for f in dataclasses.fields(cls) if f.name not in meta]
+        jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=meta)
+
+
+_register_controller_params()

@@ -51,7 +51,11 @@ class Scenario:
         n = self.n_ticks + (1 if self.kind == "dp" else 0)
         t = np.arange(n) / self.config.tick_rate
         phase = 2.0 * np.pi * self.frequency * t
-        shape = {"constant": np.zeros_like(t), "sine": np.sin(phase), "square": np.sign(np.sin(phase))}
+        shape = {
+            "constant": np.zeros_like(t),
+            "sine": np.sin(phase),
+            "square": np.sign(np.sin(phase)),
+        }
         wave = self.offset[None, :] + self.amplitude[None, :] * shape[self.waveform][:, None]
         if self.kind == "duty":
             return np.clip(wave, 0.0, 1.0)
@@ -72,7 +76,7 @@ def _quantity(table: dict, key: str, name: str, si_unit: str, default=None) -> f
     full = f"{key}.{name}"
     if name not in table:
         if default is None:
-            raise ConfigError(full, f"missing (give {{ value = ..., unit = \"{si_unit}\" }})")
+            raise ConfigError(full, f'missing (give {{ value = ..., unit = "{si_unit}" }})')
         return default
     entry = table[name]
     if not isinstance(entry, dict) or set(entry) - {"value", "unit"} or "value" not in entry:
@@ -88,7 +92,9 @@ def _vector(table: dict, key: str, name: str, n: int) -> np.ndarray:
     value = table.get(name)
     if not isinstance(value, list) or len(value) != n:
         raise ConfigError(full, f"expected a list of {n} numbers, got {value!r}")
-    if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+    if not all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value
+    ):
         raise ConfigError(full, f"entries must be finite numbers, got {value!r}")
     return np.asarray(value, dtype=float)
 

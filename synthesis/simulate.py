@@ -50,7 +50,9 @@ class Rollout:
     failed_tick: Any
 
 
-jax.tree_util.register_dataclass(Rollout, data_fields=["x", "status", "failed_tick"], meta_fields=[])
+jax.tree_util.register_dataclass(
+    Rollout, data_fields=["x", "status", "failed_tick"], meta_fields=[]
+)
 
 
 def _health(x):
@@ -93,7 +95,9 @@ def make_tick(config: StepConfig, *, ideal_actuator: bool = False, checkpoint: b
     return jax.checkpoint(tick) if checkpoint else tick
 
 
-def rollout(params: PlantParams, state0: PlantState, drive, config: StepConfig, *, ideal_actuator=False):
+def rollout(
+    params: PlantParams, state0: PlantState, drive, config: StepConfig, *, ideal_actuator=False
+):
     """Open-loop rollout over ``n_ticks`` ticks (not jitted; wrap with jit/vmap as needed).
 
     Args:
@@ -113,7 +117,9 @@ def rollout(params: PlantParams, state0: PlantState, drive, config: StepConfig, 
         health = _health(new.x)
         newly_bad = (status == STATUS_OK) & (health != STATUS_OK)
         keep = status == STATUS_OK
-        state = jax.tree_util.tree_map(lambda a, b: jnp.where(keep & (health == STATUS_OK), a, b), new, state)
+        state = jax.tree_util.tree_map(
+            lambda a, b: jnp.where(keep & (health == STATUS_OK), a, b), new, state
+        )
         status = jnp.where(newly_bad, health, status)
         failed = jnp.where(newly_bad, k, failed)
         return (state, status, failed, k + 1), state.x

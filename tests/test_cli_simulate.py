@@ -13,7 +13,9 @@ SCENARIO = Path(__file__).resolve().parents[1] / "studies" / "scenarios" / "open
 
 
 def short_scenario(tmp_path, **replace):
-    text = SCENARIO.read_text().replace('duration = { value = 4.0, unit = "s" }', 'duration = { value = 0.5, unit = "s" }')
+    text = SCENARIO.read_text().replace(
+        'duration = { value = 4.0, unit = "s" }', 'duration = { value = 0.5, unit = "s" }'
+    )
     for old, new in replace.items():
         assert old in text
         text = text.replace(old, new)
@@ -39,7 +41,11 @@ def test_simulate_writes_trace_and_plot(tmp_path, capsys):
         ("substeps = 20", "substeps = 0", "scenario.substeps"),
         ('kind = "duty"', 'kind = "torque"', "input.kind"),
         ("offset = [0.25, 0.15, 0.25, 0.15]", "offset = [0.25, 0.15, 0.25]", "input.offset"),
-        ('beta = { value = 5.0, unit = "deg" }', 'beta = { value = 5.0, unit = "grad" }', "initial.beta"),
+        (
+            'beta = { value = 5.0, unit = "deg" }',
+            'beta = { value = 5.0, unit = "grad" }',
+            "initial.beta",
+        ),
         ("seed = 0", "seed = 0\ncolour = 1", "scenario.colour"),
     ],
 )
@@ -54,7 +60,7 @@ def test_bad_scenario_exits_2_naming_the_key_and_writes_nothing(tmp_path, capsys
 
 def test_bad_parameter_file_exits_2(tmp_path, capsys):
     params = tmp_path / "plant.toml"
-    params.write_text("[valve]\nb = { value = 1.5, unit = \"1\" }\n")
+    params.write_text('[valve]\nb = { value = 1.5, unit = "1" }\n')
     scenario = short_scenario(tmp_path, **{'params = "reference"': 'params = "plant.toml"'})
     assert main(["simulate", str(scenario), "--out", str(tmp_path / "run")]) == 2
     assert "error:" in capsys.readouterr().err

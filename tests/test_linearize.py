@@ -28,7 +28,9 @@ def test_pendulum_row_differs_from_eq7_by_a_few_percent():
     rows = {r["entry"]: r for r in compare_with_paper(linearize(P))}
     for entry in ("A41", "A42", "A43", "B41"):
         assert 0.02 < rows[entry]["rel_diff"] < 0.05, rows[entry]
-    refit = {r["entry"]: r for r in compare_with_paper(linearize(P.replace(**{"pendulum.J2": 0.00176})))}
+    refit = {
+        r["entry"]: r for r in compare_with_paper(linearize(P.replace(**{"pendulum.J2": 0.00176})))
+    }
     for entry in ("A41", "A42", "A43", "B41"):
         assert refit[entry]["rel_diff"] < rows[entry]["rel_diff"]
 

@@ -11,7 +11,9 @@ from runtime.physics.params import params_from_mapping, reference_params
 
 
 def reference_mapping():
-    return tomllib.loads(resources.files("runtime").joinpath("data/reference_plant.toml").read_text())
+    return tomllib.loads(
+        resources.files("runtime").joinpath("data/reference_plant.toml").read_text()
+    )
 
 
 def test_reference_set_carries_paper_values_in_si():

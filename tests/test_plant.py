@@ -13,8 +13,8 @@ from runtime.physics.plant import (
     BETA,
     M_A,
     M_B,
-    P_A,
     NX,
+    P_A,
     StepConfig,
     advance_tick_unrolled,
     initial_state,
@@ -84,7 +84,9 @@ def test_averaged_and_resolved_pwm_agree_on_mean_pressure_at_steady_duty():
     n = 600  # 3 s; the last second is averaged
     means = {}
     for pwm in ("averaged", "resolved"):
-        x = np.asarray(jax_rollout(P, StepConfig(pwm=pwm), constant_duties(n, duty), beta=HANGING).x)
+        x = np.asarray(
+            jax_rollout(P, StepConfig(pwm=pwm), constant_duties(n, duty), beta=HANGING).x
+        )
         means[pwm] = x[-200:, :2].mean(axis=0) - P.gas.p0
     rel = np.abs(means["resolved"] - means["averaged"]) / np.abs(means["averaged"])
     assert np.all(rel <= 0.02), rel
@@ -132,7 +134,9 @@ def test_transport_delay_shifts_the_arm_response():
     for delay in (0.0, 0.005):  # 0.005 s = one 200 Hz tick
         params = P.replace(**{"arm.delay": delay})
         s0 = initial_state_jax(params, config, beta=HANGING)
-        r = jax.jit(lambda p, s, d: rollout(p, s, d, config, ideal_actuator=True))(params, s0, jnp.asarray(dp))
+        r = jax.jit(lambda p, s, d: rollout(p, s, d, config, ideal_actuator=True))(
+            params, s0, jnp.asarray(dp)
+        )
         out[delay] = np.asarray(r.x)[:, ALPHA]
     scale = np.max(np.abs(out[0.0]))
     assert scale > 1e-3

@@ -100,6 +100,8 @@ def test_resolved_fraction_is_continuous_in_duty_outside_the_dead_band():
     mdot_f0 = 2e-3
     edges = np.linspace(0.0, 1.0 / V.f_pwm, 21)
     dcs = np.linspace(dead_band_duty(mdot_f0, V) + 1e-6, 1.0, 2001)
-    fr = np.array([resolved_open_fraction(d, d, mdot_f0, edges[:-1], edges[1:], V, xp=np) for d in dcs])
+    fr = np.array(
+        [resolved_open_fraction(d, d, mdot_f0, edges[:-1], edges[1:], V, xp=np) for d in dcs]
+    )
     step = dcs[1] - dcs[0]
     assert np.max(np.abs(np.diff(fr, axis=0))) <= 20 * step * 1.0001  # Lipschitz: no jumps

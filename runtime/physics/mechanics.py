@@ -43,7 +43,9 @@ def arm_acceleration(alpha, alpha_rate, dp_effective, arm):
 
     ``dp_effective`` [Pa] is the delayed pressure difference minus joint friction.
     """
-    return arm.omega0**2 * (arm.k * dp_effective - alpha) - 2.0 * arm.delta * arm.omega0 * alpha_rate
+    return (
+        arm.omega0**2 * (arm.k * dp_effective - alpha) - 2.0 * arm.delta * arm.omega0 * alpha_rate
+    )
 
 
 def pendulum_acceleration(beta, beta_rate, alpha_rate, alpha_acc, pendulum, *, xp: Any):

@@ -25,7 +25,9 @@ from runtime.units import to_si
 
 def _p(unit: str, lo: float = -math.inf, hi: float = math.inf, *, open_lo=False, open_hi=False):
     """A parameter field: SI ``unit`` and admissible interval (closed unless told open)."""
-    return field(metadata={"unit": unit, "lo": lo, "hi": hi, "open_lo": open_lo, "open_hi": open_hi})
+    return field(
+        metadata={"unit": unit, "lo": lo, "hi": hi, "open_lo": open_lo, "open_hi": open_hi}
+    )
 
 
 @dataclass(frozen=True)
@@ -186,14 +188,15 @@ def _check_range(key: str, value: float, meta: dict[str, Any]) -> None:
         left = "(" if meta["open_lo"] else "["
         right = ")" if meta["open_hi"] else "]"
         raise ConfigError(
-            key, f"value {value:g} {meta['unit']} is outside the allowed {left}{lo:g}, {hi:g}{right}"
+            key,
+            f"value {value:g} {meta['unit']} is outside the allowed {left}{lo:g}, {hi:g}{right}",
         )
 
 
 def _parse_entry(key: str, entry: Any, meta: dict[str, Any]) -> tuple[float, str]:
     if not isinstance(entry, dict):
         raise ConfigError(
-            key, f"expected {{ value = ..., unit = \"{meta['unit']}\" }}, got {entry!r}"
+            key, f'expected {{ value = ..., unit = "{meta["unit"]}" }}, got {entry!r}'
         )
     unknown = set(entry) - {"value", "unit", "source"}
     if unknown:

@@ -173,7 +173,14 @@ def open_fractions(params: PlantParams, state: PlantState, duty, k_sub, config: 
 
 
 def plant_substep(
-    params: PlantParams, state: PlantState, duty, k_sub, config: StepConfig, *, xp: Any, imposed_dp=None
+    params: PlantParams,
+    state: PlantState,
+    duty,
+    k_sub,
+    config: StepConfig,
+    *,
+    xp: Any,
+    imposed_dp=None,
 ) -> PlantState:
     """Advance the plant by one sub-step dt = config.dt.
 
@@ -218,7 +225,15 @@ def end_tick(state: PlantState, duty) -> PlantState:
 
 
 def initial_state(
-    params: PlantParams, config: StepConfig, *, xp: Any, alpha=0.0, beta=0.0, p_a=None, p_b=None, batch=()
+    params: PlantParams,
+    config: StepConfig,
+    *,
+    xp: Any,
+    alpha=0.0,
+    beta=0.0,
+    p_a=None,
+    p_b=None,
+    batch=(),
 ) -> PlantState:
     """Plant at rest: given angles [rad] and bladder pressures [Pa] (ambient by default).
 
@@ -229,7 +244,18 @@ def initial_state(
     ones = xp.ones(batch)
     zeros = 0.0 * ones
     x = xp.stack(
-        [p_a * ones, p_b * ones, alpha * ones, zeros, beta * ones, zeros, zeros, zeros, zeros, zeros],
+        [
+            p_a * ones,
+            p_b * ones,
+            alpha * ones,
+            zeros,
+            beta * ones,
+            zeros,
+            zeros,
+            zeros,
+            zeros,
+            zeros,
+        ],
         axis=-1,
     )
     dp0 = x[..., P_A] - x[..., P_B]
@@ -257,7 +283,9 @@ def pressure_measurement(params: PlantParams, x, noise, *, xp: Any):
     return truth + params.sensors.pressure_sigma * noise
 
 
-def advance_tick_unrolled(params: PlantParams, state: PlantState, duty, config: StepConfig, *, xp: Any):
+def advance_tick_unrolled(
+    params: PlantParams, state: PlantState, duty, config: StepConfig, *, xp: Any
+):
     """One PWM period (tick) as a Python loop over its sub-steps (the numpy path)."""
     for k in range(config.substeps):
         state = plant_substep(params, state, duty, k, config, xp=xp)

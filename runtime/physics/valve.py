@@ -51,8 +51,8 @@ def iso6358_flow(p_1, p_2, C, b, r_lam, gas, *, xp: Any):
     p_down = xp.where(forward, p_2, p_1)
     safe_up = xp.where(p_up > 0.0, p_up, 1.0)
     r = xp.where(p_up > 0.0, p_down / safe_up, 1.0)
-    magnitude = C * gas.rho0 * p_up * xp.sqrt(gas.T0 / gas.T) * _iso6358_ratio_factor(
-        r, b, r_lam, xp=xp
+    magnitude = (
+        C * gas.rho0 * p_up * xp.sqrt(gas.T0 / gas.T) * _iso6358_ratio_factor(r, b, r_lam, xp=xp)
     )
     return xp.where(forward, magnitude, -magnitude)
 

@@ -35,10 +35,18 @@ from synthesis.simulate import rollout
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--seconds", type=float, default=10.0, help="simulated time per jax run [s]")
-    parser.add_argument("--numpy-seconds", type=float, default=0.1, help="simulated time, numpy [s]")
-    parser.add_argument("--scipy-seconds", type=float, default=0.5, help="simulated time, scipy [s]")
-    parser.add_argument("--grad-seconds", type=float, default=2.0, help="simulated time, gradient [s]")
+    parser.add_argument(
+        "--seconds", type=float, default=10.0, help="simulated time per jax run [s]"
+    )
+    parser.add_argument(
+        "--numpy-seconds", type=float, default=0.1, help="simulated time, numpy [s]"
+    )
+    parser.add_argument(
+        "--scipy-seconds", type=float, default=0.5, help="simulated time, scipy [s]"
+    )
+    parser.add_argument(
+        "--grad-seconds", type=float, default=2.0, help="simulated time, gradient [s]"
+    )
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
     parser.add_argument("--grad-batch", type=int, default=256)
     parser.add_argument("--seed", type=int, default=0)
@@ -157,8 +165,14 @@ def run(args) -> int:
     summary.update(
         {
             "engines": [
-                {"engine": r[0], "batch": r[1], "sim_seconds": r[2], "wall_s": r[3],
-                 "substeps_per_s": r[4], "compile_s": r[5]}
+                {
+                    "engine": r[0],
+                    "batch": r[1],
+                    "sim_seconds": r[2],
+                    "wall_s": r[3],
+                    "substeps_per_s": r[4],
+                    "compile_s": r[5],
+                }
                 for r in rows
             ],
             "ratio_vs_scipy": jax_rate[big] / sp_rate,
@@ -172,10 +186,16 @@ def run(args) -> int:
     if args.json:
         print_json(summary)
         return 0
-    print(f"{'engine':24s} {'batch':>6s} {'sim s':>7s} {'wall s':>8s} {'substeps/s':>12s} {'compile s':>9s}")
+    print(
+        f"{'engine':24s} {'batch':>6s} {'sim s':>7s} {'wall s':>8s} "
+        f"{'substeps/s':>12s} {'compile s':>9s}"
+    )
     for r in rows:
         print(f"{r[0]:24s} {r[1]:6d} {r[2]:7.2f} {r[3]:8.3f} {r[4]:12.3e} {r[5]:9.2f}")
     print(f"ratio vs scipy (batch {big}): {summary['ratio_vs_scipy']:.1f}   target >= 50")
     print(f"ratio vs numpy (batch {big}): {summary['ratio_vs_numpy']:.1f}   target >= 3")
-    print(f"gradient / forward (batch {args.grad_batch}): {summary['grad_over_forward']:.2f}   target <= 8")
+    print(
+        f"gradient / forward (batch {args.grad_batch}): "
+        f"{summary['grad_over_forward']:.2f}   target <= 8"
+    )
     return 0

@@ -14,7 +14,9 @@ def add_parser(sub) -> None:
         description="Exact Jacobians (jax) of the arm and pendulum at the upright trim, in "
         "the paper's normalised coordinates, compared entry by entry with eq. (7).",
     )
-    p.add_argument("--params", type=Path, default=None, help="plant parameter TOML (default: reference)")
+    p.add_argument(
+        "--params", type=Path, default=None, help="plant parameter TOML (default: reference)"
+    )
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -30,5 +32,7 @@ def run(args) -> int:
         return 0
     print("entry      ours       paper (eq. 7)   rel. diff")
     for r in rows:
-        print(f"{r['entry']:5s} {r['ours']:11.4f} {r['paper']:11.4f}   {100 * r['rel_diff']:7.2f} %")
+        print(
+            f"{r['entry']:5s} {r['ours']:11.4f} {r['paper']:11.4f}   {100 * r['rel_diff']:7.2f} %"
+        )
     return 0

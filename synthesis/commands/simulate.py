@@ -35,7 +35,9 @@ def run(args) -> int:
     columns, summary = run_scenario(scenario)
     with staged_output(args.out) as stage:
         write_parquet(columns, stage / "trace.parquet")
-        plot_trace(columns, stage / "trace.png", title=f"{args.scenario.name} ({summary['pwm']} PWM)")
+        plot_trace(
+            columns, stage / "trace.png", title=f"{args.scenario.name} ({summary['pwm']} PWM)"
+        )
     summary["out"] = str(args.out)
     if args.json:
         print_json(summary)

@@ -19,7 +19,9 @@ def plot_trace(columns: dict[str, np.ndarray], path: Path, *, title: str = "") -
     ax = axes[0]
     ax.plot(t, columns["alpha"] * DEG, label=r"$\alpha$ arm")
     ax.plot(t, columns["beta"] * DEG, label=r"$\beta$ pendulum")
-    ax.plot(t, columns["alpha_meas"] * DEG, lw=0.5, alpha=0.5, color="C0", label=r"$\alpha$ measured")
+    ax.plot(
+        t, columns["alpha_meas"] * DEG, lw=0.5, alpha=0.5, color="C0", label=r"$\alpha$ measured"
+    )
     ax.set_ylabel("angle [deg]")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)

@@ -1,0 +1,238 @@
+"""The closed loop in JAX at the true rates.
+
+Integrator sub-steps (dt = 0.25 ms) inside 200 Hz ticks, each tick running the pressure
+loop and jitter (``runtime.control.pressure``) on measured pressures and angle; every
+``outer_every``-th tick the outer controller (LQG, Tustin controller or MPC) runs on the
+motion-capture measurement. Timing: motion capture is seen through its latency
+(interpolated between tick states); the outer input computed at an outer instant is
+applied ``compute_delay_ticks`` inner ticks later (one-sample computation delay). The
+whole rollout is one ``lax.scan`` over outer ticks, vmappable over plant parameters,
+controller parameters and noise, differentiable in the continuous controller parameters.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+import synthesis.pytrees  # noqa: F401
+from runtime.control.pressure import (
+    PressureLoopParams,
+    pressure_init,
+    pressure_track,
+    pressure_update,
+)
+from runtime.physics.params import PlantParams
+from runtime.physics.plant import (
+    BETA_RATE,
+    PlantState,
+    StepConfig,
+    mocap_measurement,
+    pressure_measurement,
+)
+from synthesis.simulate import STATUS_OK, _health, make_tick
+
+N_NOISE = 5  # per tick: mocap alpha, beta; pressure p_src, p_A, p_B
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Static settings of a closed-loop rollout.
+
+    step: plant integration; outer_every: inner ticks per outer tick (200 Hz / 50 Hz = 4);
+    compute_delay_ticks: inner ticks between an outer measurement and the application of
+    its input (0 .. outer_every); n_outer: outer ticks simulated.
+    """
+
+    step: StepConfig = StepConfig()
+    outer_every: int = 4
+    compute_delay_ticks: int = 1
+    n_outer: int = 500
+
+    def __post_init__(self):
+        if not 0 <= self.compute_delay_ticks <= self.outer_every:
+            raise ValueError("compute_delay_ticks must lie in [0, outer_every]")
+
+    @property
+    def n_ticks(self) -> int:
+        return self.n_outer * self.outer_every
+
+
+@dataclass(frozen=True)
+class OuterController:
+    """An outer law as data: ``update(params, state, y_phys) -> (state, u)``.
+
+    ``y_phys`` is (alpha [rad], beta [rad], Delta p [Pa]) as measured; the law normalises
+    what it uses. ``u`` is the normalised input Delta p_des / p_bar (scalar).
+    """
+
+    params: Any
+    state: Any
+    update: Any
+
+
+jax.tree_util.register_dataclass(
+    OuterController, data_fields=["params", "state"], meta_fields=["update"]
+)
+
+
+class Trace(NamedTuple):
+    """Per inner tick (leading axis n_ticks): state after the tick (NX), duties (4),
+    set points (2) [Pa], input with jitter (normalised). Plus run status and first bad tick."""
+
+    x: Any
+    duty: Any
+    p_des: Any
+    u: Any
+    status: Any
+    failed_tick: Any
+
+
+def _seen_state(x_now, x_prev, latency_ticks):
+    """State as seen through a latency of ``latency_ticks`` (<= 1): linear interpolation."""
+    w = jnp.clip(latency_ticks, 0.0, 1.0)
+    return x_now + w * (x_prev - x_now)
+
+
+def _measure(plant: PlantParams, x_now, x_prev, nz, latency_ticks):
+    """Motion capture (alpha, beta) seen through its latency, and pressures (p_src, p_A, p_B)."""
+    seen = _seen_state(x_now, x_prev, latency_ticks)
+    return (
+        mocap_measurement(plant, seen, nz[0:2], xp=jnp),
+        pressure_measurement(plant, x_now, nz[2:5], xp=jnp),
+    )
+
+
+def _advance_guarded(tick, plant, ps: PlantState, duty, status, failed, k):
+    """One plant tick; a run that turns non-finite or diverges is frozen and flagged."""
+    new = tick(plant, ps, duty)
+    health = _health(new.x)
+    good = (status == STATUS_OK) & (health == STATUS_OK)
+    newly_bad = (status == STATUS_OK) & (health != STATUS_OK)
+    ps_next = jax.tree_util.tree_map(lambda a, b: jnp.where(good, a, b), new, ps)
+    return ps_next, jnp.where(newly_bad, health, status), jnp.where(newly_bad, k, failed)
+
+
+def simulate_closed_loop(
+    plant: PlantParams,
+    pressure: PressureLoopParams,
+    outer: OuterController,
+    state0: PlantState,
+    noise,
+    kicks,
+    config: LoopConfig,
+) -> Trace:
+    """Roll the closed loop out for ``config.n_outer`` outer ticks (wrap in jit/vmap).
+
+    Args:
+        noise: (n_ticks, 5) standard normals (mocap alpha, beta; p_src, p_A, p_B).
+        kicks: (n_ticks,) impulsive changes of the pendulum rate [rad/s] applied at the
+            start of each tick (manual disturbances, paper Fig. 9).
+    """
+    tick = make_tick(config.step)
+    latency = plant.sensors.mocap_latency * config.step.tick_rate
+
+    def measure(x_now, x_prev, nz):
+        return _measure(plant, x_now, x_prev, nz, latency)
+
+    mocap0, p_meas0 = measure(state0.x, state0.x, noise[0])
+    carry0 = (
+        state0,
+        state0.x,
+        pressure_init(pressure, p_meas0, mocap0[0], xp=jnp),
+        outer.state,
+        jnp.zeros(()),
+        jnp.int32(STATUS_OK),
+        jnp.int32(-1),
+        jnp.int32(0),
+    )
+
+    def inner_tick(carry, inputs):
+        ps, x_prev, pls, u, status, failed, k = carry
+        nz, kick = inputs
+        mocap, p_meas = measure(ps.x, x_prev, nz)
+        pls, out = pressure_update(pressure, pls, p_meas, mocap[0], u, xp=jnp)
+        kicked = PlantState(ps.x.at[BETA_RATE].add(kick), ps.dp_history, ps.duty_prev)
+        ps_next, status, failed = _advance_guarded(tick, plant, kicked, out.duty, status, failed, k)
+        record = (ps_next.x, out.duty, out.p_des, out.u_total)
+        return (ps_next, ps.x, pls, status, failed, k + 1), record
+
+    def outer_tick(carry, inputs):
+        ps, x_prev, pls, ocs, u_old, status, failed, k = carry
+        nz, kicks_j = inputs
+        mocap, _ = measure(ps.x, x_prev, nz[0])
+        dp_meas = pls.p_filt[0] - pls.p_filt[1]
+        y = jnp.stack([mocap[0], mocap[1], dp_meas])
+        ocs, u_new = outer.update(outer.params, ocs, y)
+        u_new = jnp.reshape(u_new, ())
+        u_seq = jnp.where(jnp.arange(config.outer_every) < config.compute_delay_ticks, u_old, u_new)
+
+        def body(c, inp):
+            ps_, xp_, pls_, st_, fl_, k_ = c
+            nz_j, kick_j, u_j = inp
+            return inner_tick((ps_, xp_, pls_, u_j, st_, fl_, k_), (nz_j, kick_j))
+
+        inner_carry, records = jax.lax.scan(
+            body, (ps, x_prev, pls, status, failed, k), (nz, kicks_j, u_seq)
+        )
+        ps, x_prev, pls, status, failed, k = inner_carry
+        return (ps, x_prev, pls, ocs, u_new, status, failed, k), records
+
+    shape = (config.n_outer, config.outer_every)
+    xs = (noise.reshape(shape + (N_NOISE,)), kicks.reshape(shape))
+    carry, records = jax.lax.scan(outer_tick, carry0, xs)
+    flat = [r.reshape((config.n_ticks,) + r.shape[2:]) for r in records]
+    return Trace(
+        x=flat[0], duty=flat[1], p_des=flat[2], u=flat[3], status=carry[5], failed_tick=carry[6]
+    )
+
+
+def simulate_pressure_schedule(
+    plant: PlantParams,
+    pressure: PressureLoopParams,
+    state0: PlantState,
+    p_des,
+    noise,
+    step: StepConfig,
+) -> Trace:
+    """The pressure loop alone tracking imposed set points ``p_des`` (n_ticks, 2) [Pa]
+    (paper Fig. 8); ``noise`` (n_ticks, 5) standard normals. ``u`` in the trace is zero."""
+    tick = make_tick(step)
+    latency = plant.sensors.mocap_latency * step.tick_rate
+    mocap0, p_meas0 = _measure(plant, state0.x, state0.x, noise[0], latency)
+    pls0 = pressure_init(pressure, p_meas0, mocap0[0], xp=jnp)
+
+    def body(carry, inputs):
+        ps, x_prev, pls, status, failed, k = carry
+        nz, target = inputs
+        mocap, p_meas = _measure(plant, ps.x, x_prev, nz, latency)
+        pls, duty = pressure_track(pressure, pls, p_meas, mocap[0], target, xp=jnp)
+        ps_next, status, failed = _advance_guarded(tick, plant, ps, duty, status, failed, k)
+        return (ps_next, ps.x, pls, status, failed, k + 1), (ps_next.x, duty)
+
+    carry0 = (state0, state0.x, pls0, jnp.int32(STATUS_OK), jnp.int32(-1), jnp.int32(0))
+    carry, (x, duty) = jax.lax.scan(body, carry0, (noise, p_des))
+    return Trace(
+        x=x,
+        duty=duty,
+        p_des=p_des,
+        u=jnp.zeros(p_des.shape[0]),
+        status=carry[3],
+        failed_tick=carry[4],
+    )
+
+
+def standard_noise(key, config: LoopConfig):
+    """(n_ticks, 5) standard normal sensor noise from a PRNG key."""
+    return jax.random.normal(key, (config.n_ticks, N_NOISE), dtype=jnp.float64)
+
+
+def kick_sequence(times, magnitudes, config: LoopConfig):
+    """(n_ticks,) pendulum-rate kicks [rad/s] at the ticks nearest to ``times`` [s]."""
+    kicks = jnp.zeros(config.n_ticks)
+    for t, m in zip(times, magnitudes, strict=True):
+        kicks = kicks.at[int(round(t * config.step.tick_rate))].add(m)
+    return kicks
