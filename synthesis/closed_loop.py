@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 import synthesis.pytrees  # noqa: F401
+from runtime.control.lqg import lqg_init, lqg_update
 from runtime.control.pressure import (
     PressureLoopParams,
     pressure_init,
@@ -223,6 +224,15 @@ def simulate_pressure_schedule(
         status=carry[3],
         failed_tick=carry[4],
     )
+
+
+def lqg_outer(law) -> OuterController:
+    """The LQG law (runtime.control.lqg) as an outer controller on (alpha, beta, Delta p)."""
+
+    def update(params, state, y):
+        return lqg_update(params, state, y[: params.C.shape[0]] / params.y_scale, xp=jnp)
+
+    return OuterController(law, lqg_init(law, xp=jnp), update)
 
 
 def standard_noise(key, config: LoopConfig):

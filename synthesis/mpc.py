@@ -345,8 +345,9 @@ class JaxQpResult(NamedTuple):
     kkt_error: Any
 
 
-JAX_ITERATIONS = 30  # interior-point iterations (predictor-corrector)
-JAX_TOLERANCE = 1e-11  # relative KKT residual at which the iterate is frozen
+JAX_ITERATIONS = 25  # interior-point iterations (predictor-corrector)
+JAX_TOLERANCE = 1e-10  # relative KKT residual at which the iterate is frozen
+JAX_INITIAL_MULTIPLIER = 0.2  # initial multipliers, relative to slack_linear + 2 h
 JAX_STEP_FRACTION = 0.99  # fraction of the step to the boundary of t, lambda > 0
 
 
@@ -410,20 +411,20 @@ def _bounds(qp: JaxQp, x0, u_prev):
 
 
 def _residuals(qp: JaxQp, it: _Iterate, b):
-    """Dual residual (v and s parts), primal residual G z + t - b, mean complementarity."""
+    """Dual residual (v and s parts), primal residual G z + t - b, complementarity t lam."""
     gt_v, gt_s = _gt_times(qp, it.lam)
     r_v = 2.0 * qp.h * it.v + gt_v
     r_s = 2.0 * qp.slack_quadratic * it.s + qp.slack_linear + gt_s
     r_p = _g_times(qp, it.v, it.s) + it.t - b
-    return r_v, r_s, r_p, jnp.mean(it.t * it.lam)
+    return r_v, r_s, r_p, it.t * it.lam
 
 
 def _kkt_error(qp: JaxQp, it: _Iterate, b):
     """Largest residual relative to the problem's scale (``JAX_TOLERANCE`` applies)."""
-    r_v, r_s, r_p, gap = _residuals(qp, it, b)
+    r_v, r_s, r_p, comp = _residuals(qp, it, b)
     scale = 1.0 + qp.slack_linear + jnp.max(jnp.abs(b))
     worst = jnp.maximum(jnp.max(jnp.abs(r_v)), jnp.max(jnp.abs(r_s)))
-    return jnp.maximum(jnp.maximum(worst, jnp.max(jnp.abs(r_p))), gap) / scale
+    return jnp.maximum(jnp.maximum(worst, jnp.max(jnp.abs(r_p))), jnp.max(comp)) / scale
 
 
 def _step_to_boundary(value, delta):
@@ -448,7 +449,7 @@ def _normal(qp: JaxQp, it: _Iterate) -> _Normal:
     coupling = d4 - d3
     m_s = 2.0 * qp.slack_quadratic + d3 + d4 + d5
     weights = jnp.concatenate([d1 + d2, d3 + d4 - coupling**2 / m_s])
-    schur = 2.0 * qp.h * jnp.eye(n_h) + qp.g.T @ (weights[:, None] * qp.g)
+    schur = 2.0 * qp.h * jnp.eye(n_h) + jnp.einsum("ri,r,rj->ij", qp.g, weights, qp.g)
     return _Normal(jnp.linalg.cholesky(schur), coupling, m_s)
 
 
@@ -473,7 +474,8 @@ def _newton(qp: JaxQp, it: _Iterate, normal: _Normal, r_v, r_s, r_p, r_c):
 
 def _ipm_step(qp: JaxQp, it: _Iterate, b) -> _Iterate:
     """One Mehrotra predictor-corrector step."""
-    r_v, r_s, r_p, mu = _residuals(qp, it, b)
+    r_v, r_s, r_p, comp = _residuals(qp, it, b)
+    mu = jnp.mean(comp)
     normal = _normal(qp, it)
     _, _, dt_a, dlam_a = _newton(qp, it, normal, r_v, r_s, r_p, -it.t * it.lam)
     a_aff = jnp.minimum(_step_to_boundary(it.t, dt_a), _step_to_boundary(it.lam, dlam_a))
@@ -504,8 +506,9 @@ def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS) -> Jax
     u_prev = jnp.clip(u_prev, qp.u_min, qp.u_max)
     b = _bounds(qp, x0, u_prev)
     n_h = qp.g.shape[1]
+    lam0 = JAX_INITIAL_MULTIPLIER * (qp.slack_linear + 2.0 * qp.h)
     start = _Iterate(
-        v=jnp.zeros(n_h), s=jnp.zeros(n_h), t=jnp.maximum(b, 1.0), lam=jnp.ones(b.shape[0])
+        v=jnp.zeros(n_h), s=jnp.zeros(n_h), t=jnp.maximum(b, 1.0), lam=jnp.full(b.shape, lam0)
     )
 
     def body(it: _Iterate, _):

@@ -7,21 +7,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from runtime.control.lqg import lqg_init, lqg_update
 from runtime.control.pressure import default_pressure_params
 from runtime.physics.params import reference_params
 from runtime.physics.plant import ALPHA, BETA, StepConfig, initial_state
-from synthesis.closed_loop import LoopConfig, OuterController, simulate_closed_loop, standard_noise
+from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, standard_noise
 from synthesis.lqg import design
 
 PLANT = reference_params()
-
-
-def lqg_outer(law):
-    def update(params, state, y):
-        return lqg_update(params, state, y[: params.C.shape[0]] / params.y_scale, xp=jnp)
-
-    return OuterController(law, lqg_init(law, xp=jnp), update)
 
 
 def run(law, *, seconds=20.0, jitter=0.0, seed=0, plant=PLANT, pwm="averaged"):

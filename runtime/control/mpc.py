@@ -365,6 +365,14 @@ def osqp_data(params: MpcParams) -> OsqpData:
     )
 
 
+class Plan(NamedTuple):
+    """The plan of the last solve: inputs u (N,), predicted x_{k+1,1} (N,), slacks s (N,)."""
+
+    u: np.ndarray
+    x1: np.ndarray
+    slack: np.ndarray
+
+
 class MpcSolver:
     """The runtime MPC: one OSQP problem built once; :meth:`solve` per outer tick.
 
@@ -386,6 +394,8 @@ class MpcSolver:
         self._shift = np.empty_like(data.lower)
         self._k = params.K[0].copy()
         self._n_vars = data.hessian.shape[0]
+        self._rows = constraint_rows(params)
+        self._z = np.zeros(self._n_vars)
         self._problem = osqp.OSQP()
         self._problem.setup(
             data.hessian,
@@ -432,10 +442,22 @@ class MpcSolver:
         lqr = -float(self._k @ xu[:-1])
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
             self.reset()
+            self._z = np.zeros(self._n_vars)
             return self._fallback(self._rate_limited(lqr, u_prev), info.status, info.iter, start)
+        self._z = result.x
         u0 = lqr + float(result.x[0])
         elapsed = time.perf_counter() - start
         return u0, True, {"status": info.status, "iterations": info.iter, "solve_time_s": elapsed}
+
+    def plan(self) -> Plan:
+        """Predicted inputs, x_1 and slacks of the last solve (telemetry).
+
+        After a failed solve: the unconstrained LQR plan (v = 0) from that state.
+        """
+        n_h = self.params.horizon
+        g, f = self._rows
+        w = g @ self._z[:n_h] + f @ self._xu
+        return Plan(u=w[:n_h], x1=w[2 * n_h :], slack=self._z[n_h:].copy())
 
     def _rate_limited(self, u: float, u_prev: float) -> float:
         p = self.params

@@ -291,9 +291,7 @@ class Codec:
         mac.update(body)
         return mac.digest()[:TAG_BYTES]
 
-    def encode_command(
-        self, *, sequence: int, time_ns: int, duties, flags: CommandFlags
-    ) -> bytes:
+    def encode_command(self, *, sequence: int, time_ns: int, duties, flags: CommandFlags) -> bytes:
         """An 80-byte command frame.
 
         Raises:
@@ -418,7 +416,9 @@ class Receiver:
     """
 
     def __init__(self, codec: Codec, *, frame_type: FrameType):
-        self._decode = codec.decode_command if frame_type is FrameType.COMMAND else codec.decode_sensor
+        self._decode = (
+            codec.decode_command if frame_type is FrameType.COMMAND else codec.decode_sensor
+        )
         self.guard = ReplayGuard()
         self.rejected: Counter[Reject] = Counter()
         self.accepted = 0

@@ -1,0 +1,205 @@
+"""``synthesize bench mpc``: runtime OSQP MPC solve time vs a cvxpy re-solve, one run.
+
+The states come from a closed loop: the paper's LTI model (eq. (7), zero-order hold at
+50 Hz) driven by the runtime MPC itself, warm-started as at runtime, with process noise
+and random pushes on the pendulum (as the manual disturbances of paper Sec. V-B, Fig. 9)
+large enough to activate the input, rate and alpha constraints; a run whose pendulum
+leaves +-90 deg restarts from rest. Each solve is timed around
+``MpcSolver.solve`` (Python overhead included). On an evenly spaced subset of the same
+states a parameterised cvxpy Problem is re-solved with CLARABEL (timed, default
+tolerances), and a tight CLARABEL solve gives the reference input for the error.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import numpy as np
+
+from runtime.cliutil import add_json_flag, print_json
+from runtime.control.mpc import MpcParams, MpcSolver, OsqpSettings
+from runtime.physics.params import reference_params
+from synthesis.linearize import PAPER_A, PAPER_B
+from synthesis.mpc import CvxpyMpc, design_mpc, input_bounds, mpc_model
+
+PAPER_Q = np.diag([20.0, 0.5, 100.0, 0.5])  # paper Sec. V-B
+PAPER_R = 10.0  # paper Sec. V-B
+DU_MAX = 0.5  # per 20 ms tick; a stand-in for the valve-capacity limit
+ALPHA_MAX = 0.5  # rad, soft bound on the arm angle (end stops at +-0.96 rad, PLANT.md)
+NOISE_STD = np.array([1e-4, 1e-3, 1e-4, 1e-3])  # process noise per tick, normalised
+PUSH_PROBABILITY = 0.02  # per tick: about one push per second
+PUSH_STD = 0.04  # normalised beta' (10 pi rad/s per unit): about 1.3 rad/s
+BETA_RESET = 0.5  # |beta| / pi beyond which the run restarts from rest
+ACTIVE_TOL = 1e-3  # a constraint within this distance of its bound counts as active
+TIGHT = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
+TARGETS = {"osqp_p99_us": 100.0, "speedup_vs_cvxpy": 50.0, "max_input_error_rel": 1e-3}
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--solves", type=int, default=10_000, help="closed-loop OSQP solves")
+    parser.add_argument("--cvxpy-solves", type=int, default=300, help="states re-solved with cvxpy")
+    parser.add_argument("--seed", type=int, default=0, help="disturbance seed")
+    add_json_flag(parser)
+
+
+def bench_params() -> MpcParams:
+    """The benchmark MPC: paper model and weights, eq. (15) input range (3 bar source)."""
+    a_d, b_d = mpc_model(PAPER_A, PAPER_B)
+    gas, supply = reference_params().gas, reference_params().supply
+    u_min, u_max = input_bounds("eq15", p0=gas.p0, p_src=supply.p_src)
+    return design_mpc(
+        a_d,
+        b_d,
+        Q=PAPER_Q,
+        R=PAPER_R,
+        u_min=u_min,
+        u_max=u_max,
+        du_max=DU_MAX,
+        alpha_max=ALPHA_MAX,
+    )
+
+
+class ClosedLoop(NamedTuple):
+    """Per solve: state x (S, n), u_prev (S,), u0 (S,), ok (S,), wall time [s] (S,),
+    OSQP iterations (S,), any constraint active in the plan (S,)."""
+
+    x: np.ndarray
+    u_prev: np.ndarray
+    u0: np.ndarray
+    ok: np.ndarray
+    seconds: np.ndarray
+    iterations: np.ndarray
+    active: np.ndarray
+    restarts: int
+
+
+def _active(solver: MpcSolver) -> bool:
+    params, plan = solver.params, solver.plan()
+    u_prev = np.concatenate([[np.nan], plan.u[:-1]])
+    near_limit = np.abs(plan.u - params.u_max) < ACTIVE_TOL
+    near_limit |= np.abs(plan.u - params.u_min) < ACTIVE_TOL
+    rate = np.abs(np.abs(plan.u - u_prev) - params.du_max) < ACTIVE_TOL
+    return bool(
+        near_limit.any() or rate.any() or (np.abs(plan.x1) > params.x1_max - ACTIVE_TOL).any()
+    )
+
+
+def closed_loop(solver: MpcSolver, *, solves: int, seed: int) -> ClosedLoop:
+    """Run the LTI closed loop for ``solves`` ticks, timing every ``solver.solve``."""
+    rng = np.random.default_rng(seed)
+    a, b = solver.params.A_d, solver.params.B_d[:, 0]
+    n = a.shape[0]
+    out = {k: np.zeros(solves) for k in ("u_prev", "u0", "seconds", "iterations")}
+    xs, ok, active = np.zeros((solves, n)), np.zeros(solves, bool), np.zeros(solves, bool)
+    x, u_prev, restarts = np.zeros(n), 0.0, 0
+    for i in range(solves):
+        xs[i], out["u_prev"][i] = x, u_prev
+        start = time.perf_counter()
+        u0, ok[i], info = solver.solve(x, u_prev)
+        out["seconds"][i] = time.perf_counter() - start
+        out["u0"][i], out["iterations"][i] = u0, info["iterations"]
+        active[i] = _active(solver)
+        x = a @ x + b * u0 + rng.normal(size=n) * NOISE_STD[:n]
+        if rng.random() < PUSH_PROBABILITY:
+            x[3] += rng.normal() * PUSH_STD
+        u_prev = u0
+        if abs(x[2]) > BETA_RESET:
+            x, u_prev, restarts = np.zeros(n), 0.0, restarts + 1
+    return ClosedLoop(x=xs, ok=ok, active=active, restarts=restarts, **out)
+
+
+def cvxpy_compare(params: MpcParams, loop: ClosedLoop, *, count: int) -> dict[str, float]:
+    """Time cvxpy/CLARABEL re-solves on ``count`` evenly spaced states; error vs tight solves."""
+    ref = CvxpyMpc(params)
+    index = np.linspace(0, loop.u0.size - 1, count).astype(int)
+    index = index[loop.ok[index]]
+    ref.solve(loop.x[index[0]], loop.u_prev[index[0]])  # canonicalise once, untimed
+    seconds, errors = [], []
+    for i in index:
+        start = time.perf_counter()
+        ref.solve(loop.x[i], loop.u_prev[i])
+        seconds.append(time.perf_counter() - start)
+        u_ref = ref.solve(loop.x[i], loop.u_prev[i], **TIGHT)[0]
+        errors.append(abs(loop.u0[i] - u_ref) / max(abs(params.u_min), abs(params.u_max)))
+    return {
+        "cvxpy_p50_us": float(np.median(seconds) * 1e6),
+        "cvxpy_solves": int(index.size),
+        "max_input_error_rel": float(np.max(errors)),
+    }
+
+
+def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
+    """The benchmark summary (see the module docstring); keys as printed by ``--json``."""
+    params = bench_params()
+    settings = OsqpSettings()
+    loop = closed_loop(MpcSolver(params, settings=settings), solves=solves, seed=seed)
+    micro = loop.seconds * 1e6
+    summary = {
+        "solves": solves,
+        "seed": seed,
+        "osqp_p50_us": float(np.percentile(micro, 50)),
+        "osqp_p99_us": float(np.percentile(micro, 99)),
+        "osqp_max_us": float(micro.max()),
+        "osqp_iterations_p50": float(np.percentile(loop.iterations, 50)),
+        "osqp_iterations_p99": float(np.percentile(loop.iterations, 99)),
+        "osqp_failures": int(np.sum(~loop.ok)),
+        "active_fraction": float(np.mean(loop.active)),
+        "restarts": loop.restarts,
+        "osqp_settings": settings.to_dict(),
+    }
+    summary.update(cvxpy_compare(params, loop, count=cvxpy_solves))
+    summary["speedup_vs_cvxpy"] = summary["cvxpy_p50_us"] / summary["osqp_p50_us"]
+    summary["targets"] = TARGETS
+    summary["targets_met"] = {
+        "osqp_p99_us": summary["osqp_p99_us"] <= TARGETS["osqp_p99_us"],
+        "speedup_vs_cvxpy": summary["speedup_vs_cvxpy"] >= TARGETS["speedup_vs_cvxpy"],
+        "max_input_error_rel": summary["max_input_error_rel"] <= TARGETS["max_input_error_rel"],
+    }
+    return summary
+
+
+def _table(summary: dict) -> str:
+    met = summary["targets_met"]
+    rows = [
+        ("OSQP p50 per solve", f"{summary['osqp_p50_us']:.1f} us", ""),
+        ("OSQP p99 per solve", f"{summary['osqp_p99_us']:.1f} us", "<= 100 us", met["osqp_p99_us"]),
+        ("OSQP max per solve", f"{summary['osqp_max_us']:.1f} us", ""),
+        (
+            "OSQP iterations p50 / p99",
+            f"{summary['osqp_iterations_p50']:.0f} / {summary['osqp_iterations_p99']:.0f}",
+            "",
+        ),
+        ("OSQP failures (fallback)", f"{summary['osqp_failures']} of {summary['solves']}", ""),
+        ("solves with an active constraint", f"{100 * summary['active_fraction']:.1f} %", ""),
+        ("cvxpy/CLARABEL p50 per re-solve", f"{summary['cvxpy_p50_us']:.0f} us", ""),
+        (
+            "speedup vs cvxpy (p50)",
+            f"{summary['speedup_vs_cvxpy']:.0f}x",
+            ">= 50x",
+            met["speedup_vs_cvxpy"],
+        ),
+        (
+            "max |u_osqp - u_ref| / u_max",
+            f"{summary['max_input_error_rel']:.2e}",
+            "<= 1e-3",
+            met["max_input_error_rel"],
+        ),
+    ]
+    lines = [
+        f"MPC benchmark: {summary['solves']} closed-loop solves, seed {summary['seed']}, "
+        f"{summary['cvxpy_solves']} cvxpy re-solves"
+    ]
+    for name, value, target, *flag in rows:
+        status = ("ok" if flag[0] else "MISSED") if flag else ""
+        lines.append(f"  {name:<34} {value:>14}  {target:>10}  {status}")
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    summary = run_benchmark(solves=args.solves, cvxpy_solves=args.cvxpy_solves, seed=args.seed)
+    if args.json:
+        print_json(summary)
+    else:
+        print(_table(summary))
+    return 0

@@ -1,0 +1,79 @@
+"""``synthesize emit --controller NAME --out DIR``: write a deployable controller artifact."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from runtime.cliutil import add_json_flag, print_json
+
+EMITTABLE = ("lqg-paper", "lqg-aware")
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "emit",
+        help="emit a controller artifact (replayed through the runtime loop first)",
+        description="Design a controller, evaluate it on the jax closed loop, write it through "
+        "the runtime's artifact save(), and check that the runtime's numpy loop reproduces "
+        "the jax trace of the same seed (max |dbeta| <= 1e-6 rad).",
+    )
+    p.add_argument("--controller", required=True, choices=EMITTABLE)
+    p.add_argument("--out", type=Path, required=True, help="artifact directory (replaced)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=5.0, help="replay length [s]")
+    p.add_argument(
+        "--jitter-bar", type=float, default=0.04, help="jitter amplitude [bar] (paper: 0.04)"
+    )
+    p.add_argument("--substeps", type=int, default=5, help="plant sub-steps per tick in the replay")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from runtime.control.pressure import default_pressure_params
+    from runtime.errors import ConfigError
+    from runtime.loop import RunOptions
+    from runtime.physics.params import reference_params
+    from runtime.physics.plant import StepConfig
+    from synthesis.emit import emit
+    from synthesis.lqg import design
+
+    if not (math.isfinite(args.duration) and 0 < args.duration <= 60):
+        raise ConfigError("--duration", f"{args.duration!r} s is not in (0, 60]")
+    if not (math.isfinite(args.jitter_bar) and 0 <= args.jitter_bar <= 0.5):
+        raise ConfigError("--jitter-bar", f"{args.jitter_bar!r} is not in [0, 0.5] bar")
+    if not 1 <= args.substeps <= 100:
+        raise ConfigError("--substeps", f"{args.substeps!r} is not in [1, 100]")
+    plant = reference_params()
+    options = {"delay": 0.016} if args.controller == "lqg-aware" else {}
+    law = design(args.controller, u_max=3.0, **options).law
+    pressure = default_pressure_params(plant, jitter_amp=args.jitter_bar * 1e5)
+    step = StepConfig(
+        substeps=args.substeps, history=int(math.ceil(0.01 * 200 * args.substeps)) + 2
+    )
+    controller, replay = emit(
+        args.out,
+        name=args.controller,
+        law=law,
+        pressure=pressure,
+        plant=plant,
+        step=step,
+        compute_delay_ticks=1,
+        seed=args.seed,
+        options=RunOptions(duration=args.duration),
+        metrics={},
+    )
+    summary = {
+        "artifact": str(args.out),
+        "controller": controller.name,
+        "max_abs_dbeta_rad": replay.max_abs_dbeta,
+        **replay.summary,
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        print(
+            f"emitted {controller.name} -> {args.out} (replay max |dbeta| = {replay.max_abs_dbeta:.2e} rad)"
+        )
+    return 0

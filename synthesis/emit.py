@@ -1,0 +1,136 @@
+"""Emit a controller artifact after replaying it through the runtime's own numpy loop.
+
+The design is evaluated on the jax closed loop for one seed; the artifact is written
+through ``runtime.artifact.save``, loaded back (full validation), run in lockstep by
+``runtime.loop`` against the numpy plant with the same noise, and the two pendulum traces
+are compared: one controller, two engines, one trace.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from dataclasses import dataclass
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from runtime import artifact
+from runtime.control.pressure import PressureLoopParams
+from runtime.loop import RunOptions, noise_rows, run_simulated
+from runtime.physics.params import PlantParams
+from runtime.physics.plant import BETA, StepConfig, initial_state
+from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop
+
+EQUIVALENCE_TOL = 1e-6  # rad, max |beta_jax - beta_numpy| over the replay
+
+
+@dataclass(frozen=True)
+class Replay:
+    """Result of the two-engine replay: traces of beta [rad] and their largest difference."""
+
+    beta_jax: np.ndarray
+    beta_numpy: np.ndarray
+    max_abs_dbeta: float
+    summary: dict
+
+
+def _source_commit() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        )
+        return out.stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def replay(
+    controller: artifact.Controller,
+    plant: PlantParams,
+    step: StepConfig,
+    *,
+    seed: int,
+    options: RunOptions,
+) -> Replay:
+    """Run ``controller`` on the jax closed loop and in the runtime's lockstep loop."""
+    n_outer = int(round(options.duration * controller.outer_hz))
+    config = LoopConfig(
+        step=step,
+        outer_every=controller.outer_every,
+        compute_delay_ticks=controller.compute_delay_ticks,
+        n_outer=n_outer,
+    )
+    noise = noise_rows(seed, config.n_ticks)
+    s0 = initial_state(plant, step, xp=jnp, beta=options.beta0)
+    kicks = jnp.zeros(config.n_ticks)
+    sim = jax.jit(
+        lambda o: simulate_closed_loop(
+            plant, controller.pressure, o, s0, jnp.asarray(noise), kicks, config
+        )
+    )
+    beta_jax = np.asarray(sim(lqg_outer(controller.law)).x)[:, BETA]
+    cols, summary = run_simulated(controller, plant, step, noise, options=options)
+    beta_np = cols["beta"]
+    return Replay(beta_jax, beta_np, float(np.max(np.abs(beta_jax - beta_np))), summary)
+
+
+def emit(
+    out: Path,
+    *,
+    name: str,
+    law,
+    pressure: PressureLoopParams,
+    plant: PlantParams,
+    step: StepConfig,
+    compute_delay_ticks: int,
+    seed: int,
+    options: RunOptions,
+    metrics: dict,
+) -> tuple[artifact.Controller, Replay]:
+    """Write ``out`` (artifact directory) and check the two-engine replay; returns both.
+
+    Raises:
+        RuntimeError: the replay does not match within EQUIVALENCE_TOL (``out`` removed).
+    """
+    rng = np.random.default_rng(seed)
+    known_y = 0.01 * rng.standard_normal((20, law.C.shape[0]))
+    limits = {
+        "p_trip": 4.0e5 + plant.gas.p0,
+        "alpha_max": plant.arm.alpha_stop,
+        "beta_max": float(np.radians(30.0)),
+        "u_max": float(np.max(law.u_max)),
+    }
+    meta = {
+        "plant_digest": plant.digest(),
+        "source_commit": _source_commit(),
+        "evaluation": {
+            "seed": seed,
+            "duration_s": options.duration,
+            "substeps": step.substeps,
+            "pwm": step.pwm,
+        },
+        "metrics": metrics,
+    }
+    artifact.save(
+        out,
+        name=name,
+        law=law,
+        pressure=pressure,
+        limits=limits,
+        compute_delay_ticks=compute_delay_ticks,
+        meta=meta,
+        known_y=known_y,
+    )
+    controller = artifact.load(out)
+    result = replay(controller, plant, step, seed=seed, options=options)
+    if not result.max_abs_dbeta <= EQUIVALENCE_TOL:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+        raise RuntimeError(
+            f"runtime replay differs from the jax evaluation: max |dbeta| = "
+            f"{result.max_abs_dbeta:.3e} rad > {EQUIVALENCE_TOL:g} rad"
+        )
+    return controller, result

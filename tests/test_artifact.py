@@ -1,0 +1,187 @@
+"""Controller artifacts: save/load, validation by field, two-engine replay, deploy command."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from runtime import artifact
+from runtime.cli import main as deploy_main
+from runtime.control.pressure import default_pressure_params
+from runtime.errors import ArtifactError
+from runtime.loop import RunOptions
+from runtime.physics.params import reference_params
+from runtime.physics.plant import StepConfig
+from synthesis.emit import emit
+from synthesis.lqg import design
+
+PLANT = reference_params()
+STEP = StepConfig(substeps=5, history=14)
+
+
+@pytest.fixture(scope="module")
+def emitted(tmp_path_factory):
+    """An lqg-aware artifact emitted after a 3 s two-engine replay."""
+    out = tmp_path_factory.mktemp("art") / "controller"
+    law = design("lqg-aware", u_max=3.0, delay=0.016).law
+    controller, replay = emit(
+        out,
+        name="lqg-aware",
+        law=law,
+        pressure=default_pressure_params(PLANT, jitter_amp=4000.0),
+        plant=PLANT,
+        step=STEP,
+        compute_delay_ticks=1,
+        seed=0,
+        options=RunOptions(duration=3.0),
+        metrics={"note": "test"},
+    )
+    return out, controller, replay
+
+
+def test_runtime_lockstep_reproduces_the_jax_evaluation(emitted):
+    """One controller, two engines, one trace: max |dbeta| <= 1e-6 rad (issue: equivalence)."""
+    _, _, replay = emitted
+    assert replay.max_abs_dbeta <= 1e-6
+    assert replay.beta_jax.shape == (600,) and np.max(np.abs(replay.beta_jax)) > 1e-3
+
+
+def test_load_round_trips(emitted):
+    out, controller, _ = emitted
+    again = artifact.load(out)
+    assert again.name == "lqg-aware" and again.outer_every == 4
+    np.testing.assert_array_equal(again.law.K, controller.law.K)
+    assert again.pressure.jitter_amp == 4000.0
+    assert again.meta["plant_digest"] == PLANT.digest()
+
+
+def copy(emitted, tmp_path):
+    dst = tmp_path / "a"
+    shutil.copytree(emitted[0], dst)
+    return dst
+
+
+def edit_json(path, fn):
+    doc = json.loads((path / "controller.json").read_text())
+    fn(doc)
+    (path / "controller.json").write_text(json.dumps(doc))
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda d: d.update(schema_version=2), "schema_version"),
+        (lambda d: d.update(kind="pid"), "kind"),
+        (lambda d: d["rates"].update(outer_hz=60.0), "rates.outer_hz"),
+        (lambda d: d["timing"].update(compute_delay_ticks=9), "timing.compute_delay_ticks"),
+        (lambda d: d["pressure_loop"].update(tau_p=-0.02), "pressure_loop.tau_p"),
+        (lambda d: d["pressure_loop"]["valve"].pop("b"), "pressure_loop.valve"),
+        (lambda d: d["limits"].update(p_trip="high"), "limits.p_trip"),
+    ],
+)
+def test_bad_json_fields_are_named(emitted, tmp_path, edit, field):
+    path = copy(emitted, tmp_path)
+    edit_json(path, edit)
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(path)
+    assert info.value.key == field
+
+
+def test_nan_in_json_is_rejected(emitted, tmp_path):
+    path = copy(emitted, tmp_path)
+    text = (path / "controller.json").read_text().replace('"tau_p": 0.02', '"tau_p": NaN')
+    (path / "controller.json").write_text(text)
+    with pytest.raises(ArtifactError, match="non-finite"):
+        artifact.load(path)
+
+
+def rewrite_npz(path, **changes):
+    with np.load(path / "controller.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays.update(changes)
+    np.savez(path / "controller.npz", **arrays)
+
+
+def test_unstable_gain_and_tampered_answers_are_rejected(emitted, tmp_path):
+    path = copy(emitted, tmp_path)
+    rewrite_npz(path, K=-emitted[1].law.K)
+    with pytest.raises(ArtifactError, match="unstable"):
+        artifact.load(path)
+    path2 = tmp_path / "b"
+    shutil.copytree(emitted[0], path2)
+    rewrite_npz(path2, known_u=emitted[1].law.K[0, :20] * 0.0 + 1.0)
+    with pytest.raises(ArtifactError):
+        artifact.load(path2)
+
+
+def test_a_thousand_mutated_artifacts_are_all_rejected(emitted, tmp_path):
+    """Random corruptions of the arrays (scaled, NaN, reshaped) and of the JSON (fields
+    dropped or retyped, bytes truncated): every one refused with an ArtifactError."""
+    rng = np.random.default_rng(0)
+    with np.load(emitted[0] / "controller.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    text = (emitted[0] / "controller.json").read_text()
+    doc = json.loads(text)
+    path = tmp_path / "m"
+    rejected = 0
+    for i in range(1000):
+        shutil.rmtree(path, ignore_errors=True)
+        shutil.copytree(emitted[0], path)
+        mode = i % 4
+        if mode == 0:  # perturb one matrix
+            key = rng.choice(["A_d", "B_d", "C", "K", "L"])
+            arr = arrays[key].copy()
+            arr.flat[rng.integers(arr.size)] += rng.choice([-1, 1]) * rng.uniform(0.01, 10)
+            rewrite_npz(path, **{key: arr})
+        elif mode == 1:  # NaN / inf, or a wrong shape
+            key = rng.choice(["A_d", "K", "L", "y_scale", "known_y"])
+            arr = arrays[key].astype(float).copy()
+            if rng.random() < 0.5:
+                arr.flat[rng.integers(arr.size)] = rng.choice([np.nan, np.inf])
+            else:
+                arr = arr.reshape(-1)[:-1]
+            rewrite_npz(path, **{key: arr})
+        elif mode == 2:  # drop or retype a JSON field
+            mutated = json.loads(text)
+            section = rng.choice(["rates", "timing", "pressure_loop", "limits"])
+            key = rng.choice(sorted(mutated[section]))
+            if rng.random() < 0.5:
+                del mutated[section][key]
+            else:
+                bad_values = ["x", None, [1, 2], -1e9]
+                mutated[section][key] = bad_values[rng.integers(len(bad_values))]
+            (path / "controller.json").write_text(json.dumps(mutated))
+        else:  # truncate a file
+            name = rng.choice(["controller.json", "controller.npz"])
+            blob = (path / name).read_bytes()
+            (path / name).write_bytes(blob[: rng.integers(len(blob) - 1)])
+        try:
+            artifact.load(path)
+        except ArtifactError:
+            rejected += 1
+    assert doc["schema_version"] == 1
+    assert rejected == 1000
+
+
+def test_deploy_lockstep_json_summary(emitted, capsys):
+    out = emitted[0]
+    assert (
+        deploy_main([str(out), "--lockstep", "--duration", "1", "--json", "--substeps", "5"]) == 0
+    )
+    summary = json.loads(capsys.readouterr().out)
+    for key in (
+        "balanced",
+        "alpha_p2p_deg",
+        "beta_rms_deg",
+        "ticks",
+        "late_ticks",
+        "safe_state_entered",
+    ):
+        assert key in summary
+    assert summary["ticks"] == 200 and summary["late_ticks"] == 0
+
+
+def test_deploy_refuses_a_missing_or_bad_artifact(tmp_path, capsys):
+    assert deploy_main([str(tmp_path / "nothing"), "--lockstep"]) == 2
+    assert "not an artifact" in capsys.readouterr().err
