@@ -98,8 +98,9 @@ def run(args) -> int:
         print_json(summary)
     else:
         print(
-            f"{controller.name}: balanced={summary['balanced']} alpha p2p={summary['alpha_p2p_deg']} deg "
-            f"beta rms={summary['beta_rms_deg']} deg ticks={summary['ticks']} late={summary['late_ticks']}"
+            f"{controller.name}: balanced={summary['balanced']} "
+            f"alpha p2p={summary['alpha_p2p_deg']} deg beta rms={summary['beta_rms_deg']} deg "
+            f"ticks={summary['ticks']} late={summary['late_ticks']}"
         )
     return 0
 

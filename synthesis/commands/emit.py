@@ -74,6 +74,7 @@ def run(args) -> int:
         print_json(summary)
     else:
         print(
-            f"emitted {controller.name} -> {args.out} (replay max |dbeta| = {replay.max_abs_dbeta:.2e} rad)"
+            f"emitted {controller.name} -> {args.out} "
+            f"(replay max |dbeta| = {replay.max_abs_dbeta:.2e} rad)"
         )
     return 0
