@@ -86,8 +86,9 @@ class SupervisorConfig:
         beta_max: |beta| beyond which balancing cannot recover [rad] (20 deg).
         close_after, vent_after: consecutive missing sensor periods giving CLOSED and the
             SENSOR_TIMEOUT trip (one missing period gives HOLD).
-        stuck_ticks: bit-identical readings of p_a (or p_b) on this many consecutive fresh
-            ticks while a valve of that bladder commands flow trip STUCK_SENSOR.
+        stuck_ticks: a reading of p_a (or p_b) bit-identical to the previous one on this
+            many consecutive fresh ticks while a valve of that bladder commands flow trips
+            STUCK_SENSOR (10: 50 ms; a live sensor with 200 Pa noise never repeats).
         stuck_min_duty, stuck_min_dp: a valve commands flow when its duty is at least
             ``stuck_min_duty`` and the pressure drop across it exceeds ``stuck_min_dp`` [Pa].
         estimator_norm_max: bound on the estimator state norm (normalised units, paper
@@ -220,7 +221,7 @@ class SupervisorState:
         mode, reason: current mode and, when TRIPPED, the first fault; detail says what
             value tripped it; trip_tick is the tick it happened.
         missing: consecutive ticks without fresh sensor values.
-        last: the last fresh, all-finite sensor sample.
+        last: the last fresh sensor sample (checked again by :func:`rearm`).
         stuck: consecutive identical readings of (p_a, p_b) with flow commanded.
         overruns: bit mask of the last ``overrun_m`` ticks' overrun flags (bit 0 newest).
         armed_tick: tick of the latest :func:`rearm` (None before the first one).
@@ -362,17 +363,13 @@ def update(
     if s is None:
         missing, last = state.missing + 1, state.last
     else:
-        missing = 0
+        missing, last = 0, s
         fault = _sample_fault(config, s)
-        if fault is None:
-            stuck = _stuck_counts(config, state, s, inp.duties)
-            last = s
-            worst = max(stuck)
-            if worst >= config.stuck_ticks:
-                name = "p_a" if stuck[0] >= stuck[1] else "p_b"
-                fault = Trip.STUCK_SENSOR, f"{name} identical for {worst} ticks with flow commanded"
-        else:
-            stuck, last = (0, 0), state.last
+        stuck = _stuck_counts(config, state, s, inp.duties) if fault is None else (0, 0)
+        worst = max(stuck)
+        if worst >= config.stuck_ticks:
+            name = "p_a" if stuck[0] >= stuck[1] else "p_b"
+            fault = Trip.STUCK_SENSOR, f"{name} repeated on {worst} ticks with flow commanded"
     if fault is None and inp.sensor_invalid:
         fault = Trip.NON_FINITE, "authenticated sensor frame with non-finite values"
     norm = inp.estimator_norm

@@ -19,11 +19,11 @@ from __future__ import annotations
 import enum
 import json
 import math
-import queue
 import re
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -141,20 +141,25 @@ class TelemetryStats:
     last_error: str | None
 
 
-_STOP = object()
-
-
 class TelemetryWriter:
     """MCAP log written by its own thread through a bounded queue.
+
+    The queue is a deque that the thread empties every ``flush_interval``: appending never
+    wakes the thread, so :meth:`log_tick` costs a few microseconds and never waits on a lock
+    held by the writer. Each message is flushed to the operating system as it is written
+    (the flush is a system call, so the thread also releases the GIL after every message).
+    A SIGKILL loses what was queued but not yet written: at most about ``flush_interval``.
 
     Args:
         path: the MCAP file to create (its directory must exist).
         tick_fields: the /tick fields and kinds (default :data:`DEFAULT_TICK_FIELDS`).
         queue_size: records that may wait for the writer thread; beyond, records are dropped.
+        flush_interval: how often the thread empties the queue [s].
         metadata: string pairs stored in the file (artifact id, plant digest, ...).
 
     Raises:
-        ConfigError: the file cannot be created or a field kind is unknown.
+        ConfigError: the file cannot be created, a field kind is unknown, or the queue
+            size or interval is not positive.
     """
 
     def __init__(
@@ -163,8 +168,15 @@ class TelemetryWriter:
         *,
         tick_fields: Mapping[str, str] = DEFAULT_TICK_FIELDS,
         queue_size: int = 4096,
+        flush_interval: float = 0.01,
         metadata: Mapping[str, str] | None = None,
     ):
+        if queue_size < 1:
+            raise ConfigError("telemetry.queue_size", f"must be >= 1, got {queue_size!r}")
+        if not 0.0 < flush_interval <= 0.1:
+            raise ConfigError(
+                "telemetry.flush_interval", f"must be in (0, 0.1] s, got {flush_interval!r}"
+            )
         self.path = Path(path)
         self._fields = dict(tick_fields)
         schema = tick_schema(self._fields)
@@ -174,10 +186,13 @@ class TelemetryWriter:
             raise ConfigError(
                 str(self.path), f"cannot create telemetry log ({exc.strerror})"
             ) from None
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._pending: deque = deque()
+        self._capacity = queue_size
+        self._interval = flush_interval
         self._queued = self._dropped = self._written = self._errors = 0
         self._last_error: str | None = None
         self._closed = False
+        self._closing = threading.Event()
         self._thread = threading.Thread(
             target=self._run, args=(schema, dict(metadata or {})), name="telemetry", daemon=True
         )
@@ -187,11 +202,10 @@ class TelemetryWriter:
         return f"TelemetryWriter({str(self.path)!r})"
 
     def _put(self, item) -> bool:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
+        if self._closed or len(self._pending) >= self._capacity:
             self._dropped += 1
             return False
+        self._pending.append(item)
         self._queued += 1
         return True
 
@@ -210,9 +224,6 @@ class TelemetryWriter:
                 f"telemetry.tick.{sorted(unknown)[0]}",
                 f"undeclared field; declared: {list(self._fields)}",
             )
-        if self._closed:
-            self._dropped += 1
-            return False
         for name, value in fields.items():
             if isinstance(value, np.ndarray):
                 fields[name] = value.copy()
@@ -222,9 +233,6 @@ class TelemetryWriter:
         self, kind: str, message: str = "", *, tick: int | None = None, **data: Any
     ) -> bool:
         """Queue one /event record (``data``: JSON-able details); False if dropped."""
-        if self._closed:
-            self._dropped += 1
-            return False
         record = {"tick": tick, "kind": kind, "message": message, "data": data}
         return self._put((EVENT_TOPIC, time.time_ns(), record))
 
@@ -238,12 +246,10 @@ class TelemetryWriter:
         """Write what is queued, finish the file (summary, footer) and stop the thread."""
         if not self._closed:
             self._closed = True
+            self._closing.set()
+            self._thread.join(timeout)
             if self._thread.is_alive():
-                try:
-                    self._queue.put(_STOP, timeout=timeout)
-                except queue.Full:
-                    self._fail(TimeoutError("writer thread did not drain the queue"))
-                self._thread.join(timeout)
+                self._fail(TimeoutError(f"writer thread still busy after {timeout} s"))
         return self.stats
 
     def __enter__(self) -> TelemetryWriter:
@@ -268,30 +274,19 @@ class TelemetryWriter:
             self._fail(exc)
             stream.close()
             return
-        sequence, running = 0, True
-        while running:
-            batch = [self._queue.get()]
-            while len(batch) < 256:
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
-            for item in batch:
-                if item is _STOP:
-                    running = False
-                    break
-                topic, log_time, record = item
+        sequence, closing = 0, False
+        while not closing:
+            closing = self._closing.wait(self._interval)
+            while self._pending:
+                topic, log_time, record = self._pending.popleft()
                 try:
                     data = json.dumps(_plain(record), allow_nan=False, separators=(",", ":"))
                     sequence += 1
                     writer.add_message(channels[topic], log_time, data.encode(), log_time, sequence)
+                    stream.flush()
                     self._written += 1
                 except Exception as exc:  # noqa: BLE001
                     self._fail(exc)
-            try:
-                stream.flush()
-            except OSError as exc:
-                self._fail(exc)
         try:
             writer.finish()
         except Exception as exc:  # noqa: BLE001

@@ -226,13 +226,17 @@ def simulate_pressure_schedule(
     )
 
 
+def _lqg_on_physical(params, state, y):
+    """LQG update on physical (alpha, beta, Delta p): uses the first p, normalised."""
+    return lqg_update(params, state, y[: params.C.shape[0]] / params.y_scale, xp=jnp)
+
+
 def lqg_outer(law) -> OuterController:
-    """The LQG law (runtime.control.lqg) as an outer controller on (alpha, beta, Delta p)."""
+    """The LQG law (runtime.control.lqg) as an outer controller on (alpha, beta, Delta p).
 
-    def update(params, state, y):
-        return lqg_update(params, state, y[: params.C.shape[0]] / params.y_scale, xp=jnp)
-
-    return OuterController(law, lqg_init(law, xp=jnp), update)
+    The update function is module level, so jit caches one compilation per law shape.
+    """
+    return OuterController(law, lqg_init(law, xp=jnp), _lqg_on_physical)
 
 
 def standard_noise(key, config: LoopConfig):

@@ -9,10 +9,11 @@ Device-side watchdog (:class:`DeviceLogic`), timed from the arrival of the last 
 command: stage 1 at 40 ms, inlets (valves 1, 3) forced closed, exhausts keep their last
 commanded duty while the bladder is above ambient; stage 2 at 100 ms, vent: exhausts
 (valves 2, 4) held open until the bladder is at ambient, then all closed. The device acts at
-tick boundaries, so a stage starts at the first tick at which the command age plus one
-period reaches its threshold: the valves are in the stage's state no later than 40/100 ms
-after the last command, given the tick is on time (lateness is in the summary). Stages latch
-(status LATCHED, ARM refused) until a VENT or CLOSED command.
+tick (PWM period) boundaries, so a stage starts at the first tick at which the command age
+plus one period plus 1 ms reaches its threshold, i.e. at an age of 34-39 ms and 94-99 ms:
+the valves are in the stage's state no later than 40/100 ms after the last command as long
+as the tick is less than 1 ms late (lateness is in the summary). Stages latch (status
+LATCHED, ARM refused) until a VENT or CLOSED command.
 
 Integration: ``StepConfig(substeps=2, pwm="averaged")``, dt = 2.5 ms. Measured on the 2-core
 workbench machine: 20 sub-steps (the synthesis default) cost 28 ms per tick in numpy, 4 cost
@@ -74,6 +75,7 @@ TICK_RATE = 200.0
 PERIOD_NS = 5_000_000
 INLET_TIMEOUT_NS = 40_000_000
 VENT_TIMEOUT_NS = 100_000_000
+TICK_MARGIN_NS = 1_000_000
 MAX_LAG_NS = 50_000_000
 """Behind schedule by more than this, the emulator resynchronises instead of catching up."""
 
@@ -131,10 +133,13 @@ def parse_fault(text: str) -> Fault:
 
 def watchdog_stage(age_ns: int) -> int:
     """0 (link ok), 1 (inlets closed) or 2 (vent) for a tick starting ``age_ns`` after the
-    last valid command: a stage starts one period early, so it holds by its threshold."""
-    if age_ns + PERIOD_NS >= VENT_TIMEOUT_NS:
+    last valid command. Valves change only at tick boundaries, so a stage starts one period
+    plus :data:`TICK_MARGIN_NS` early: it holds by its threshold even for the worst phase
+    of the command within the tick and a tick up to 1 ms late."""
+    lead = PERIOD_NS + TICK_MARGIN_NS
+    if age_ns + lead >= VENT_TIMEOUT_NS:
         return 2
-    return 1 if age_ns + PERIOD_NS >= INLET_TIMEOUT_NS else 0
+    return 1 if age_ns + lead >= INLET_TIMEOUT_NS else 0
 
 
 class DeviceLogic:

@@ -2,9 +2,9 @@
 
 The states come from a closed loop: the paper's LTI model (eq. (7), zero-order hold at
 50 Hz) driven by the runtime MPC itself, warm-started as at runtime, with process noise
-and random pushes on the pendulum (as the manual disturbances of paper Sec. V-B, Fig. 9)
-large enough to activate the input, rate and alpha constraints; a run whose pendulum
-leaves +-90 deg restarts from rest. Each solve is timed around
+and random pushes on the arm and the pendulum (as the manual disturbances of paper
+Sec. V-B, Fig. 9) large enough to activate the rate and alpha constraints; a run whose
+pendulum leaves +-90 deg, or whose arm reaches the end stops, restarts from rest. Each solve is timed around
 ``MpcSolver.solve`` (Python overhead included). On an evenly spaced subset of the same
 states a parameterised cvxpy Problem is re-solved with CLARABEL (timed, default
 tolerances), and a tight CLARABEL solve gives the reference input for the error.
@@ -28,9 +28,10 @@ PAPER_R = 10.0  # paper Sec. V-B
 DU_MAX = 0.5  # per 20 ms tick; a stand-in for the valve-capacity limit
 ALPHA_MAX = 0.5  # rad, soft bound on the arm angle (end stops at +-0.96 rad, PLANT.md)
 NOISE_STD = np.array([1e-4, 1e-3, 1e-4, 1e-3])  # process noise per tick, normalised
-PUSH_PROBABILITY = 0.02  # per tick: about one push per second
-PUSH_STD = 0.04  # normalised beta' (10 pi rad/s per unit): about 1.3 rad/s
-BETA_RESET = 0.5  # |beta| / pi beyond which the run restarts from rest
+PUSH_PROBABILITY = 0.05  # per tick: about 2.5 pushes per second
+PUSH_STD = np.array([0.0, 0.05, 0.0, 0.02])  # per push, normalised (alpha' 1.6, beta' 0.6 rad/s)
+BETA_RESET = 0.5  # |beta| / pi beyond which the run restarts from rest (pendulum fallen)
+ALPHA_RESET = 0.96 / np.pi  # |alpha| / pi beyond which the run restarts (end stops, PLANT.md)
 ACTIVE_TOL = 1e-3  # a constraint within this distance of its bound counts as active
 TIGHT = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
 TARGETS = {"osqp_p99_us": 100.0, "speedup_vs_cvxpy": 50.0, "max_input_error_rel": 1e-3}
@@ -102,9 +103,9 @@ def closed_loop(solver: MpcSolver, *, solves: int, seed: int) -> ClosedLoop:
         active[i] = _active(solver)
         x = a @ x + b * u0 + rng.normal(size=n) * NOISE_STD[:n]
         if rng.random() < PUSH_PROBABILITY:
-            x[3] += rng.normal() * PUSH_STD
+            x += rng.normal(size=n) * PUSH_STD[:n]
         u_prev = u0
-        if abs(x[2]) > BETA_RESET:
+        if abs(x[2]) > BETA_RESET or abs(x[0]) > ALPHA_RESET:
             x, u_prev, restarts = np.zeros(n), 0.0, restarts + 1
     return ClosedLoop(x=xs, ok=ok, active=active, restarts=restarts, **out)
 

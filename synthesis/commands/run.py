@@ -1,0 +1,61 @@
+"""``synthesize run STUDY.toml --out OUT``: compare, tune, select and emit a controller."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from runtime.cliutil import EXIT_NO_CANDIDATE, add_json_flag, print_json, staged_output
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "run",
+        help="run a study: ranked comparison, report.html, metrics.parquet, controller artifact",
+        description="Evaluate a study's candidates on the nonlinear jax plant (train and held-out "
+        "seeds and parameter draws), tune one by gradient, rank on held-out runs, write "
+        "OUT/report.html and OUT/metrics.parquet, and emit the chosen controller to "
+        "OUT/controller after replaying it through the runtime. Exit 0 done, 2 bad input, "
+        "3 no candidate met the study's requirements (the report says why).",
+    )
+    p.add_argument("study", type=Path, help="study TOML (default main job: studies/paper.toml)")
+    p.add_argument("--out", type=Path, required=True, help="output directory (replaced)")
+    p.add_argument("--quick", action="store_true", help="reduced study for CI (well under a minute)")
+    p.add_argument("--seed", type=int, default=None, help="study seed (overrides the file)")
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from synthesis.run import run_study
+    from synthesis.study import METRICS, load_study
+
+    study = load_study(args.study, quick=args.quick)
+    if args.seed is not None:
+        study = dataclasses.replace(study, seed=args.seed)
+    with staged_output(args.out) as stage:
+        result = run_study(study, stage, seed=study.seed, show_progress=not args.json)
+    summary = {
+        "chosen": result.chosen,
+        "candidates": [
+            {"name": r.name, "group": r.group, "qualified": r.qualified, "reasons": list(r.reasons),
+             "metrics": {m: r.heldout[m].mean for m in METRICS},
+             "ci95": {m: r.heldout[m].ci95 for m in METRICS}}
+            for r in result.ranked
+        ],
+        "bar": result.bar,
+        "timings": result.timings,
+        "replay_max_abs_dbeta_rad": result.replay_max_dbeta,
+        "out": str(args.out),
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"{'#':>3s} {'candidate':45s} {'balanced':>8s} {'a p2p deg':>9s} {'b rms deg':>9s} {'air g':>7s}")
+        for i, r in enumerate(result.ranked[:15], 1):
+            h = r.heldout
+            print(f"{i:3d} {r.name:45s} {h['balanced_rate'].mean:8.2f} {h['alpha_p2p_deg'].mean:9.2f} "
+                  f"{h['beta_rms_deg'].mean:9.2f} {h['air_g'].mean:7.2f}{'' if r.qualified else '  (fails)'}")
+        print(f"chosen: {result.chosen}; {result.bar['verdict']}")
+        print(f"total {result.timings['total_s']:.1f} s -> {args.out}/report.html")
+    return 0 if result.chosen is not None else EXIT_NO_CANDIDATE

@@ -1,0 +1,137 @@
+"""Evaluate candidates on the nonlinear jax plant, vmapped over seeds x parameter draws.
+
+Two disjoint run sets per study: ``train`` (seeds 0.., draws from one stream; used for
+sweeps and tuning) and ``heldout`` (other seeds and draws; the numbers that rank). Each
+set contains the nominal plant and ``*_draws`` Monte-Carlo plants with the study's
+uncertain parameters drawn uniformly within +-(relative half-width).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from runtime.physics.params import PlantParams
+from runtime.physics.plant import ALPHA, BETA, P_A, P_B, StepConfig, initial_state
+from synthesis.candidates import outer_design, plant_for, pressure_loop
+from synthesis.closed_loop import LoopConfig, kick_sequence, lqg_outer, simulate_closed_loop
+from synthesis.metrics import MetricWindows, run_metrics
+from synthesis.study import Candidate, Study
+
+SET_OFFSETS = {"train": 0, "heldout": 1000}  # seed offsets keep the two sets disjoint
+
+
+@dataclass(frozen=True)
+class RunSet:
+    """The runs of one set: plants (n_plants, stacked), seeds, and per-run labels."""
+
+    plants: list[PlantParams]
+    seeds: list[int]
+
+    @property
+    def labels(self) -> list[tuple[int, int]]:
+        """(seed, plant index) of every run, plant 0 nominal, in evaluation order."""
+        return [(s, i) for s in self.seeds for i in range(len(self.plants))]
+
+
+def step_config(study: Study) -> StepConfig:
+    s = study.substeps
+    return StepConfig(substeps=s, history=int(math.ceil(0.010 * 200 * s)) + 2, pwm=study.pwm)
+
+
+def loop_config(study: Study, duration: float | None = None) -> LoopConfig:
+    return LoopConfig(step=step_config(study), n_outer=int(round((duration or study.duration) * 50)))
+
+
+def run_set(study: Study, which: str) -> RunSet:
+    sc = study.scenarios
+    n_seeds = sc.train_seeds if which == "train" else sc.heldout_seeds
+    n_draws = sc.train_draws if which == "train" else sc.heldout_draws
+    offset = SET_OFFSETS[which] + study.seed
+    rng = np.random.default_rng(offset)
+    plants = [study.plant]
+    nominal = study.plant.as_dict()
+    for _ in range(n_draws):
+        changes = {k: nominal[k] * (1.0 + rng.uniform(-w, w)) for k, w in sc.uncertainty.items()}
+        plants.append(study.plant.replace(**changes))
+    return RunSet(plants=plants, seeds=[offset + i for i in range(n_seeds)])
+
+
+def stack(trees):
+    """Stack equal pytrees along a new leading axis."""
+    return jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(v) for v in a]), *trees)
+
+
+def kicks_for(study: Study, config: LoopConfig):
+    times = study.scenarios.disturbance_times
+    times = [t for t in times if t < config.n_ticks / config.step.tick_rate]
+    return kick_sequence(times, [study.scenarios.kick] * len(times), config)
+
+
+@partial(jax.jit, static_argnames=("config",))
+def _batch_traces(plants, pressure, outer, s0, keys, kicks, config):
+    def one(plant, key):
+        noise = jax.random.normal(key, (config.n_ticks, 5), dtype=jnp.float64)
+        tr = simulate_closed_loop(plant, pressure, outer, s0, noise, kicks, config)
+        return tr.x, tr.duty, tr.p_des, tr.u, tr.status
+
+    return jax.vmap(one)(plants, keys)
+
+
+@partial(jax.jit, static_argnames=("windows", "p0", "alpha_limit", "p_limit"))
+def _batch_metrics(x, duty, p_des, status, windows, p0, alpha_limit, p_limit):
+    def one(x_, duty_, p_des_, status_):
+        m = run_metrics(x_, duty_, p_des_, windows, p0=p0, alpha_limit=alpha_limit, p_limit=p_limit)
+        m["status"] = status_.astype(jnp.float64)
+        return m
+
+    return jax.vmap(one)(x, duty, p_des, status)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Per-run metrics (``runs.labels`` order) and the trace of the first run (nominal plant)."""
+
+    metrics: dict[str, np.ndarray]
+    trace: dict[str, np.ndarray]
+
+
+def evaluate_candidate(study: Study, candidate: Candidate, runs: RunSet) -> Evaluation:
+    """Simulate one candidate over a run set (one vmapped call) and compute its metrics."""
+    config = loop_config(study)
+    law = outer_design(candidate).law
+    plants = [plant_for(candidate, p) for p in runs.plants]
+    pressure = pressure_loop(candidate, study.plant)
+    labels = runs.labels
+    batch = stack([plants[i] for _, i in labels])
+    keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
+    s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
+    x, duty, p_des, u, status = _batch_traces(
+        batch, pressure, lqg_outer(law), s0, keys, kicks_for(study, config), config
+    )
+    windows = MetricWindows(
+        rate=config.step.tick_rate,
+        n_ticks=config.n_ticks,
+        disturbance_ticks=tuple(int(round(t * 200)) for t in study.scenarios.disturbance_times),
+    )
+    metrics = _batch_metrics(
+        x, duty, p_des, status, windows,
+        float(study.plant.gas.p0), float(study.plant.arm.alpha_stop), float(pressure.p_max),
+    )  # fmt: skip
+    x0, p0_des = np.asarray(x[0]), np.asarray(p_des[0])
+    trace = {
+        "t": np.arange(1, x0.shape[0] + 1) / config.step.tick_rate,
+        "alpha": x0[:, ALPHA],
+        "beta": x0[:, BETA],
+        "p_a": x0[:, P_A],
+        "p_b": x0[:, P_B],
+        "p_a_des": p0_des[:, 0],
+        "p_b_des": p0_des[:, 1],
+        "u": np.asarray(u[0]),
+    }
+    return Evaluation({k: np.asarray(v) for k, v in metrics.items()}, trace)

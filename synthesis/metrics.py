@@ -1,0 +1,78 @@
+"""Closed-loop metrics of one run, computed in jax from a trace (vmappable).
+
+Windows: the steady state is the span from 1.5 s after the last disturbance (or half the
+run if there is none) to the end; beta RMS is taken from 1 s on. A run that falls
+(|beta| > 90 deg) has NaN for the metrics that only make sense while balancing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax.numpy as jnp
+
+from runtime.physics.plant import ALPHA, BETA, M_SRC, P_A, P_B
+
+FALL_ANGLE = jnp.pi / 2  # rad
+RECOVERED_ANGLE = jnp.radians(3.0)  # rad: recovered once |beta| stays below this
+RECOVERY_WINDOW = 2.5  # s after a disturbance in which recovery is sought
+BAR = 1e5
+
+
+@dataclass(frozen=True)
+class MetricWindows:
+    """Static description of a run's timing (ticks at ``rate`` Hz)."""
+
+    rate: float
+    n_ticks: int
+    disturbance_ticks: tuple[int, ...]
+
+    @property
+    def steady_start(self) -> int:
+        if self.disturbance_ticks:
+            return min(max(self.disturbance_ticks) + int(1.5 * self.rate), self.n_ticks - 1)
+        return self.n_ticks // 2
+
+
+def run_metrics(x, duty, p_des, windows: MetricWindows, *, p0: float, alpha_limit: float, p_limit: float):
+    """Metrics of one run from its per-tick trace: x (n, NX), duty (n, 4), p_des (n, 2)."""
+    alpha, beta = x[:, ALPHA], x[:, BETA]
+    fell = jnp.abs(beta) > FALL_ANGLE
+    balanced = ~jnp.any(fell)
+    t = jnp.arange(windows.n_ticks) / windows.rate
+    fell_time = jnp.where(balanced, t[-1], t[jnp.argmax(fell)])
+    nan = jnp.nan
+    steady = slice(windows.steady_start, None)
+    alpha_p2p = jnp.degrees(jnp.max(alpha[steady]) - jnp.min(alpha[steady]))
+    beta_rms = jnp.degrees(jnp.sqrt(jnp.mean(beta[int(windows.rate) :] ** 2)))
+    peaks, recoveries = [], []
+    span = int(RECOVERY_WINDOW * windows.rate)
+    for d in windows.disturbance_ticks:
+        seg = jnp.abs(beta[d : d + span])
+        peaks.append(jnp.max(seg))
+        above = seg > RECOVERED_ANGLE
+        last_above = jnp.max(jnp.where(above, jnp.arange(seg.shape[0]), -1))
+        recoveries.append((last_above + 1) / windows.rate)
+    beta_peak = jnp.degrees(jnp.max(jnp.stack(peaks))) if peaks else jnp.degrees(jnp.max(jnp.abs(beta)))
+    recovery = jnp.mean(jnp.stack(recoveries)) if recoveries else jnp.asarray(0.0)
+    p = jnp.stack([x[:, P_A], x[:, P_B]], axis=-1)
+    track = jnp.sqrt(jnp.mean((p - p_des) ** 2)) / BAR
+    pulses = jnp.sum(duty > 0.0) / (windows.n_ticks / windows.rate)
+    violation = jnp.mean((jnp.abs(alpha) > 0.95 * alpha_limit) | (jnp.max(p, axis=-1) > p_limit))
+
+    def when_balanced(v):
+        return jnp.where(balanced, v, nan)
+
+    return {
+        "balanced_rate": balanced.astype(jnp.float64),
+        "fell_time_s": fell_time,
+        "alpha_p2p_deg": when_balanced(alpha_p2p),
+        "beta_rms_deg": when_balanced(beta_rms),
+        "beta_peak_deg": when_balanced(beta_peak),
+        "recovery_s": when_balanced(recovery),
+        "p_track_rms_bar": track,
+        "air_g": 1e3 * x[-1, M_SRC],
+        "pulses_per_s": pulses,
+        "p_peak_bar": (jnp.max(p) - p0) / BAR,
+        "violation_rate": violation,
+    }

@@ -1,0 +1,140 @@
+"""Gradient-based tuning through the differentiable closed-loop simulation.
+
+Tuned parameters theta: log-diagonal LQR weights (log_q: 4, log_r: 1), the jitter
+amplitude and the inner-loop time constant tau_p. The LQR gain is recomputed inside the
+differentiated function by a structure-preserving doubling solver of the discrete
+algebraic Riccati equation (:func:`dare`, unrolled, so ``jax.grad`` flows through it);
+the Kalman gain stays that of the base design. The cost is the expected closed-loop
+cost over the train seeds and draws (a short horizon, disturbances included):
+mean beta^2 / (1 deg)^2 + var(alpha) / (2 deg)^2, plus a penalty on air use.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from runtime.physics.plant import ALPHA, BETA, M_SRC, initial_state
+from synthesis.candidates import outer_design, plant_for, pressure_loop, weights
+from synthesis.closed_loop import lqg_outer, simulate_closed_loop
+from synthesis.evaluate import RunSet, kicks_for, loop_config, stack
+from synthesis.study import Candidate, Study
+
+DOUBLING_STEPS = 40  # quadratic convergence: far more than enough for these models
+AIR_WEIGHT = 0.5  # cost per gram of air over the horizon
+BETA_REF, ALPHA_REF = math.radians(1.0), math.radians(2.0)
+
+
+def dare(a, b, q, r, *, steps: int = DOUBLING_STEPS):
+    """Stabilising solution P of P = A'PA - A'PB (R + B'PB)^-1 B'PA + Q (jax, differentiable).
+
+    Structure-preserving doubling: A_{k+1} = A_k W^-1 A_k, G_{k+1} = G_k + A_k W^-1 G_k A_k',
+    H_{k+1} = H_k + A_k' H_k W^-1 A_k with W = I + G_k H_k, from A_0 = A, G_0 = B R^-1 B',
+    H_0 = Q; H_k converges to P.
+    """
+    eye = jnp.eye(a.shape[0])
+    g = b @ jnp.linalg.solve(r, b.T)
+
+    def body(_, carry):
+        ak, gk, hk = carry
+        w = eye + gk @ hk
+        w_a, w_g = jnp.linalg.solve(w, ak), jnp.linalg.solve(w, gk)
+        return ak @ w_a, gk + ak @ w_g @ ak.T, hk + ak.T @ hk @ w_a
+
+    _, _, p = jax.lax.fori_loop(0, steps, body, (a, g, q))
+    return 0.5 * (p + p.T)
+
+
+def dlqr_gain(a, b, q, r, *, steps: int = DOUBLING_STEPS):
+    """K = (R + B'PB)^-1 B'PA with P from :func:`dare` (u = -K x)."""
+    p = dare(a, b, q, r, steps=steps)
+    return jnp.linalg.solve(r + b.T @ p @ b, b.T @ p @ a)
+
+
+def _extended_weights(log_q, log_r, n: int, dt: float):
+    """The design's discrete weights for theta: Q (4) extended with the aware design's
+    Delta-p weight 0.1 and zeros up to n states, times dt; R times dt."""
+    q4 = jnp.exp(log_q)
+    extra = jnp.zeros(n - 4).at[0].set(0.1) if n > 4 else jnp.zeros(0)
+    return jnp.diag(jnp.concatenate([q4, extra])) * dt, jnp.exp(log_r) * jnp.eye(1) * dt
+
+
+def initial_theta(candidate: Candidate) -> dict[str, jnp.ndarray]:
+    q, r = weights(candidate)
+    return {
+        "log_q": jnp.log(jnp.diag(jnp.asarray(q))),
+        "log_r": jnp.log(jnp.asarray(r[0, 0])),
+        "jitter_amp": jnp.asarray(candidate.jitter_amp / 1e4),  # in units of 0.1 bar
+        "tau_p": jnp.asarray(candidate.tau_p * 100.0),  # in units of 10 ms
+    }
+
+
+def tune(
+    study: Study, base: Candidate, runs: RunSet, *, on_step: Callable[[], None] | None = None
+) -> tuple[Candidate, list[float]]:
+    """Adam on the expected cost; returns the tuned candidate and the cost history."""
+    tuning = study.tuning
+    config = loop_config(study, duration=tuning.horizon)
+    law0 = outer_design(base).law
+    n = law0.A_d.shape[0]
+    labels = runs.labels[: tuning.batch]
+    plants = stack([plant_for(base, runs.plants[i]) for _, i in labels])
+    keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
+    s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
+    kicks = kicks_for(study, config)
+    pressure0 = pressure_loop(base, study.plant)
+    free = set(tuning.parameters)
+
+    def cost(theta):
+        q_d, r_d = _extended_weights(theta["log_q"], theta["log_r"], n, law0.dt)
+        law = dataclasses.replace(law0, K=dlqr_gain(jnp.asarray(law0.A_d), jnp.asarray(law0.B_d), q_d, r_d))
+        pressure = dataclasses.replace(
+            pressure0, jitter_amp=jnp.abs(theta["jitter_amp"]) * 1e4, tau_p=jnp.abs(theta["tau_p"]) / 100.0
+        )
+
+        def one(plant, key):
+            noise = jax.random.normal(key, (config.n_ticks, 5), dtype=jnp.float64)
+            x = simulate_closed_loop(plant, pressure, lqg_outer(law), s0, noise, kicks, config).x
+            beta_term = jnp.mean(x[:, BETA] ** 2) / BETA_REF**2
+            alpha_term = jnp.var(x[:, ALPHA]) / ALPHA_REF**2
+            return beta_term + alpha_term + AIR_WEIGHT * 1e3 * x[-1, M_SRC]
+
+        return jnp.mean(jax.vmap(one)(plants, keys))
+
+    value_and_grad = jax.jit(jax.value_and_grad(cost))
+    theta = initial_theta(base)
+    m = jax.tree_util.tree_map(jnp.zeros_like, theta)
+    v = jax.tree_util.tree_map(jnp.zeros_like, theta)
+    history, best = [], (math.inf, theta)
+    for step in range(1, tuning.iterations + 1):
+        value, grad = value_and_grad(theta)
+        value = float(value)
+        history.append(value)
+        if value < best[0]:
+            best = (value, theta)
+        grad = {k: (g if k in free and bool(jnp.all(jnp.isfinite(g))) else jnp.zeros_like(g)) for k, g in grad.items()}
+        m = {k: 0.9 * m[k] + 0.1 * grad[k] for k in theta}
+        v = {k: 0.999 * v[k] + 0.001 * grad[k] ** 2 for k in theta}
+        theta = {
+            k: theta[k] - tuning.learning_rate * (m[k] / (1 - 0.9**step)) / (jnp.sqrt(v[k] / (1 - 0.999**step)) + 1e-8)
+            for k in theta
+        }
+        if on_step is not None:
+            on_step()
+    chosen = best[1]
+    tuned = dataclasses.replace(
+        base,
+        name=f"{base.name}-tuned",
+        group="tuned",
+        q_log=tuple(float(x) for x in np.asarray(chosen["log_q"])),
+        r_log=float(chosen["log_r"]),
+        jitter_amp=float(abs(chosen["jitter_amp"])) * 1e4,
+        tau_p=float(abs(chosen["tau_p"])) / 100.0,
+        design_tau_p=base.design_tau_p if base.design_tau_p is not None else base.tau_p,
+    )
+    return tuned, history

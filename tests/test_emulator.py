@@ -1,0 +1,425 @@
+"""Plant emulator (runtime.io.emulator): device logic on a synthetic clock, the coarse plant
+step, and the real thing: emulator subprocess + UDP on loopback + the host supervisor."""
+
+import inspect
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.io import emulator
+from runtime.io.emulator import (
+    INLET_TIMEOUT_NS,
+    PERIOD_NS,
+    VENT_TIMEOUT_NS,
+    DeviceLogic,
+    parse_fault,
+    watchdog_stage,
+)
+from runtime.io.protocol import (
+    CommandFlags,
+    CommandFrame,
+    DeviceStatus,
+    load_key,
+    write_key_file,
+)
+from runtime.io.udp import UdpBridge
+from runtime.physics.params import reference_params
+from runtime.physics.plant import P_A, P_B, StepConfig, advance_tick_unrolled, initial_state
+from runtime.supervisor import (
+    BLADDER_RATING,
+    Mode,
+    SupervisorConfig,
+    SupervisorInput,
+    Trip,
+    command_flags,
+    init,
+    rearm,
+    select_duties,
+    update,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+P0 = 101325.0
+MS = 1_000_000
+
+
+# --- device logic on a synthetic clock --------------------------------------------------------
+
+
+def _cmd(seq, flags=CommandFlags.ARM, duties=(0.4, 0.3, 0.0, 0.2)):
+    return CommandFrame(
+        seq, seq * PERIOD_NS, duties if flags is CommandFlags.ARM else (0.0,) * 4, flags
+    )
+
+
+def _armed_device():
+    device = DeviceLogic(start_ns=0, p0=P0)
+    device.on_command(_cmd(1, CommandFlags.VENT), 1 * MS)
+    device.step(2 * MS, P0, P0)
+    device.on_command(_cmd(2), 3 * MS)
+    duties, status = device.step(5 * MS, 2e5, 2e5)
+    assert duties == (0.4, 0.3, 0.0, 0.2) and status & DeviceStatus.ARMED
+    return device
+
+
+def test_watchdog_stages_hold_by_40_and_100_ms():
+    assert [watchdog_stage(a * MS) for a in (0, 33, 34, 93, 94, 1000)] == [0, 0, 1, 1, 2, 2]
+    device = _armed_device()
+    last = 3 * MS
+    timeline = {}
+    for tick in range(2, 40):
+        now = tick * PERIOD_NS
+        duties, status = device.step(now, 2e5, 2e5)
+        timeline[now - last] = (duties, status)
+    for age, (duties, status) in timeline.items():
+        if age + PERIOD_NS >= INLET_TIMEOUT_NS:  # this tick would reach 40 ms: inlets closed
+            assert duties[0] == duties[2] == 0.0 and status & DeviceStatus.LATCHED
+        if age + PERIOD_NS >= VENT_TIMEOUT_NS:  # vent: both exhausts held fully open
+            assert duties == (0.0, 1.0, 0.0, 1.0) and status & DeviceStatus.WD_VENT
+        if age + PERIOD_NS + MS < INLET_TIMEOUT_NS:
+            assert duties == (0.4, 0.3, 0.0, 0.2)
+    names = [(e["event"], e["age_ms"]) for e in device.events if e["event"].startswith("watch")]
+    assert names[0][0] == "watchdog_inlets_closed" and 34 <= names[0][1] < 39
+    assert names[1][0] == "watchdog_vent" and 94 <= names[1][1] < 99
+
+
+def test_stage_one_keeps_exhausts_only_while_air_can_flow():
+    device = _armed_device()
+    duties, status = device.step(3 * MS + 35 * MS, 2e5, P0 + 100.0)
+    assert status & DeviceStatus.WD_INLETS_CLOSED
+    assert duties == (0.0, 0.3, 0.0, 0.0)  # B is at ambient: its exhaust is not pulsed
+
+
+def test_latch_refuses_arm_until_a_safe_command():
+    device = DeviceLogic(start_ns=0, p0=P0)
+    device.on_command(_cmd(1), 1 * MS)  # power-up is latched: ARM refused
+    duties, status = device.step(2 * MS, 2e5, 2e5)
+    assert duties == (0.0,) * 4 and status & DeviceStatus.LATCHED and device.arm_refused == 1
+    device.on_command(_cmd(2, CommandFlags.CLOSED), 3 * MS)
+    device.on_command(_cmd(3), 4 * MS)
+    duties, status = device.step(5 * MS, 2e5, 2e5)
+    assert duties == (0.4, 0.3, 0.0, 0.2) and not status & DeviceStatus.LATCHED
+    device.step(5 * MS + 120 * MS, 2e5, 2e5)  # host silent: watchdog vent, latched again
+    device.on_command(_cmd(4), 126 * MS)
+    duties, status = device.step(127 * MS, 2e5, 2e5)
+    assert duties == (0.0, 1.0, 0.0, 1.0) and status & DeviceStatus.LATCHED
+    assert status & DeviceStatus.LINK_OK and device.arm_refused == 2
+
+
+def test_vent_holds_exhausts_open_to_ambient_then_closes_without_chatter():
+    device = DeviceLogic(start_ns=0, p0=P0)
+    device.on_command(_cmd(1, CommandFlags.VENT), 1 * MS)
+    rng = np.random.default_rng(3)
+    p = np.array([3.0e5, P0 + 1e3])
+    history = []
+    for tick in range(1, 200):
+        now = tick * PERIOD_NS
+        device.on_command(_cmd(tick + 1, CommandFlags.VENT), now - MS)
+        measured = p + 200.0 * rng.standard_normal(2)
+        duties, status = device.step(now, *measured)
+        history.append(duties)
+        open_ = np.array([duties[1], duties[3]])
+        p = P0 + (p - P0) * np.exp(-open_ * 0.005 / 0.03)
+    duties = np.array(history)
+    assert np.all(duties[:, [0, 2]] == 0.0) and set(np.unique(duties)) <= {0.0, 1.0}
+    assert np.count_nonzero(np.diff(duties[:, 1])) == 1  # A: open, then closed once
+    assert np.all(duties[:, 3] == 0.0)  # B starts below the open margin: never opened
+    assert [e["event"] for e in device.events].count("vent_complete") == 1
+    duties, _ = device.step(300 * PERIOD_NS, math.nan, P0)  # a failed sensor: vent A blind
+    assert duties == (0.0, 1.0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("spec", "expected"),
+    [
+        ("stuck-open:1@0.5", ("stuck-open", 1, 0.5)),
+        ("source:6e5@1", ("source", 6e5, 1.0)),
+        ("nan:p_a@0.2", ("nan", "p_a", 0.2)),
+        ("stuck:beta", ("stuck", "beta", 0.0)),
+        ("blackout:inf@1.0", ("blackout", math.inf, 1.0)),
+    ],
+)
+def test_fault_specs(spec, expected):
+    fault = parse_fault(spec)
+    assert (fault.kind, fault.arg, fault.start) == expected
+
+
+@pytest.mark.parametrize(
+    "spec", ["stuck-open:5@1", "source:-1@1", "nan:p_x@1", "boom:1@1", "blackout:0@1", "nan:p_a@x"]
+)
+def test_bad_fault_specs_exit_2(spec, tmp_path, capsys):
+    key = write_key_file(tmp_path / "key")
+    argv = ["--port", "1", "--peer-port", "2", "--key-file", str(key), "--fault", spec]
+    assert emulator.main(argv) == 2
+    assert "--fault" in capsys.readouterr().err
+
+
+def test_port_in_use_and_missing_key_exit_2(tmp_path, capsys):
+    taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    taken.bind(("127.0.0.1", 0))
+    port = taken.getsockname()[1]
+    key = write_key_file(tmp_path / "key")
+    assert emulator.main(["--port", str(port), "--peer-port", "9", "--key-file", str(key)]) == 2
+    assert f"UDP port {port}" in capsys.readouterr().err
+    taken.close()
+    args = ["--port", "0", "--peer-port", "9", "--key-env", "SAPB_UNSET_FOR_TEST"]
+    assert emulator.main(args) == 2
+    assert "SAPB_UNSET_FOR_TEST" in capsys.readouterr().err
+
+
+# --- the coarse plant step ------------------------------------------------------------------
+
+
+def test_emulator_step_stays_finite_and_close_to_the_fine_step():
+    params = reference_params()
+    coarse, fine = StepConfig(substeps=2), StepConfig(substeps=20)
+    rng = np.random.default_rng(0)
+    duties = rng.uniform(0.0, 1.0, (300, 4))
+    duties[:30] = (1.0, 0.0, 0.0, 0.0)  # fill A from ambient at full flow
+    duties[30:40] = (0.0, 1.0, 1.0, 0.0)  # then swap
+    states = {}
+    for name, config, n in (("coarse", coarse, 300), ("fine", fine, 40)):
+        s = initial_state(params, config, xp=np)
+        xs = []
+        for k in range(n):
+            s = advance_tick_unrolled(params, s, duties[k], config, xp=np)
+            xs.append(s.x.copy())
+        states[name] = np.array(xs)
+    c, f = states["coarse"], states["fine"]
+    assert np.all(np.isfinite(c))
+    assert np.all((c[:, [P_A, P_B]] > 0.5 * P0) & (c[:, [P_A, P_B]] < params.supply.p_src + 1.0))
+    err_p = np.abs(c[:40, [P_A, P_B]] - f[:, [P_A, P_B]]).max()
+    err_alpha = np.abs(c[:40, 2] - f[:, 2]).max()
+    print(f"2 vs 20 sub-steps over 40 ticks: {err_p:.0f} Pa, {err_alpha * 1e3:.2f} mrad")
+    assert err_p < 1e3 and err_alpha < 5e-3
+
+
+# --- emulator subprocess over real UDP -------------------------------------------------------
+
+TEST_CONFIG = SupervisorConfig(beta_max=1e6)  # no balancing controller here: the pendulum falls
+
+
+def _free_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env():
+    return dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+def _start_emulator(key_path, port, peer_port, duration, *faults):
+    args = [sys.executable, "-m", "runtime.io.emulator", "--port", str(port)]
+    args += ["--peer-port", str(peer_port), "--key-file", str(key_path), "--json"]
+    args += ["--duration", str(duration), "--seed", "1"]
+    for fault in faults:
+        args += ["--fault", fault]
+    return subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
+    )
+
+
+def _finish(proc):
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    return json.loads(out), out + err
+
+
+def regulator(frame, t):
+    """Co-contraction around 1.6 bar with a 2 Hz wobble: valves move air, alpha stays ~0."""
+    p_des = 1.6e5 + 0.1e5 * math.sin(2 * math.pi * 2 * t)
+    duties = []
+    for p in (frame.p_a, frame.p_b):
+        e = (p_des - p) / 0.3e5
+        duties += [min(1.0, e) if e > 0.12 else 0.0, min(1.0, -e) if -e > 0.12 else 0.0]
+    return tuple(duties)
+
+
+def host_loop(bridge, duration, config=TEST_CONFIG):
+    """The 200 Hz host: poll, supervise, send, for ``duration`` s after the first sensor
+    frame (about the emulator's t = 0). Arms once, 0.1 s after sensors flow."""
+    end = time.monotonic() + 5.0
+    while bridge.poll_sensors() is None:
+        assert time.monotonic() < end, "emulator never sent a sensor frame"
+        bridge.send_command((0.0,) * 4, CommandFlags.VENT)
+        time.sleep(0.005)
+    state, previous, last = init(config), (0.0,) * 4, None
+    trace, start = [], time.monotonic()
+    armed_once = False
+    for k in range(int(duration * 200)):
+        poll = bridge.poll()
+        frame = poll.frame
+        latched = frame is not None and bool(frame.status & DeviceStatus.LATCHED)
+        inp = SupervisorInput(
+            tick=k, sensors=frame, duties=previous, sensor_invalid=poll.invalid > 0,
+            device_latched=latched,
+        )  # fmt: skip
+        state = update(config, state, inp)
+        last = frame or last
+        if not armed_once and frame is not None and k > 20:
+            state, armed_once = rearm(config, state, tick=k), True
+        ctrl = regulator(last, time.monotonic() - start) if last else (0.0,) * 4
+        duties = select_duties(state, controller=ctrl, previous=previous)
+        flags = command_flags(state.mode)
+        bridge.send_command(duties if flags is CommandFlags.ARM else (0.0,) * 4, flags)
+        trace.append((k, time.monotonic_ns(), state.mode, state.reason, poll.invalid))
+        previous = duties
+        time.sleep(max(0.0, start + (k + 1) / 200 - time.monotonic()))
+    return state, trace
+
+
+def _events(summary, name, after_s=0.0):
+    return [e for e in summary["watchdog"]["events"] if e["event"] == name and e["t_s"] >= after_s]
+
+
+def _latency_ms(event):
+    """From the host's send time of the last command the device accepted to the device tick
+    that acted (both CLOCK_MONOTONIC on this machine)."""
+    return (event["device_ns"] - event["last_command_host_ns"]) / 1e6
+
+
+def test_lost_commands_vent_within_100_ms(tmp_path):
+    key_path = write_key_file(tmp_path / "key")
+    key = load_key(key_file=key_path)
+    port = _free_port()
+    with UdpBridge(key=key, peer_port=port) as bridge:
+        proc = _start_emulator(
+            key_path, port, bridge.local_port, 1.9, "blackout:0.025@0.8", "blackout:inf@1.2"
+        )
+        state, trace = host_loop(bridge, 1.5)
+    summary, text = _finish(proc)
+    assert key_path.read_text().strip() not in text  # the key is never printed
+    short = [e for e in summary["watchdog"]["events"] if 0.8 <= e["t_s"] < 1.2]
+    assert not [e for e in short if e["event"] == "watchdog_vent"]  # 5 lost: no vent
+    # stage 1 only if host jitter stretched the 25 ms gap to 34 ms (then the host trips on
+    # the device's LATCHED bit and the rest of the test still holds)
+    assert all(e["age_ms"] >= 34.0 for e in short if e["event"] == "watchdog_inlets_closed")
+    inlets, vent = (
+        _events(summary, "watchdog_inlets_closed", 1.2),
+        _events(summary, "watchdog_vent", 1.2),
+    )
+    assert inlets and vent
+    latency_in, latency_vent = _latency_ms(inlets[0]), _latency_ms(vent[0])
+    lateness = summary["lateness_ms"]
+    print(
+        f"blackout: inlets closed {latency_in:.1f} ms, vent {latency_vent:.1f} ms after the "
+        f"last command; short blackout events {[e['event'] for e in short]}; emulator tick "
+        f"cost {summary['tick_cost_ms']}, lateness {lateness}"
+    )
+    assert latency_in <= 40.0 and latency_vent <= 100.0
+    assert summary["commands"]["dropped_injected"] >= 5
+    assert _events(summary, "vent_complete", 1.2)
+    assert abs(summary["final"]["p_a"] - P0) < 5e3 and abs(summary["final"]["p_b"] - P0) < 5e3
+    # the host saw the device latch and tripped, or lost the sensors: either way, safe
+    assert state.mode is Mode.TRIPPED
+    armed_ticks = [t for t in trace if t[2] is Mode.ARMED]
+    assert len(armed_ticks) > 100
+
+
+HOST_SCRIPT = f"""
+import math, sys, time
+from runtime.io.protocol import CommandFlags, load_key
+from runtime.io.udp import UdpBridge
+{inspect.getsource(regulator)}
+bridge = UdpBridge(key=load_key(key_file=sys.argv[1]), port=int(sys.argv[2]),
+                   peer_port=int(sys.argv[3]))
+start, last, k, announced = time.monotonic(), None, 0, False
+while True:
+    last = bridge.poll_sensors() or last
+    if last is None or k < 20:
+        bridge.send_command((0.0,) * 4, CommandFlags.VENT)
+    else:
+        bridge.send_command(regulator(last, time.monotonic() - start), CommandFlags.ARM)
+        if not announced and k > 80:
+            print("armed", flush=True)
+            announced = True
+    k += 1
+    time.sleep(max(0.0, start + k / 200 - time.monotonic()))
+"""
+
+
+def test_host_killed_with_sigkill_device_vents_within_100_ms(tmp_path):
+    key_path = write_key_file(tmp_path / "key")
+    port, host_port = _free_port(), _free_port()
+    proc = _start_emulator(key_path, port, host_port, 2.4)
+    host = subprocess.Popen(
+        [sys.executable, "-c", HOST_SCRIPT, str(key_path), str(host_port), str(port)],
+        stdout=subprocess.PIPE, text=True, env=_env(),
+    )  # fmt: skip
+    try:
+        assert host.stdout.readline().strip() == "armed"
+        time.sleep(0.3)
+    finally:
+        host.send_signal(signal.SIGKILL)
+        host.wait()
+        host.stdout.close()
+    killed_ns = time.monotonic_ns()
+    summary, _ = _finish(proc)
+    vent = [e for e in _events(summary, "watchdog_vent") if e["device_ns"] > killed_ns - 200 * MS]
+    assert vent, summary["watchdog"]["events"]
+    latency = _latency_ms(vent[0])
+    print(f"host SIGKILL: device vent {latency:.1f} ms after the last command it received")
+    assert latency <= 100.0
+    assert summary["peak_pa"]["p_a"] > 1.4e5  # the host had pressurised the bladders
+    assert [e for e in _events(summary, "vent_complete") if e["device_ns"] > vent[0]["device_ns"]]
+    assert abs(summary["final"]["p_a"] - P0) < 5e3 and abs(summary["final"]["p_b"] - P0) < 5e3
+
+
+@pytest.mark.parametrize(
+    ("fault", "reasons", "final_p_a"),
+    [
+        ("source:6e5@0.9", {Trip.SOURCE_OVERPRESSURE}, (P0 - 5e3, P0 + 5e3)),
+        ("stuck-open:1@0.9", {Trip.OVERPRESSURE, Trip.ALPHA_RANGE}, (2.8e5, 3.3e5)),
+    ],
+)
+def test_over_pressure_is_vented_with_the_peak_below_the_limit(tmp_path, fault, reasons, final_p_a):
+    key_path = write_key_file(tmp_path / "key")
+    key = load_key(key_file=key_path)
+    port = _free_port()
+    with UdpBridge(key=key, peer_port=port) as bridge:
+        proc = _start_emulator(key_path, port, bridge.local_port, 1.7, fault)
+        state, trace = host_loop(bridge, 1.6)
+    summary, _ = _finish(proc)
+    peak = max(summary["peak_pa"].values())
+    print(f"{fault}: host trip {state.reason}, peak {peak / 1e5:.3f} bar abs, final p_a "
+          f"{summary['final']['p_a'] / 1e5:.3f} bar abs")  # fmt: skip
+    assert state.mode is Mode.TRIPPED and state.reason in reasons
+    assert peak < TEST_CONFIG.p_max < BLADDER_RATING
+    # a failed regulator: inlets closed, both vented; an inlet stuck open at 4 bar: the
+    # exhaust stays open against it and holds A near the 3.0 bar flow equilibrium
+    assert final_p_a[0] < summary["final"]["p_a"] < final_p_a[1]
+    assert abs(summary["final"]["p_b"] - P0) < 5e3
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason", "max_ticks"),
+    [("nan:p_a@0.9", Trip.NON_FINITE, 2), ("stuck:p_b@0.9", Trip.STUCK_SENSOR, 40)],
+)
+def test_sensor_faults_trip_the_host_and_vent(tmp_path, fault, reason, max_ticks):
+    key_path = write_key_file(tmp_path / "key")
+    key = load_key(key_file=key_path)
+    port = _free_port()
+    with UdpBridge(key=key, peer_port=port) as bridge:
+        proc = _start_emulator(key_path, port, bridge.local_port, 1.8, fault)
+        state, trace = host_loop(bridge, 1.6)
+    summary, _ = _finish(proc)
+    assert state.mode is Mode.TRIPPED and state.reason is reason
+    onset = next(e for e in summary["watchdog"]["events"] if e["event"].startswith("fault_"))
+    trip = next(t for t in trace if t[2] is Mode.TRIPPED and t[3] is reason)
+    ticks = (trip[1] - onset["device_ns"]) / (5 * MS)
+    print(f"{fault}: host tripped {reason.value} {ticks:.1f} ticks after the fault")
+    assert 0 < ticks <= max_ticks
+    if reason is Trip.NON_FINITE:  # the first invalid frame trips the same tick
+        first_invalid = next(t for t in trace if t[4] > 0)
+        assert first_invalid[0] == trip[0]
+    assert abs(summary["final"]["p_a"] - P0) < 5e3 and abs(summary["final"]["p_b"] - P0) < 5e3
