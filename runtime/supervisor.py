@@ -19,10 +19,13 @@ Pressure limit: the bladders are rated 4.5 bar (paper Sec. II), read as gauge li
 3 bar source (PLANT.md), i.e. 5.51 bar absolute. The default trip ``p_max`` = 4.0 bar
 absolute sits below the rating under either reading (1.5 bar below the gauge reading, 0.5
 below the absolute one) and just below the 4.01 bar absolute supply, so a bladder only reaches
-it when something is wrong (an inlet stuck open, a failed regulator; the controllers never ask
-for more than about p0 + 1 bar). The 1.5 bar margin covers the detection-to-vent latency (up
-to three 5 ms ticks) even at the fill rate of a failed regulator at 6 bar absolute, about
-0.25 bar per tick with an inlet fully open.
+it when something is wrong (an inlet stuck open, a failed regulator): in normal operation a
+bladder stays within about 1 bar of ambient, since 0.47 bar of Delta p already takes the arm
+to the 50 deg working-range limit (k = 1.86 rad/bar, paper eq. (4)). The 1.5 bar margin to
+the gauge-read rating covers the detection-to-vent latency (up to three 5 ms ticks) even at
+the fill rate of a failed regulator at 6 bar absolute, about 0.25 bar per tick with an inlet
+fully open. ``p_src_max`` = 4.5 bar absolute (nominal supply plus 0.5 bar) catches such a
+regulator failure before the bladders fill.
 
 All pressures are absolute [Pa], angles [rad], temperatures [K].
 """
@@ -152,7 +155,15 @@ class SupervisorConfig:
         for name, ok, message in checks:
             if not ok:
                 raise ConfigError(f"supervisor.{name}", f"{message} (got {getattr(self, name)!r})")
-        for name in ("close_after", "vent_after", "stuck_ticks", "overrun_k", "overrun_m"):
+        ints = (
+            "close_after",
+            "vent_after",
+            "stuck_ticks",
+            "overrun_k",
+            "overrun_m",
+            "device_grace_ticks",
+        )
+        for name in ints:
             if not isinstance(getattr(self, name), int):
                 raise ConfigError(f"supervisor.{name}", "must be an integer")
 
@@ -222,7 +233,8 @@ class SupervisorState:
             value tripped it; trip_tick is the tick it happened.
         missing: consecutive ticks without fresh sensor values.
         last: the last fresh sensor sample (checked again by :func:`rearm`).
-        stuck: consecutive identical readings of (p_a, p_b) with flow commanded.
+        stuck: consecutive fresh samples whose (p_a, p_b) repeat the previous fresh sample's
+            while flow is commanded (ticks without a sample neither count nor reset).
         overruns: bit mask of the last ``overrun_m`` ticks' overrun flags (bit 0 newest).
         armed_tick: tick of the latest :func:`rearm` (None before the first one).
         exhaust_open: (A, B) exhausts held open by the vent sequence.
@@ -337,7 +349,7 @@ def _sample_fault(config: SupervisorConfig, s: Sensors) -> tuple[Trip, str] | No
 def _stuck_counts(
     config: SupervisorConfig, state: SupervisorState, s: Sensors, duties
 ) -> tuple[int, int]:
-    if state.last is None or state.missing > 0:
+    if state.last is None:
         return (0, 0)
     counts = []
     for i, name in enumerate(("p_a", "p_b")):

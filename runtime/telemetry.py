@@ -3,13 +3,14 @@
 Channels: ``/tick`` (one flat message per 200 Hz tick; fields declared up front, see
 :data:`DEFAULT_TICK_FIELDS`) and ``/event`` (mode changes, trips, operator actions).
 
-The loop never waits for the disk: :meth:`TelemetryWriter.log_tick` puts the record on a
-bounded queue (a full queue drops the record and counts it) and a writer thread encodes and
-writes. Crash safety: the file is unchunked and the thread flushes it to the operating
-system after every batch it takes off the queue (no fsync: a killed process loses only what
-had not been flushed, a power cut may lose more). DESIGN.md measured that the default 1 MiB
-chunks lose the whole file on SIGKILL; unchunked with a flush per message loses none.
-:func:`read_ticks` reads a file cut anywhere, up to its last complete message, with no repair.
+The loop never waits for the disk: :meth:`TelemetryWriter.log_tick` appends the record to
+a bounded queue (a full queue drops the record and counts it) and a writer thread, waking
+every 10 ms, encodes and writes. Crash safety: the file is unchunked and every message is
+flushed to the operating system as it is written (no fsync: a killed process loses only
+what was still queued, about 10 ms; a power cut may lose more). DESIGN.md measured that
+the default 1 MiB chunks lose the whole file on SIGKILL; unchunked with a flush per message
+loses none. :func:`read_log` reads a file cut anywhere, up to its last complete message,
+without repair.
 
 Non-finite floats are written as JSON ``null`` and read back as NaN.
 """

@@ -14,7 +14,7 @@ from runtime.cliutil import run_main
 
 # Each module defines ``add_parser(subparsers)``, which registers a sub-command whose
 # ``func(args) -> int`` does the work.
-COMMAND_MODULES = ("simulate", "linearize", "design", "emit", "run", "bench")
+COMMAND_MODULES = ("simulate", "linearize", "identify", "design", "emit", "run", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -59,6 +59,7 @@ MDOT_SIGMA = 1.0e-5  # kg/s, assumed flow-meter noise (0.2 % of the 3 bar full-o
 MIN_FULL_OPEN = 3  # dc = 1 samples needed for C and b
 MIN_SUBSONIC = 2  # of them with p_down/p_up > b (b is invisible in choked flow)
 DECIDABLE_SIGMAS = 8.0  # a sample enters the dead band fit if dc * mdot_f0 > 8 sigma_mdot
+MAX_LINE_SPREAD = 0.03  # duty; separating lines further apart than this: line not determined
 MIN_LINES = 6  # excited lines needed for the four parameters of eq. (4)
 EXCITED_FRACTION = 0.01  # a line is excited if its input amplitude exceeds 1 % of the largest
 MAX_GAP = 2.5  # largest tolerated sampling gap, in median sampling intervals
@@ -110,7 +111,7 @@ def read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndar
     if not path.is_file():
         raise ConfigError(str(path), "file not found")
     with open(path, newline="") as f:
-        rows = list(csv.reader(f))
+        rows = [row for row in csv.reader(f) if row]
     if not rows:
         raise ConfigError(str(path), "empty file (expected a header row)")
     header = [h.strip() for h in rows[0]]
@@ -182,7 +183,8 @@ class ValveFit:
 
     C [m^3/(s Pa)], b [-]; dead band dc < a0 + a1 mdot_f0 with a0 [-], a1 [s/kg];
     margin: half the duty gap between the classes along the line [-];
-    a1_range: (lo, hi) [s/kg] of every line that separates the classes;
+    line_spread: largest duty difference between two lines that both separate the
+    classes, over the data's mdot_f0 range (the boundary's uncertainty) [-];
     bilinear_rms: rms of mdot - dc mdot_f0 over the flowing samples, relative to the
     largest mdot_f0 [-]; mdot_sigma: flow noise estimated from the residuals of eq. (3)
     [kg/s]; mdot_f0, flowing, decided: (n,) model full-open flow [kg/s], class, and
@@ -194,7 +196,7 @@ class ValveFit:
     a0: float
     a1: float
     margin: float
-    a1_range: tuple[float, float]
+    line_spread: float
     bilinear_rms: float
     mdot_sigma: float
     mdot_f0: np.ndarray
@@ -249,15 +251,16 @@ def _separating_lp(dc, m, flowing, objective, *, margin_bounds=(None, None)):
     return linprog(objective, A_ub=a_ub, b_ub=sign * dc, bounds=bounds)
 
 
-def fit_dead_band(dc, mdot_f0, flowing) -> tuple[float, float, float, tuple[float, float]]:
+def fit_dead_band(dc, mdot_f0, flowing) -> tuple[float, float, float, float]:
     """Max-margin straight line dc = a0 + a1 mdot_f0 between blocked and flowing samples.
 
     Args: dc, mdot_f0 [kg/s], flowing (bool): (n,) each.
-    Returns: a0 [-], a1 [s/kg], margin [-], (a1_lo, a1_hi) [s/kg] over all separating lines.
+    Returns: a0 [-], a1 [s/kg], margin [-], and the spread [-]: how far apart in duty
+    the lines that separate the classes can be, at either end of the data's mdot_f0 range.
 
     Raises:
-        ConfigError: no blocked or no flowing sample, no separating line, or the slope is
-            not pinned (the boundary is bracketed at fewer than two pressure levels).
+        ConfigError: no blocked or no flowing sample, no separating line, or a spread
+            above MAX_LINE_SPREAD (the boundary is bracketed at too few pressure levels).
     """
     if flowing.all() or not flowing.any():
         raise ConfigError("mdot", "need both zero-flow (dead band) and flowing samples")
@@ -268,22 +271,22 @@ def fit_dead_band(dc, mdot_f0, flowing) -> tuple[float, float, float, tuple[floa
         raise ConfigError(
             "dc", "blocked and flowing samples are not separated by a straight dead band line"
         )
-    slopes = []
-    for direction in (1.0, -1.0):
-        res = _separating_lp(dc, m, flowing, [0.0, direction, 0.0], margin_bounds=(0.0, 0.0))
-        if res.status != 0:
-            raise ConfigError(
-                "dc",
-                "the dead band slope is not determined: bracket the boundary (blocked and "
-                "flowing duties) at two or more source pressures",
-            )
-        slopes.append(res.x[1] / m_scale)
-    return (
-        float(best.x[0]),
-        float(best.x[1] / m_scale),
-        float(best.x[2]),
-        (min(slopes), max(slopes)),
-    )
+    spread = 0.0
+    for end in (float(np.min(m)), 1.0):
+        low, high = (
+            _separating_lp(dc, m, flowing, [s, s * end, 0.0], margin_bounds=(0.0, 0.0))
+            for s in (1.0, -1.0)
+        )
+        bounded = low.status == 0 and high.status == 0
+        spread = max(spread, -high.fun - low.fun if bounded else np.inf)
+    if spread > MAX_LINE_SPREAD:
+        raise ConfigError(
+            "dc",
+            f"the dead band line is not determined: separating lines differ by {spread:.3g} "
+            "in duty; bracket the boundary (blocked and flowing duties) at two or more "
+            "source pressures",
+        )
+    return float(best.x[0]), float(best.x[1] / m_scale), float(best.x[2]), float(spread)
 
 
 def identify_valve(data: ValveData, *, gas: GasParams) -> ValveFit:
@@ -297,6 +300,8 @@ def identify_valve(data: ValveData, *, gas: GasParams) -> ValveFit:
     full = data.dc == 1.0
     if np.count_nonzero(full) < MIN_FULL_OPEN:
         raise ConfigError("dc", f"need >= {MIN_FULL_OPEN} samples at dc = 1 for C and b")
+    if np.max(data.mdot[full]) <= 0.0:
+        raise ConfigError("mdot", "no flow in the dc = 1 samples")
     C, b = fit_iso6358(data.p_up[full], data.p_down[full], data.mdot[full], gas=gas)
     subsonic = np.count_nonzero(data.p_down[full] / data.p_up[full] > b)
     if subsonic < MIN_SUBSONIC:
@@ -311,9 +316,7 @@ def identify_valve(data: ValveData, *, gas: GasParams) -> ValveFit:
     residual = data.mdot - np.where(flowing, open_flow, 0.0)
     sigma = float(1.4826 * np.median(np.abs(residual)))
     decided = open_flow > DECIDABLE_SIGMAS * sigma
-    a0, a1, margin, a1_range = fit_dead_band(
-        data.dc[decided], mdot_f0[decided], flowing[decided]
-    )
+    a0, a1, margin, spread = fit_dead_band(data.dc[decided], mdot_f0[decided], flowing[decided])
     miss = residual[flowing]
     return ValveFit(
         C=C,
@@ -321,7 +324,7 @@ def identify_valve(data: ValveData, *, gas: GasParams) -> ValveFit:
         a0=a0,
         a1=a1,
         margin=margin,
-        a1_range=a1_range,
+        line_spread=spread,
         bilinear_rms=float(np.sqrt(np.mean(miss**2)) / np.max(mdot_f0)),
         mdot_sigma=sigma,
         mdot_f0=mdot_f0,
@@ -419,17 +422,24 @@ def newman_multisine(
     f_max: float = 4.0,
     period: float = 10.0,
     sample_rate: float = 200.0,
-    peak: float = 0.2 * BAR,
+    peak: float = 0.3 * BAR,
 ) -> Multisine:
     """Flat-spectrum multisine on every line k/period in [f_min, f_max] Hz, Newman phases,
-    scaled to the ``peak`` [Pa] of its samples (one period, period * sample_rate samples)."""
+    scaled to the ``peak`` [Pa] of its samples (one period, period * sample_rate samples).
+
+    The default 0.3 bar keeps the reference arm at |alpha| <= 0.70 rad, clear of the end
+    stops at 0.96 rad; at 0.5 bar it reaches them and the fit is off by 6 % in omega0
+    even without friction. Smaller peaks let the joint friction weigh more.
+    """
     n_samples = round(period * sample_rate)
     if abs(n_samples - period * sample_rate) > 1e-9 * n_samples:
         raise ConfigError("period", f"{period} s is not a whole number of samples")
     harmonics = np.arange(math.ceil(f_min * period - 1e-9), math.floor(f_max * period + 1e-9) + 1)
     harmonics = harmonics[harmonics > 0]
     if harmonics.size < MIN_LINES:
-        raise ConfigError("band", f"{harmonics.size} lines in [{f_min}, {f_max}] Hz")
+        raise ConfigError(
+            "fmin", f"{harmonics.size} lines in [{f_min}, {f_max}] Hz; need >= {MIN_LINES}"
+        )
     k = np.arange(1, harmonics.size + 1)
     phases = np.pi * k**2 / harmonics.size
     t = np.arange(n_samples) / sample_rate
@@ -497,7 +507,8 @@ def simulate_arm_experiment(
 @dataclass(frozen=True)
 class FrfEstimate:
     """Frequency response at the excited lines: freqs (L,) [Hz], G (L,) [rad/Pa] complex;
-    crest_factor of the averaged input period [-]; alpha_peak max |alpha| used [rad]."""
+    crest_factor of the averaged input period [-]; alpha_peak: max |alpha| over the
+    averaged periods [rad]."""
 
     freqs: np.ndarray
     G: np.ndarray
@@ -514,8 +525,10 @@ def _uniform_periods(data: ArmData, *, period: float, n_average: int, n_discard:
         _finite_column(name, values)
     t = np.asarray(data.t, dtype=float)
     dt = np.diff(t)
-    if dt.size == 0 or np.any(dt <= 0.0):
-        first = int(np.argmax(dt <= 0.0)) + 1 if dt.size else 0
+    if t.size < 2:
+        raise ConfigError("t", f"{t.size} sample(s): not a time series")
+    if np.any(dt <= 0.0):
+        first = int(np.argmax(dt <= 0.0)) + 1
         raise ConfigError("t", f"time must be strictly increasing (fails at row {first})")
     step = float(np.median(dt))
     if np.max(dt) > MAX_GAP * step:
@@ -536,6 +549,22 @@ def _uniform_periods(data: ArmData, *, period: float, n_average: int, n_discard:
     return u, y
 
 
+def check_experiment(
+    *, period: float, n_average: int, n_discard: int, f_min: float, f_max: float
+) -> None:
+    """Raise ConfigError naming the first option of a periodic experiment that is invalid:
+    period [s] > 0, n_average >= 1, n_discard >= 0, 0 < f_min < f_max [Hz]."""
+    checks = (
+        ("period", period > 0.0, "must be > 0 s"),
+        ("average", n_average >= 1, "must be >= 1 period"),
+        ("discard", n_discard >= 0, "must be >= 0 periods"),
+        ("fmin", 0.0 < f_min < f_max, "need 0 < fmin < fmax"),
+    )
+    for key, ok, message in checks:
+        if not ok:
+            raise ConfigError(key, message)
+
+
 def estimate_frf(
     data: ArmData,
     *,
@@ -554,8 +583,9 @@ def estimate_frf(
     Raises:
         ConfigError: bad time axis, too few periods, or fewer than 6 excited lines.
     """
-    if n_average < 1 or n_discard < 0:
-        raise ConfigError("average", "need >= 1 averaged and >= 0 discarded periods")
+    check_experiment(
+        period=period, n_average=n_average, n_discard=n_discard, f_min=f_min, f_max=f_max
+    )
     u, y = _uniform_periods(data, period=period, n_average=n_average, n_discard=n_discard)
     u_mean, y_mean = u.mean(axis=0), y.mean(axis=0)
     freqs = np.fft.rfftfreq(u_mean.size, d=period / u_mean.size)
@@ -569,11 +599,13 @@ def estimate_frf(
             f"{np.count_nonzero(lines)} excited lines in [{f_min}, {f_max}] Hz with period "
             f"{period} s; need >= {MIN_LINES}",
         )
-    u_band = u_mean - u_mean.mean()
+    G = Y[lines] / U[lines]
+    if np.any(G == 0.0):
+        raise ConfigError("alpha", "no response at the excited lines (alpha constant?)")
     return FrfEstimate(
         freqs=freqs[lines],
-        G=Y[lines] / U[lines],
-        crest_factor=crest_factor(u_band),
+        G=G,
+        crest_factor=crest_factor(u_mean - u_mean.mean()),
         alpha_peak=float(np.max(np.abs(y))),
     )
 
@@ -607,7 +639,7 @@ def _levy_start(freqs, G) -> tuple[float, float, float]:
     rhs = s**2 * G
     theta = np.linalg.lstsq(np.vstack([a.real, a.imag]), np.hstack([rhs.real, rhs.imag]))[0]
     b0, a1, a0 = theta
-    if a0 <= 0.0 or a1 <= 0.0:
+    if min(b0, a1, a0) <= 0.0:  # not a stable positive-gain second order: a neutral start
         return float(np.abs(G[0])), float(2.0 * np.pi * freqs[-1]), 0.5
     omega0 = math.sqrt(a0)
     return float(b0 / a0), omega0, float(a1 / (2.0 * omega0))
@@ -655,4 +687,3 @@ def negligible_friction(params: PlantParams) -> PlantParams:
     return params.replace(
         **{"friction.Fs": f.Fs * 1e-6, "friction.Fc": f.Fc * 1e-6, "friction.sigma1": 0.0}
     )
-

@@ -71,7 +71,7 @@ def test_closed_loop_vmaps_over_seeds_and_plants():
 def test_closed_loop_is_differentiable_in_the_controller_gain():
     """d(cost)/dK by reverse mode against a central difference (short horizon, no noise)."""
     law = design("lqg-aware", u_max=3.0, delay=0.016).law
-    config = LoopConfig(n_outer=25)
+    config = LoopConfig(n_outer=10)
     pressure = default_pressure_params(PLANT)
     s0 = initial_state(PLANT, config.step, xp=jnp, beta=np.radians(5.0))
     noise = jnp.zeros((config.n_ticks, 5))

@@ -1,6 +1,7 @@
 """Plant emulator (runtime.io.emulator): device logic on a synthetic clock, the coarse plant
 step, and the real thing: emulator subprocess + UDP on loopback + the host supervisor."""
 
+import dataclasses
 import inspect
 import json
 import math
@@ -19,6 +20,7 @@ from runtime.io import emulator
 from runtime.io.emulator import (
     INLET_TIMEOUT_NS,
     PERIOD_NS,
+    TICK_MARGIN_NS,
     VENT_TIMEOUT_NS,
     DeviceLogic,
     parse_fault,
@@ -204,8 +206,18 @@ def test_emulator_step_stays_finite_and_close_to_the_fine_step():
 
 
 # --- emulator subprocess over real UDP -------------------------------------------------------
+#
+# These run in real time on a machine whose two cores are shared. Each run first checks that
+# the link kept 200 Hz up to the injected fault (no watchdog stage, no host trip before it)
+# and that the emulator ticked on schedule at the watchdog transitions measured; a run that
+# did not is repeated, up to three times, and then fails with the timing numbers.
 
-TEST_CONFIG = SupervisorConfig(beta_max=1e6)  # no balancing controller here: the pendulum falls
+# No balancing controller here, so the pendulum falls: beta is not supervised. Sensor frames
+# may come late on a loaded machine: the sensor-timeout ladder (unit tested in
+# test_supervisor.py) is stretched to 200 ms so these tests see their own faults.
+TEST_CONFIG = SupervisorConfig(beta_max=1e6, close_after=20, vent_after=40)
+ATTEMPTS = 3
+FAST = ("--substeps", "1")  # halves the emulator's CPU load; physics accuracy is tested above
 
 
 def _free_port():
@@ -218,12 +230,10 @@ def _env():
     return dict(os.environ, PYTHONPATH=str(ROOT))
 
 
-def _start_emulator(key_path, port, peer_port, duration, *faults):
+def _start_emulator(key_path, port, peer_port, duration, *extra):
     args = [sys.executable, "-m", "runtime.io.emulator", "--port", str(port)]
     args += ["--peer-port", str(peer_port), "--key-file", str(key_path), "--json"]
-    args += ["--duration", str(duration), "--seed", "1"]
-    for fault in faults:
-        args += ["--fault", fault]
+    args += ["--duration", str(duration), "--seed", "1", *extra]
     return subprocess.Popen(
         args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env()
     )
@@ -266,7 +276,7 @@ def host_loop(bridge, duration, config=TEST_CONFIG):
         )  # fmt: skip
         state = update(config, state, inp)
         last = frame or last
-        if not armed_once and frame is not None and k > 20:
+        if not armed_once and frame is not None and k > 20:  # disarmed, or timed out at start
             state, armed_once = rearm(config, state, tick=k), True
         ctrl = regulator(last, time.monotonic() - start) if last else (0.0,) * 4
         duties = select_duties(state, controller=ctrl, previous=previous)
@@ -282,48 +292,101 @@ def _events(summary, name, after_s=0.0):
     return [e for e in summary["watchdog"]["events"] if e["event"] == name and e["t_s"] >= after_s]
 
 
+def _kept_real_time(summary, until_ns, trace=()):
+    """No watchdog stage between the host taking over and ``until_ns``, and no host trip."""
+    events = summary["watchdog"]["events"]
+    took_over = next((e["device_ns"] for e in events if e["event"] == "latch_cleared"), None)
+    if took_over is None:
+        return False
+    stages = [e for e in events if e["event"].startswith("watchdog")]
+    host_trip = [t for t in trace if t[2] is Mode.TRIPPED and t[1] < until_ns]
+    return not host_trip and not [e for e in stages if took_over < e["device_ns"] < until_ns]
+
+
+def _on_schedule(events):
+    """The emulator ticked when it expected to at these watchdog transitions (the 40/100 ms
+    bound assumes a tick at most TICK_MARGIN_NS later than expected)."""
+    return all(e["overshoot_ms"] <= TICK_MARGIN_NS / MS for e in events)
+
+
+def _fault_ns(summary):
+    return next(
+        e["device_ns"] for e in summary["watchdog"]["events"] if e["event"].startswith("fault_")
+    )
+
+
+def _retry(attempt):
+    """Run ``attempt()`` -> (kept_real_time, result) until the machine kept real time."""
+    diagnostics = []
+    for _ in range(ATTEMPTS):
+        ok, result, summary = attempt()
+        if ok:
+            return result
+        diagnostics.append(
+            {k: summary[k] for k in ("tick_cost_ms", "lateness_ms")}
+            | {"max_command_gap_ms": summary["commands"]["max_gap_ms"]}
+        )
+    pytest.fail(f"the link did not keep 200 Hz in {ATTEMPTS} attempts: {diagnostics}")
+
+
+def _vented(summary, name):
+    """Nothing left above ambient (a sealed bladder may sit below it once the arm moves)."""
+    return summary["final"][name] < P0 + 5e3
+
+
 def _latency_ms(event):
     """From the host's send time of the last command the device accepted to the device tick
     that acted (both CLOCK_MONOTONIC on this machine)."""
     return (event["device_ns"] - event["last_command_host_ns"]) / 1e6
 
 
-def test_lost_commands_vent_within_100_ms(tmp_path):
-    key_path = write_key_file(tmp_path / "key")
+def _run_with_host(tmp_path, duration, faults, config=TEST_CONFIG, emulator_s=None):
+    key_path = write_key_file(tmp_path / f"key{time.monotonic_ns()}")
     key = load_key(key_file=key_path)
     port = _free_port()
+    extra = [arg for f in faults for arg in ("--fault", f)] + list(FAST)
     with UdpBridge(key=key, peer_port=port) as bridge:
         proc = _start_emulator(
-            key_path, port, bridge.local_port, 1.9, "blackout:0.025@0.8", "blackout:inf@1.2"
+            key_path, port, bridge.local_port, emulator_s or duration + 0.2, *extra
         )
-        state, trace = host_loop(bridge, 1.5)
+        state, trace = host_loop(bridge, duration, config)
     summary, text = _finish(proc)
     assert key_path.read_text().strip() not in text  # the key is never printed
+    return state, trace, summary
+
+
+def test_lost_commands_vent_within_100_ms(tmp_path):
+    def attempt():
+        state, trace, summary = _run_with_host(
+            tmp_path, 1.5, ["blackout:0.025@0.8", "blackout:inf@1.2"], emulator_s=1.9
+        )
+        ok = _kept_real_time(summary, _fault_ns(summary), trace)  # up to the short blackout
+        stages = [e for e in summary["watchdog"]["events"] if e["event"].startswith("watch")]
+        ok = ok and _on_schedule([e for e in stages if e["t_s"] >= 1.2][:2])
+        return ok, (state, trace, summary), summary
+
+    state, trace, summary = _retry(attempt)
     short = [e for e in summary["watchdog"]["events"] if 0.8 <= e["t_s"] < 1.2]
-    assert not [e for e in short if e["event"] == "watchdog_vent"]  # 5 lost: no vent
-    # stage 1 only if host jitter stretched the 25 ms gap to 34 ms (then the host trips on
-    # the device's LATCHED bit and the rest of the test still holds)
-    assert all(e["age_ms"] >= 34.0 for e in short if e["event"] == "watchdog_inlets_closed")
-    inlets, vent = (
-        _events(summary, "watchdog_inlets_closed", 1.2),
-        _events(summary, "watchdog_vent", 1.2),
-    )
+    # 5 lost commands (25 ms): no vent; stage 1 only where waiting one more tick would have
+    # passed 40 ms (host jitter stretching the gap; the host then trips on LATCHED)
+    assert not [e for e in short if e["event"] == "watchdog_vent"]
+    stage1 = [e for e in short if e["event"] == "watchdog_inlets_closed"]
+    assert all(e["age_ms"] + e["next_ms"] + 1.0 >= 40.0 for e in stage1)
+    inlets = _events(summary, "watchdog_inlets_closed", 1.2)
+    vent = _events(summary, "watchdog_vent", 1.2)
     assert inlets and vent
     latency_in, latency_vent = _latency_ms(inlets[0]), _latency_ms(vent[0])
-    lateness = summary["lateness_ms"]
     print(
         f"blackout: inlets closed {latency_in:.1f} ms, vent {latency_vent:.1f} ms after the "
-        f"last command; short blackout events {[e['event'] for e in short]}; emulator tick "
-        f"cost {summary['tick_cost_ms']}, lateness {lateness}"
+        f"last command; short blackout: {[e['event'] for e in short]}; emulator tick cost "
+        f"{summary['tick_cost_ms']}, lateness {summary['lateness_ms']}"
     )
     assert latency_in <= 40.0 and latency_vent <= 100.0
     assert summary["commands"]["dropped_injected"] >= 5
     assert _events(summary, "vent_complete", 1.2)
-    assert abs(summary["final"]["p_a"] - P0) < 5e3 and abs(summary["final"]["p_b"] - P0) < 5e3
-    # the host saw the device latch and tripped, or lost the sensors: either way, safe
-    assert state.mode is Mode.TRIPPED
-    armed_ticks = [t for t in trace if t[2] is Mode.ARMED]
-    assert len(armed_ticks) > 100
+    assert _vented(summary, "p_a") and _vented(summary, "p_b")
+    assert state.mode is Mode.TRIPPED  # the host saw the device latch, or lost the sensors
+    assert len([t for t in trace if t[2] is Mode.ARMED]) > 100
 
 
 HOST_SCRIPT = f"""
@@ -333,38 +396,47 @@ from runtime.io.udp import UdpBridge
 {inspect.getsource(regulator)}
 bridge = UdpBridge(key=load_key(key_file=sys.argv[1]), port=int(sys.argv[2]),
                    peer_port=int(sys.argv[3]))
-start, last, k, announced = time.monotonic(), None, 0, False
+start, last, k, seen = time.monotonic(), None, 0, 0
 while True:
     last = bridge.poll_sensors() or last
-    if last is None or k < 20:
+    seen += last is not None
+    if seen < 20:  # VENT clears the device's power-up latch
         bridge.send_command((0.0,) * 4, CommandFlags.VENT)
     else:
         bridge.send_command(regulator(last, time.monotonic() - start), CommandFlags.ARM)
-        if not announced and k > 80:
+        if seen == 80:
             print("armed", flush=True)
-            announced = True
     k += 1
     time.sleep(max(0.0, start + k / 200 - time.monotonic()))
 """
 
 
 def test_host_killed_with_sigkill_device_vents_within_100_ms(tmp_path):
-    key_path = write_key_file(tmp_path / "key")
-    port, host_port = _free_port(), _free_port()
-    proc = _start_emulator(key_path, port, host_port, 2.4)
-    host = subprocess.Popen(
-        [sys.executable, "-c", HOST_SCRIPT, str(key_path), str(host_port), str(port)],
-        stdout=subprocess.PIPE, text=True, env=_env(),
-    )  # fmt: skip
-    try:
-        assert host.stdout.readline().strip() == "armed"
-        time.sleep(0.3)
-    finally:
-        host.send_signal(signal.SIGKILL)
-        host.wait()
-        host.stdout.close()
-    killed_ns = time.monotonic_ns()
-    summary, _ = _finish(proc)
+    """The emulator at its default settings; the host a separate process, killed -9."""
+
+    def attempt():
+        key_path = write_key_file(tmp_path / f"key{time.monotonic_ns()}")
+        port, host_port = _free_port(), _free_port()
+        proc = _start_emulator(key_path, port, host_port, 2.4)
+        host = subprocess.Popen(
+            [sys.executable, "-c", HOST_SCRIPT, str(key_path), str(host_port), str(port)],
+            stdout=subprocess.PIPE, text=True, env=_env(),
+        )  # fmt: skip
+        try:
+            assert host.stdout.readline().strip() == "armed"
+            time.sleep(0.3)
+        finally:
+            host.send_signal(signal.SIGKILL)
+            host.wait()
+            host.stdout.close()
+        killed_ns = time.monotonic_ns()
+        summary, _ = _finish(proc)
+        stages = [e for e in summary["watchdog"]["events"] if e["event"].startswith("watch")]
+        ok = _kept_real_time(summary, killed_ns - 20 * MS)
+        ok = ok and _on_schedule([e for e in stages if e["device_ns"] > killed_ns - 200 * MS])
+        return ok, (summary, killed_ns), summary
+
+    summary, killed_ns = _retry(attempt)
     vent = [e for e in _events(summary, "watchdog_vent") if e["device_ns"] > killed_ns - 200 * MS]
     assert vent, summary["watchdog"]["events"]
     latency = _latency_ms(vent[0])
@@ -372,7 +444,7 @@ def test_host_killed_with_sigkill_device_vents_within_100_ms(tmp_path):
     assert latency <= 100.0
     assert summary["peak_pa"]["p_a"] > 1.4e5  # the host had pressurised the bladders
     assert [e for e in _events(summary, "vent_complete") if e["device_ns"] > vent[0]["device_ns"]]
-    assert abs(summary["final"]["p_a"] - P0) < 5e3 and abs(summary["final"]["p_b"] - P0) < 5e3
+    assert _vented(summary, "p_a") and _vented(summary, "p_b")
 
 
 @pytest.mark.parametrize(
@@ -383,13 +455,11 @@ def test_host_killed_with_sigkill_device_vents_within_100_ms(tmp_path):
     ],
 )
 def test_over_pressure_is_vented_with_the_peak_below_the_limit(tmp_path, fault, reasons, final_p_a):
-    key_path = write_key_file(tmp_path / "key")
-    key = load_key(key_file=key_path)
-    port = _free_port()
-    with UdpBridge(key=key, peer_port=port) as bridge:
-        proc = _start_emulator(key_path, port, bridge.local_port, 1.7, fault)
-        state, trace = host_loop(bridge, 1.6)
-    summary, _ = _finish(proc)
+    def attempt():
+        state, trace, summary = _run_with_host(tmp_path, 1.6, [fault])
+        return _kept_real_time(summary, _fault_ns(summary), trace), (state, summary), summary
+
+    state, summary = _retry(attempt)
     peak = max(summary["peak_pa"].values())
     print(f"{fault}: host trip {state.reason}, peak {peak / 1e5:.3f} bar abs, final p_a "
           f"{summary['final']['p_a'] / 1e5:.3f} bar abs")  # fmt: skip
@@ -398,7 +468,7 @@ def test_over_pressure_is_vented_with_the_peak_below_the_limit(tmp_path, fault, 
     # a failed regulator: inlets closed, both vented; an inlet stuck open at 4 bar: the
     # exhaust stays open against it and holds A near the 3.0 bar flow equilibrium
     assert final_p_a[0] < summary["final"]["p_a"] < final_p_a[1]
-    assert abs(summary["final"]["p_b"] - P0) < 5e3
+    assert _vented(summary, "p_b")
 
 
 @pytest.mark.parametrize(
@@ -406,20 +476,21 @@ def test_over_pressure_is_vented_with_the_peak_below_the_limit(tmp_path, fault, 
     [("nan:p_a@0.9", Trip.NON_FINITE, 2), ("stuck:p_b@0.9", Trip.STUCK_SENSOR, 40)],
 )
 def test_sensor_faults_trip_the_host_and_vent(tmp_path, fault, reason, max_ticks):
-    key_path = write_key_file(tmp_path / "key")
-    key = load_key(key_file=key_path)
-    port = _free_port()
-    with UdpBridge(key=key, peer_port=port) as bridge:
-        proc = _start_emulator(key_path, port, bridge.local_port, 1.8, fault)
-        state, trace = host_loop(bridge, 1.6)
-    summary, _ = _finish(proc)
+    # a frozen p_b reading makes the test regulator run B away, which the alpha limit
+    # would catch too; leave alpha unsupervised here so the stuck-sensor check must act
+    config = dataclasses.replace(TEST_CONFIG, alpha_max=2.0)
+
+    def attempt():
+        state, trace, summary = _run_with_host(tmp_path, 1.6, [fault], config)
+        return _kept_real_time(summary, _fault_ns(summary), trace), (state, trace, summary), summary
+
+    state, trace, summary = _retry(attempt)
     assert state.mode is Mode.TRIPPED and state.reason is reason
-    onset = next(e for e in summary["watchdog"]["events"] if e["event"].startswith("fault_"))
-    trip = next(t for t in trace if t[2] is Mode.TRIPPED and t[3] is reason)
-    ticks = (trip[1] - onset["device_ns"]) / (5 * MS)
+    trip = next(t for t in trace if t[2] is Mode.TRIPPED)
+    ticks = (trip[1] - _fault_ns(summary)) / (5 * MS)
     print(f"{fault}: host tripped {reason.value} {ticks:.1f} ticks after the fault")
     assert 0 < ticks <= max_ticks
     if reason is Trip.NON_FINITE:  # the first invalid frame trips the same tick
         first_invalid = next(t for t in trace if t[4] > 0)
         assert first_invalid[0] == trip[0]
-    assert abs(summary["final"]["p_a"] - P0) < 5e3 and abs(summary["final"]["p_b"] - P0) < 5e3
+    assert _vented(summary, "p_a") and _vented(summary, "p_b")

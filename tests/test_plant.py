@@ -104,23 +104,29 @@ def test_air_mass_is_conserved():
     assert rel <= 1e-6
 
 
-@pytest.mark.parametrize("name", ["arm.k", "valve.C", "bladder.V0", "friction.Fc", "arm.delay"])
-def test_gradient_matches_central_differences(name):
+GRAD_NAMES = ("arm.k", "valve.C", "bladder.V0", "friction.Fc", "arm.delay")
+
+
+def test_gradient_matches_central_differences():
+    """Reverse mode through the rollout against central differences, every parameter at once."""
     config = StepConfig(pwm="averaged")
     duties = jnp.asarray(constant_duties(60, [0.5, 0.25, 0.3, 0.35]))
     s0 = initial_state_jax(P, config, beta=HANGING)
     # The delay enters through a piecewise-linear interpolant of the Delta-p history, whose
     # derivative is one-sided at whole sub-steps (6 ms is one); test between grid points.
-    value = 0.00612 if name == "arm.delay" else P.as_dict()[name]
+    values = {n: (0.00612 if n == "arm.delay" else P.as_dict()[n]) for n in GRAD_NAMES}
 
     def cost(v):
-        x = rollout(P.replace(**{name: v}), s0, duties, config).x
+        x = rollout(P.replace(**v), s0, duties, config).x
         return jnp.mean(x[:, ALPHA] ** 2) + jnp.mean((x[:, P_A] / 1e5) ** 2)
 
-    grad = float(jax.jit(jax.grad(cost))(value))
-    h = 1e-4 * abs(value)
-    fd = (float(cost(value + h)) - float(cost(value - h))) / (2 * h)
-    assert grad == pytest.approx(fd, rel=1e-5)
+    grads = jax.jit(jax.grad(cost))(values)
+    forward = jax.jit(cost)
+    for name in GRAD_NAMES:
+        h = 1e-4 * abs(values[name])
+        up = float(forward({**values, name: values[name] + h}))
+        down = float(forward({**values, name: values[name] - h}))
+        assert float(grads[name]) == pytest.approx((up - down) / (2 * h), rel=1e-5), name
 
 
 def test_transport_delay_shifts_the_arm_response():

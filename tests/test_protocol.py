@@ -1,5 +1,7 @@
 """Bridge protocol (runtime.io.protocol) and the host-side UDP bridge (runtime.io.udp)."""
 
+import hashlib
+import hmac
 import logging
 import math
 import pickle
@@ -7,6 +9,7 @@ import random
 import socket
 import struct
 import time
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings
@@ -36,6 +39,7 @@ from runtime.io.protocol import (
 )
 from runtime.io.udp import UdpBridge
 
+ROOT = Path(__file__).resolve().parents[1]
 SECRET = bytes(range(1, 33))
 KEY = AuthKey(SECRET, source="test")
 CODEC = Codec(KEY)
@@ -69,6 +73,18 @@ def test_frame_lengths_match_the_documented_layout():
     assert struct.unpack_from("<Q", frame, 8)[0] == 1
     assert struct.unpack_from("<4d", frame, 24) == (0.5, 0.0, 0.25, 1.0)
     assert struct.unpack_from("<I", frame, 56)[0] == CommandFlags.ARM
+
+
+def test_known_answer_vector_of_the_spec():
+    """docs/protocol.md's vector, with the tag checked by hashlib's HMAC as the oracle."""
+    frame = CODEC.encode_command(
+        sequence=1, time_ns=1_000_000_000, duties=(0.5, 0.0, 0.25, 0.0), flags=CommandFlags.ARM
+    )
+    spec = (ROOT / "docs" / "protocol.md").read_text()
+    block = spec.split("Known-answer vector")[1].split("```")[1]
+    assert frame.hex() == "".join(block.split())
+    oracle = hmac.new(bytes(range(1, 33)), frame[:64], hashlib.sha256).digest()[:16]
+    assert frame[64:] == oracle
 
 
 def test_round_trip_command_and_sensor():
@@ -365,6 +381,8 @@ def test_port_in_use_is_a_config_error_naming_the_port():
     taken.close()
     with pytest.raises(ConfigError):
         UdpBridge(key=KEY, peer_port=70000)
+    with pytest.raises(ConfigError, match="port"):
+        UdpBridge(key=KEY, peer_port=9, port=-1)
 
 
 def test_bridge_never_raises_when_the_device_is_absent():

@@ -10,18 +10,22 @@ command: stage 1 at 40 ms, inlets (valves 1, 3) forced closed, exhausts keep the
 commanded duty while the bladder is above ambient; stage 2 at 100 ms, vent: exhausts
 (valves 2, 4) held open until the bladder is at ambient, then all closed. The device acts at
 tick (PWM period) boundaries, so a stage starts at the first tick at which the command age
-plus one period plus 1 ms reaches its threshold, i.e. at an age of 34-39 ms and 94-99 ms:
-the valves are in the stage's state no later than 40/100 ms after the last command as long
-as the tick is less than 1 ms late (lateness is in the summary). Stages latch (status
-LATCHED, ARM refused) until a VENT or CLOSED command.
+plus the time to the next tick plus 1 ms reaches its threshold (on schedule: an age of
+34-39 ms and 94-99 ms; when the emulator runs behind, the time to the next tick is the
+recent tick cost, so it acts earlier): the valves are in the stage's state no later than
+40/100 ms after the last command unless the process is descheduled for more than 1 ms
+beyond that expectation (each watchdog event records this ``overshoot_ms``). Stages latch
+(status LATCHED, ARM refused) until a VENT or CLOSED command.
 
 Integration: ``StepConfig(substeps=2, pwm="averaged")``, dt = 2.5 ms. Measured on the 2-core
 workbench machine: 20 sub-steps (the synthesis default) cost 28 ms per tick in numpy, 4 cost
-5.8 ms, 2 cost 2.9 ms (median; p99 3.0 ms), 1 costs 1.4 ms. Against 20 sub-steps over 1 s
-of full-open fills and random duties, 2 sub-steps stay within 0.3 kPa in the bladder
-pressures (the sensor noise is 0.2 kPa) and 2.2 mrad in alpha; 1 sub-step is off by 4 kPa and
-32 mrad. Two is the finest setting that leaves headroom in the 5 ms tick. The LuGre friction
-is rate-limited by dt, so the coarse step stays stable.
+5.8 ms, 2 cost 2.9 ms (median; p99 3.0 ms), 1 costs 1.4 ms; a whole emulator tick at 2
+sub-steps (plant, sensors, frame) 3.1 ms median, 3.6 ms p99 on an idle machine, 8 ms p99
+with both cores busy with other work (``--substeps 1`` halves the load). Against 20
+sub-steps over 1 s of full-open fills and random duties, 2 sub-steps stay within 0.3 kPa in
+the bladder pressures (the sensor noise is 0.2 kPa) and 2.2 mrad in alpha; 1 sub-step is off
+by 4 kPa and 32 mrad. Two is the finest setting that leaves headroom in the 5 ms tick. The
+LuGre friction is rate-limited by dt, so the coarse step stays stable.
 
 Faults (``--fault KIND:ARG@T``, T seconds after start): ``stuck-open:V`` valve V (1-4)
 stuck open; ``source:PA`` regulator failure, source at PA [Pa absolute]; ``nan:CH`` and
@@ -46,6 +50,7 @@ import numpy as np
 from runtime.cliutil import add_json_flag, print_json, run_main
 from runtime.errors import ConfigError
 from runtime.io.protocol import (
+    AuthKey,
     Codec,
     CommandFlags,
     CommandFrame,
@@ -57,7 +62,7 @@ from runtime.io.protocol import (
     load_key,
 )
 from runtime.io.udp import MAX_DATAGRAM, bind_udp, resolve_peer
-from runtime.physics.params import load_params
+from runtime.physics.params import PlantParams, load_params
 from runtime.physics.plant import (
     ALPHA,
     BETA,
@@ -131,12 +136,13 @@ def parse_fault(text: str) -> Fault:
     return Fault(kind, value, start)
 
 
-def watchdog_stage(age_ns: int) -> int:
+def watchdog_stage(age_ns: int, *, next_ns: int = PERIOD_NS) -> int:
     """0 (link ok), 1 (inlets closed) or 2 (vent) for a tick starting ``age_ns`` after the
-    last valid command. Valves change only at tick boundaries, so a stage starts one period
-    plus :data:`TICK_MARGIN_NS` early: it holds by its threshold even for the worst phase
-    of the command within the tick and a tick up to 1 ms late."""
-    lead = PERIOD_NS + TICK_MARGIN_NS
+    last valid command, when the next tick (the next chance to change a valve) starts
+    ``next_ns`` from now. A stage starts as soon as waiting for the next tick plus
+    :data:`TICK_MARGIN_NS` would reach its threshold, so it holds by the threshold even for
+    the worst phase of the command within the tick and a tick up to 1 ms late."""
+    lead = next_ns + TICK_MARGIN_NS
     if age_ns + lead >= VENT_TIMEOUT_NS:
         return 2
     return 1 if age_ns + lead >= INLET_TIMEOUT_NS else 0
@@ -165,13 +171,15 @@ class DeviceLogic:
         self.events: list[dict] = []
         self._start_ns = start_ns
         self._venting = False
+        self._expected_ns: int | None = None
 
-    def _event(self, now_ns: int, name: str) -> None:
+    def _event(self, now_ns: int, name: str, **extra) -> None:
         event = {
             "event": name,
             "t_s": (now_ns - self._start_ns) / 1e9,
             "device_ns": now_ns,
             "age_ms": (now_ns - self.last_arrival_ns) / 1e6,
+            **extra,
         }
         if self.last is not None:
             event["last_command_sequence"] = self.last.sequence
@@ -185,7 +193,9 @@ class DeviceLogic:
         self.last, self.last_arrival_ns = frame, now_ns
         if frame.flags is CommandFlags.ARM:
             self.arm_refused += self.latched
-        elif self.latched:
+            return
+        self.commanded_exhaust = (0.0, 0.0)
+        if self.latched:
             self.latched, self.stage = False, 0
             self._event(now_ns, "latch_cleared")
 
@@ -201,39 +211,46 @@ class DeviceLogic:
         )
         return duties
 
-    def step(self, now_ns: int, p_a: float, p_b: float) -> tuple[tuple[float, ...], DeviceStatus]:
+    def step(
+        self, now_ns: int, p_a: float, p_b: float, *, next_ns: int = PERIOD_NS
+    ) -> tuple[tuple[float, ...], DeviceStatus]:
         """Duties for the tick starting at ``now_ns`` and the status bits to report.
 
-        ``p_a``, ``p_b``: the device's own pressure readings [Pa] (NaN when a sensor fails).
+        ``p_a``, ``p_b``: the device's own pressure readings [Pa] (NaN when a sensor fails);
+        ``next_ns``: expected time to the next tick [ns] (longer than a period when the
+        emulator runs behind, so the watchdog acts earlier).
         """
         age = now_ns - self.last_arrival_ns
-        stage = watchdog_stage(age)
+        stage = watchdog_stage(age, next_ns=next_ns)
+        # how much later than the previous tick expected this one starts: beyond
+        # TICK_MARGIN_NS the process was descheduled and a stage may come late
+        overshoot = 0 if self._expected_ns is None else now_ns - self._expected_ns
+        self._expected_ns = now_ns + next_ns
         if stage > self.stage:
             self.stage, self.latched = stage, True
-            self._event(now_ns, "watchdog_vent" if stage == 2 else "watchdog_inlets_closed")
+            name = "watchdog_vent" if stage == 2 else "watchdog_inlets_closed"
+            self._event(now_ns, name, next_ms=next_ns / 1e6, overshoot_ms=overshoot / 1e6)
         status = DeviceStatus(0)
         if age < INLET_TIMEOUT_NS:
             status |= DeviceStatus.LINK_OK
         if self.latched:
             status |= DeviceStatus.LATCHED
+        status |= (DeviceStatus(0), DeviceStatus.WD_INLETS_CLOSED, DeviceStatus.WD_VENT)[self.stage]
         flags = None if self.last is None else self.last.flags
-        venting = self.stage == 2 or (not self.latched and flags is CommandFlags.VENT)
-        if self.stage == 2:
-            status |= DeviceStatus.WD_VENT
+        # a VENT command keeps venting through stage 1; stage 2 vents whatever was commanded
+        venting = self.stage == 2 or flags is CommandFlags.VENT
         if venting:
             duties = self._vent(p_a, p_b)
         else:
             self.exhaust_open = (False, False)
-            if self.stage == 1:
-                status |= DeviceStatus.WD_INLETS_CLOSED
+            duties = (0.0, 0.0, 0.0, 0.0)  # CLOSED, or power-up before any safe command
+            if flags is CommandFlags.ARM and self.stage == 1:
                 keep = [
                     d if math.isfinite(p) and p > self.p0 + self.open_margin else 0.0
                     for d, p in zip(self.commanded_exhaust, (p_a, p_b), strict=True)
                 ]
                 duties = (0.0, keep[0], 0.0, keep[1])
-            elif self.latched or flags is not CommandFlags.ARM:
-                duties = (0.0, 0.0, 0.0, 0.0)
-            else:
+            elif flags is CommandFlags.ARM and not self.latched:
                 duties = self.last.duties
                 self.commanded_exhaust = (duties[1], duties[3])
                 status |= DeviceStatus.ARMED
@@ -268,12 +285,12 @@ class Emulator:
     def __init__(
         self,
         *,
-        key,
+        key: AuthKey,
         port: int,
         peer_port: int,
         host: str = "127.0.0.1",
         peer_host: str = "127.0.0.1",
-        params=None,
+        params: PlantParams | None = None,
         substeps: int = 2,
         seed: int = 0,
         faults: tuple[Fault, ...] = (),
@@ -302,16 +319,18 @@ class Emulator:
             "sensors_sent": 0,
             "sensors_dropped": 0,
             "send_errors": 0,
+            "receive_errors": 0,
         }
         self.frozen: dict[str, float] = {}
-        self.peak = {"p_a": self.plant.x[P_A], "p_b": self.plant.x[P_B]}
+        self.peak = {"p_a": float(self.plant.x[P_A]), "p_b": float(self.plant.x[P_B])}
+        self.active_faults: set[Fault] = set()
         self.stop = False
 
-    def _fault_t(self, kind: str, t: float):
+    def _active(self, kind: str, t: float):
         return [f for f in self.faults if f.kind == kind and f.active(t)]
 
     def _command_dropped(self, t: float) -> bool:
-        for f in self._fault_t("blackout", t):
+        for f in self._active("blackout", t):
             if t < f.start + f.arg:
                 return True
         return self.drop_commands > 0.0 and self.rng.random() < self.drop_commands
@@ -332,7 +351,8 @@ class Emulator:
                 except (BlockingIOError, InterruptedError):
                     break
                 except OSError:
-                    continue
+                    self.stats["receive_errors"] += 1
+                    break
                 now = time.monotonic_ns()
                 if addr != self.peer:
                     self.receiver.count(Reject.FOREIGN_PEER)
@@ -343,8 +363,16 @@ class Emulator:
                     if not isinstance(frame, Reject):
                         device.on_command(frame, now)
 
-    def _measure(self, t: float) -> dict[str, float]:
-        params, x = self.params, self.plant.x
+    def _plant_params(self, t: float) -> PlantParams:
+        """The plant as the active faults make it (a failed regulator changes p_src)."""
+        params = self.params
+        for f in self._active("source", t):
+            params = params.replace(**{"supply.p_src": f.arg})
+        return params
+
+    def _measure(self, t: float, params: PlantParams) -> dict[str, float]:
+        """One sensor sample [Pa, K, rad] with noise, mocap latency and sensor faults."""
+        x = self.plant.x
         noise = self.rng.standard_normal(6)
         p = pressure_measurement(params, x, noise[:3], xp=np)
         mocap = mocap_measurement(params, self.mocap[0], noise[3:5], xp=np)
@@ -352,9 +380,9 @@ class Emulator:
             zip(CHANNELS, (*p, params.gas.T + TEMPERATURE_SIGMA * noise[5], *mocap), strict=True)
         )
         values = {k: float(v) for k, v in values.items()}
-        for f in self._fault_t("stuck", t):
+        for f in self._active("stuck", t):
             values[f.arg] = self.frozen.setdefault(f.arg, values[f.arg])
-        for f in self._fault_t("nan", t):
+        for f in self._active("nan", t):
             values[f.arg] = math.nan
         return values
 
@@ -373,52 +401,54 @@ class Emulator:
         else:
             self.stats["sensors_sent"] += 1
 
+    def _tick(self, device: DeviceLogic, now: int, t: float, next_ns: int) -> tuple:
+        """One PWM period: sample, decide, report, integrate. Returns the device's duties."""
+        for f in self.faults:
+            if f.active(t) and f not in self.active_faults:
+                self.active_faults.add(f)
+                device.events.append(
+                    {"event": f"fault_{f.kind}", "arg": f.arg, "t_s": t, "device_ns": now}
+                )
+        params = self._plant_params(t)
+        values = self._measure(t, params)
+        duties, status = device.step(now, values["p_a"], values["p_b"], next_ns=next_ns)
+        status |= DeviceStatus.EMULATED
+        if self.active_faults:
+            status |= DeviceStatus.FAULT_INJECTED
+        self._send(now, values, 0 if device.last is None else device.last.sequence, status)
+        applied = np.array(duties, dtype=float)
+        for f in self._active("stuck-open", t):
+            applied[f.arg - 1] = 1.0
+        self.plant = advance_tick_unrolled(params, self.plant, applied, self.config, xp=np)
+        self.mocap.append(self.plant.x.copy())
+        for name, i in (("p_a", P_A), ("p_b", P_B)):
+            self.peak[name] = max(self.peak[name], float(self.plant.x[i]))
+        return duties
+
     def run(self, duration: float) -> dict:
         """Run for ``duration`` seconds (0: until :attr:`stop` is set); the JSON summary."""
         start = time.monotonic_ns()
         device = DeviceLogic(start_ns=start, p0=self.params.gas.p0)
-        deadline, ticks, resyncs = start, 0, 0
+        deadline, resyncs = start, 0
         costs, lateness = [], []
         duties = (0.0, 0.0, 0.0, 0.0)
-        active_faults: set[Fault] = set()
         while not self.stop and (duration <= 0.0 or deadline - start < duration * 1e9):
             self._receive_until(deadline, device, start)
             now = time.monotonic_ns()
             lateness.append(now - deadline)
-            t = (now - start) / 1e9
-            for f in self.faults:
-                if f.active(t) and f not in active_faults:
-                    active_faults.add(f)
-                    device.events.append(
-                        {"event": f"fault_{f.kind}", "arg": f.arg, "t_s": t, "device_ns": now}
-                    )
-            values = self._measure(t)
-            duties, status = device.step(now, values["p_a"], values["p_b"])
-            status |= DeviceStatus.EMULATED
-            if active_faults:
-                status |= DeviceStatus.FAULT_INJECTED
-            ack = 0 if device.last is None else device.last.sequence
-            self._send(now, values, ack, status)
-            applied = np.array(duties, dtype=float)
-            for f in self._fault_t("stuck-open", t):
-                applied[f.arg - 1] = 1.0
-            params = self.params
-            for f in self._fault_t("source", t):
-                params = params.replace(**{"supply.p_src": f.arg})
-            self.plant = advance_tick_unrolled(params, self.plant, applied, self.config, xp=np)
-            self.mocap.append(self.plant.x.copy())
-            self.peak = {
-                k: max(self.peak[k], float(self.plant.x[i]))
-                for k, i in (("p_a", P_A), ("p_b", P_B))
-            }
-            ticks += 1
+            # the next chance to change a valve: the next deadline, or later when behind
+            next_ns = max(deadline + PERIOD_NS - now, max(costs[-8:], default=0))
+            duties = self._tick(device, now, (now - start) / 1e9, next_ns)
             costs.append(time.monotonic_ns() - now)
             deadline += PERIOD_NS
             if time.monotonic_ns() - deadline > MAX_LAG_NS:
                 deadline, resyncs = time.monotonic_ns(), resyncs + 1
+        return self._summary(device, start, costs, lateness, resyncs, duties)
+
+    def _summary(self, device, start, costs, lateness, resyncs, duties) -> dict:
         x = self.plant.x
         return {
-            "ticks": ticks,
+            "ticks": len(costs),
             "duration_s": (time.monotonic_ns() - start) / 1e9,
             "tick_rate_hz": TICK_RATE,
             "substeps": self.config.substeps,
@@ -430,6 +460,7 @@ class Emulator:
                 "accepted": self.receiver.accepted,
                 "rejected": self.receiver.counts(),
                 "dropped_injected": self.stats["commands_dropped"],
+                "receive_errors": self.stats["receive_errors"],
                 "arm_refused": device.arm_refused,
                 "max_gap_ms": device.max_gap_ns / 1e6,
             },
@@ -443,7 +474,7 @@ class Emulator:
                 "vent_timeout_ms": VENT_TIMEOUT_NS / 1e6,
                 "events": device.events,
             },
-            "peak_pa": self.peak,
+            "peak_pa": dict(self.peak),
             "final": {
                 "p_a": float(x[P_A]),
                 "p_b": float(x[P_B]),

@@ -34,8 +34,11 @@ def bind_udp(host: str, port: int) -> socket.socket:
     """A non-blocking UDP socket bound to ``(host, port)``; port 0 picks a free one.
 
     Raises:
-        ConfigError: naming the port when it is in use or the address cannot be bound.
+        ConfigError: naming the port when it is out of range, in use, or the address
+            cannot be bound.
     """
+    if isinstance(port, bool) or not isinstance(port, int) or not 0 <= port <= 65535:
+        raise ConfigError("port", f"must be an integer in 0..65535, got {port!r}")
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.bind((host, port))

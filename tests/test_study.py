@@ -1,0 +1,78 @@
+"""Studies: validation before simulation, the differentiable Riccati solver, `synthesize run`."""
+
+import json
+from pathlib import Path
+
+import control
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from runtime import artifact
+from runtime.tables import read_parquet
+from synthesis.cli import main
+from synthesis.lqg import design
+from synthesis.tune import dlqr_gain
+
+PAPER = Path(__file__).resolve().parents[1] / "studies" / "paper.toml"
+
+
+def edited_study(tmp_path, old, new):
+    text = PAPER.read_text()
+    assert old in text, old
+    path = tmp_path / "study.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ('design = "lqg-paper"', 'design = "pid"', "candidate[0].design"),
+        ('minimize = "alpha_p2p_deg"', 'minimize = "happiness"', "selection.minimize"),
+        ('"arm.k" = 0.2', '"arm.kk" = 0.2', "scenarios.uncertainty.arm.kk"),
+        ("jitter_bar = [0.0, 0.02, 0.04, 0.08]", "jitter_bar = []", "sweep[0].jitter_bar"),
+        ('base = "aware-lqg"', 'base = "nobody"', "sweep[0].base"),
+        ('baseline = "paper-lqg-jitter"', 'baseline = "ghost"', "selection.baseline"),
+        ("require = { balanced_rate", "require = { joy", "selection.require.joy"),
+    ],
+)
+def test_bad_study_exits_2_before_any_simulation(tmp_path, capsys, old, new, key):
+    out = tmp_path / "out"
+    assert main(["run", str(edited_study(tmp_path, old, new)), "--out", str(out)]) == 2
+    assert key in capsys.readouterr().err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.toml"]
+
+
+@pytest.mark.parametrize("name", ["lqg-paper", "lqg-aware"])
+def test_jax_riccati_gain_matches_python_control(name):
+    """The doubling DARE solver used in tuning against control.dlqr, to 1e-8."""
+    result = design(name)
+    law = result.law
+    n = law.A_d.shape[0]
+    q = np.diag([20.0, 0.5, 100.0, 0.5] + ([0.1] + [0.0] * (n - 5) if n > 4 else [])) * law.dt
+    r = np.array([[10.0]]) * law.dt
+    k_ref, _, _ = control.dlqr(law.A_d, law.B_d, q, r)
+    k = np.asarray(dlqr_gain(jnp.asarray(law.A_d), jnp.asarray(law.B_d), jnp.asarray(q), jnp.asarray(r)))
+    assert np.max(np.abs(k - k_ref)) <= 1e-8 * np.max(np.abs(k_ref))
+    assert np.max(np.abs(k - law.K)) <= 1e-8 * np.max(np.abs(k_ref))
+
+
+@pytest.mark.slow
+def test_quick_study_runs_end_to_end(tmp_path, capsys):
+    out = tmp_path / "out"
+    code = main(["run", str(PAPER), "--out", str(out), "--quick", "--json"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == (0 if summary["chosen"] else 3)
+    names = [c["name"] for c in summary["candidates"]]
+    assert "paper-lqg-jitter" in names and len(names) == len(set(names))
+    for name in ("report.html", "metrics.parquet", "traces.png", "pareto.png", "bode.png"):
+        assert (out / name).is_file(), name
+    assert "data:image/png;base64," in (out / "report.html").read_text()  # self-contained
+    table = read_parquet(out / "metrics.parquet")
+    assert set(table["set"]) == {"train", "heldout"}
+    if summary["chosen"]:
+        controller = artifact.load(out / "controller")
+        assert controller.name == summary["chosen"]
+        assert summary["replay_max_abs_dbeta_rad"] <= 1e-6
