@@ -49,7 +49,7 @@ PRESSURE_RANGES = {
 }
 # supervisor limits every artifact must carry, with their admissible ranges (SI units)
 LIMIT_RANGES = {
-    "p_trip": (1e5, 6.5e5),
+    "p_trip": (1.02e5, 5.5e5),  # below the 4.5 bar (gauge) bladder rating, paper Sec. II
     "alpha_max": (0.0, 1.6),
     "beta_max": (0.0, 1.6),
     "u_max": (0.0, 10.0),

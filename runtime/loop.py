@@ -1,15 +1,19 @@
-"""The runtime loop against the in-process simulated plant (numpy): 200 Hz / 50 Hz.
+"""The runtime loop: 200 Hz inner loop, 50 Hz outer loop, supervisor first, every tick.
 
-Each 200 Hz tick reads the sensors, runs the pressure loop and jitter, writes four duties
-and advances the plant by one PWM period; every ``outer_every``-th tick the outer law
-runs first on the motion-capture measurement, and its input is applied
-``compute_delay_ticks`` ticks later. The order of operations, the measurement model and
-the noise rows are those of ``synthesis.closed_loop`` so that a lockstep run reproduces
-synthesis's jax evaluation of the same seed.
+Each 200 Hz tick reads the sensors, runs the supervisor, then the pressure loop and jitter
+on the measured pressures and angle, and writes four duties; every ``outer_every``-th tick
+the outer law runs first on the motion-capture measurement, and its input is applied
+``compute_delay_ticks`` ticks later. The duties reach the valves only through the
+supervisor (:func:`runtime.supervisor.select_duties`): safe duties when it is not armed.
 
-Pacing: ``lockstep`` runs as fast as possible (deterministic); ``realtime`` paces each
-tick to an absolute deadline (sleep, then spin the last stretch); an overrun is counted
-and its missed deadlines are skipped, never caught up in a burst.
+Plants: :class:`SimPlant` (in-process numpy plant, the default) and :class:`UdpPlant`
+(a bridge to hardware or to the plant emulator). With the simulated plant the order of
+operations, the measurement model and the noise rows are those of
+``synthesis.closed_loop``, so a lockstep run reproduces synthesis's jax evaluation.
+
+Pacing: ``lockstep`` runs as fast as possible (simulated plant only); ``realtime`` paces
+each tick to an absolute deadline (sleep, then spin the last stretch); an overrun is
+counted and its missed deadlines are skipped, never caught up in a burst.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime import supervisor as sv
 from runtime.artifact import Controller
 from runtime.control.lqg import lqg_init, lqg_update
 from runtime.control.pressure import pressure_init, pressure_update
@@ -38,11 +43,12 @@ from runtime.physics.plant import (
 )
 
 SPIN_S = 1.5e-3  # sleep until this long before a deadline, then spin (DESIGN.md measurements)
+LATE_S = 0.5e-3  # a tick starting later than this after its deadline counts as late
 
 
 @dataclass(frozen=True)
 class RunOptions:
-    """duration [s]; beta0 [rad] initial pendulum deflection; realtime pacing or lockstep."""
+    """duration [s]; beta0 [rad] initial pendulum deflection (simulated plant); pacing."""
 
     duration: float = 10.0
     beta0: float = float(np.radians(5.0))
@@ -54,96 +60,65 @@ def noise_rows(seed: int, n_ticks: int) -> np.ndarray:
     return np.random.default_rng(seed).standard_normal((n_ticks, 5))
 
 
-def _measure(plant: PlantParams, x_now, x_prev, nz, latency_ticks: float):
-    w = min(max(latency_ticks, 0.0), 1.0)
-    seen = x_now + w * (x_prev - x_now)
-    return (
-        mocap_measurement(plant, seen, nz[0:2], xp=np),
-        pressure_measurement(plant, x_now, nz[2:5], xp=np),
-    )
+class SimPlant:
+    """The numpy plant with the sensor model of ``synthesis.closed_loop``.
 
-
-def _outer_input(controller: Controller, state, mocap, p_filt):
-    law = controller.law
-    y_phys = np.array([mocap[0], mocap[1], p_filt[0] - p_filt[1]])
-    p = law.C.shape[0]
-    state, u = lqg_update(law, state, y_phys[:p] / law.y_scale, xp=np)
-    return state, float(u[0])
-
-
-def run_simulated(
-    controller: Controller,
-    plant: PlantParams,
-    step: StepConfig,
-    noise: np.ndarray,
-    *,
-    options: RunOptions,
-    kicks: np.ndarray | None = None,
-    on_tick=None,
-) -> tuple[dict[str, np.ndarray], dict]:
-    """Run the controller against the numpy plant; return (per-tick columns, summary).
-
-    Args:
-        noise: (n_ticks, 5) standard normals, see :func:`noise_rows`.
-        kicks: (n_ticks,) pendulum-rate kicks [rad/s] (manual disturbances), or None.
-        on_tick: optional callback ``f(k, record: dict)`` (telemetry, status line).
+    Motion capture sees the state through its latency (interpolated between tick states),
+    pressure sensors see the current state; noise row ``k`` serves tick ``k``.
     """
-    n_ticks = noise.shape[0]
-    every, delay = controller.outer_every, controller.compute_delay_ticks
-    latency = plant.sensors.mocap_latency * step.tick_rate
-    kicks = np.zeros(n_ticks) if kicks is None else kicks
-    ps = initial_state(plant, step, xp=np, beta=options.beta0)
-    x_prev = ps.x
-    mocap, p_meas = _measure(plant, ps.x, x_prev, noise[0], latency)
-    pls = pressure_init(controller.pressure, p_meas, mocap[0], xp=np)
-    ocs = lqg_init(controller.law, xp=np)
-    u_old = u_new = 0.0
-    cols = {
-        k: np.zeros(n_ticks)
-        for k in ("t", "alpha", "beta", "p_a", "p_b", "u", "late_s", "compute_s")
-    }
-    duties = np.zeros((n_ticks, 4))
-    p_des = np.zeros((n_ticks, 2))
-    period = 1.0 / step.tick_rate
-    start = time.perf_counter()
-    late = 0
-    for k in range(n_ticks):
-        if options.realtime:
-            deadline = start + k * period
-            lag = _wait_until(deadline)
-            if lag > period:  # overrun: skip the missed deadlines, do not catch up
-                start += (lag // period) * period
-            cols["late_s"][k] = max(lag, 0.0)
-            late += lag > 0.5e-3
-        t0 = time.perf_counter()
-        i = k % every
-        if i == 0:
-            mocap, _ = _measure(plant, ps.x, x_prev, noise[k], latency)
-            ocs, u_new_k = _outer_input(controller, ocs, mocap, pls.p_filt)
-            u_old, u_new = u_new, u_new_k
-        u = u_old if i < delay else u_new
-        mocap, p_meas = _measure(plant, ps.x, x_prev, noise[k], latency)
-        pls, out = pressure_update(controller.pressure, pls, p_meas, mocap[0], u, xp=np)
-        x = ps.x.copy()
-        x[BETA_RATE] += kicks[k]
-        x_prev = ps.x
-        ps = advance_tick_unrolled(
-            plant, PlantState(x, ps.dp_history, ps.duty_prev), out.duty, step, xp=np
-        )
-        cols["compute_s"][k] = time.perf_counter() - t0
-        cols["t"][k] = (k + 1) * period
-        cols["alpha"][k], cols["beta"][k] = ps.x[ALPHA], ps.x[BETA]
-        cols["p_a"][k], cols["p_b"][k] = ps.x[P_A], ps.x[P_B]
-        cols["u"][k] = float(out.u_total)
-        duties[k], p_des[k] = out.duty, out.p_des
-        if on_tick is not None:
-            on_tick(k, {name: col[k] for name, col in cols.items()})
-        if not np.all(np.isfinite(ps.x)):
-            break
-    for j in range(4):
-        cols[f"duty_{j + 1}"] = duties[:, j]
-    cols["p_a_des"], cols["p_b_des"] = p_des[:, 0], p_des[:, 1]
-    return cols, summarize(cols, late_ticks=late, n_ticks=n_ticks)
+
+    def __init__(self, plant: PlantParams, step: StepConfig, noise, *, beta0: float, kicks=None):
+        self.plant, self.step, self.noise = plant, step, noise
+        self.kicks = np.zeros(noise.shape[0]) if kicks is None else kicks
+        self.state = initial_state(plant, step, xp=np, beta=beta0)
+        self.x_prev = self.state.x
+        self.latency = min(max(plant.sensors.mocap_latency * step.tick_rate, 0.0), 1.0)
+
+    def sample(self, k: int) -> sv.SensorValues:
+        x, nz = self.state.x, self.noise[k]
+        seen = x + self.latency * (self.x_prev - x)
+        mocap = mocap_measurement(self.plant, seen, nz[0:2], xp=np)
+        p = pressure_measurement(self.plant, x, nz[2:5], xp=np)
+        return sv.SensorValues(
+            p_src=float(p[0]), p_a=float(p[1]), p_b=float(p[2]), temperature=self.plant.gas.T,
+            alpha=float(mocap[0]), beta=float(mocap[1]),
+        )  # fmt: skip
+
+    def apply(self, k: int, duty, mode: sv.Mode) -> None:
+        x = self.state.x.copy()
+        x[BETA_RATE] += self.kicks[k]
+        self.x_prev = self.state.x
+        kicked = PlantState(x, self.state.dp_history, self.state.duty_prev)
+        self.state = advance_tick_unrolled(self.plant, kicked, np.asarray(duty), self.step, xp=np)
+
+    def truth(self) -> dict[str, float]:
+        x = self.state.x
+        return {"alpha": x[ALPHA], "beta": x[BETA], "p_a": x[P_A], "p_b": x[P_B]}
+
+
+class UdpPlant:
+    """A valve/sensor bridge over UDP (``runtime.io.udp.UdpBridge``)."""
+
+    def __init__(self, bridge):
+        self.bridge = bridge
+        self.invalid = 0
+        self.latched = False
+
+    def sample(self, k: int):
+        poll = self.bridge.poll()
+        self.invalid = poll.invalid
+        if poll.frame is None:
+            return None
+        from runtime.io.protocol import DeviceStatus
+
+        self.latched = bool(poll.frame.status & DeviceStatus.LATCHED)
+        return poll.frame
+
+    def apply(self, k: int, duty, mode: sv.Mode) -> None:
+        self.bridge.send_command(tuple(float(d) for d in duty), sv.command_flags(mode))
+
+    def truth(self) -> dict[str, float]:
+        return {}
 
 
 def _wait_until(deadline: float) -> float:
@@ -156,18 +131,150 @@ def _wait_until(deadline: float) -> float:
     return time.perf_counter() - deadline
 
 
-def summarize(cols: dict[str, np.ndarray], *, late_ticks: int, n_ticks: int) -> dict:
-    """Balance and limit-cycle figures of a run (second half taken as steady state)."""
-    beta, alpha = cols["beta"], cols["alpha"]
+def supervisor_config(controller: Controller, plant_p0: float) -> sv.SupervisorConfig:
+    """Supervisor limits from the artifact (pressure trip, working range, recovery angle)."""
+    lim = controller.limits
+    return sv.SupervisorConfig(
+        p0=plant_p0, p_max=lim["p_trip"], alpha_max=lim["alpha_max"], beta_max=lim["beta_max"]
+    )
+
+
+def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: float, telemetry=None,
+        on_tick=None) -> tuple[dict[str, np.ndarray], dict]:  # fmt: skip
+    """Run ``controller`` against ``plant`` (SimPlant or UdpPlant) for ``n_ticks`` ticks.
+
+    Returns per-tick columns (measured and, for the simulated plant, true angles and
+    pressures; duties; set points; timing; mode) and a summary. ``telemetry`` is an
+    optional ``runtime.telemetry.TelemetryWriter``; ``on_tick(k, record)`` a callback.
+    """
+    law, every, delay = controller.law, controller.outer_every, controller.compute_delay_ticks
+    cfg = supervisor_config(controller, p0)
+    sup = sv.init(cfg)
+    first = None
+    for _ in range(200):  # wait up to ~1 s for the first sensor sample before arming
+        first = plant.sample(0)
+        if first is not None:
+            break
+        time.sleep(0.005)
+    if first is None:
+        raise sv.SafetyError("no sensor sample arrived: refusing to arm")
+    sup = sv.update(cfg, sup, sv.SupervisorInput(tick=0, sensors=first))
+    sup = sv.rearm(cfg, sup, tick=0)
+    pls = pressure_init(controller.pressure, np.array([first.p_src, first.p_a, first.p_b]), first.alpha, xp=np)
+    ocs = lqg_init(law, xp=np)
+    u_old = u_new = 0.0
+    prev_duty = (0.0, 0.0, 0.0, 0.0)
+    names = ("t", "alpha", "beta", "p_a", "p_b", "alpha_true", "beta_true", "p_a_true", "p_b_true",
+             "u", "late_s", "compute_s", "p_a_des", "p_b_des")  # fmt: skip
+    cols = {k: np.full(n_ticks, np.nan) for k in names}
+    duties = np.zeros((n_ticks, 4))
+    modes: list[str] = []
+    period = 1.0 / controller.inner_hz
+    start = time.perf_counter()
+    late = overrun_streak = max_outer_miss_streak = 0
+    overrun = safe_entered = False
+    trips: list[str] = []
+    last_sample = first
+    for k in range(n_ticks):
+        if realtime:
+            lag = _wait_until(start + k * period)
+            overrun = lag > LATE_S
+            if lag > period:  # overrun: skip the missed deadlines, do not catch up
+                start += (lag // period) * period
+            cols["late_s"][k] = max(lag, 0.0)
+            late += overrun
+        t0 = time.perf_counter()
+        sample = plant.sample(k)
+        sup = sv.update(cfg, sup, sv.SupervisorInput(
+            tick=k, sensors=sample, duties=prev_duty, overrun=overrun,
+            estimator_norm=float(np.linalg.norm(ocs.x_hat)),
+            sensor_invalid=getattr(plant, "invalid", 0) > 0, device_latched=getattr(plant, "latched", False),
+        ))  # fmt: skip
+        if sample is not None:
+            last_sample = sample
+        s = last_sample
+        if k % every == 0:
+            if realtime and overrun and k > 0:
+                overrun_streak += 1
+                max_outer_miss_streak = max(max_outer_miss_streak, overrun_streak)
+            else:
+                overrun_streak = 0
+            y_phys = np.array([s.alpha, s.beta, pls.p_filt[0] - pls.p_filt[1]])
+            ocs, u_k = lqg_update(law, ocs, y_phys[: law.C.shape[0]] / law.y_scale, xp=np)
+            u_old, u_new = u_new, float(u_k[0])
+        u = u_old if k % every < delay else u_new
+        pls, out = pressure_update(
+            controller.pressure, pls, np.array([s.p_src, s.p_a, s.p_b]), s.alpha, u, xp=np
+        )
+        duty = sv.select_duties(sup, controller=tuple(float(d) for d in out.duty), previous=prev_duty)
+        plant.apply(k, duty, sup.mode)
+        prev_duty = duty
+        if sup.mode in sv.SAFE_MODES and not safe_entered and sup.mode is not sv.Mode.CLOSED:
+            safe_entered = True
+        if sup.mode is sv.Mode.TRIPPED and (not trips or trips[-1] != sup.reason.value):
+            trips.append(sup.reason.value)
+        cols["compute_s"][k] = time.perf_counter() - t0
+        cols["t"][k] = (k + 1) * period
+        cols["alpha"][k], cols["beta"][k], cols["p_a"][k], cols["p_b"][k] = s.alpha, s.beta, s.p_a, s.p_b
+        for name, value in plant.truth().items():
+            cols[f"{name}_true"][k] = value
+        cols["u"][k] = float(out.u_total)
+        cols["p_a_des"][k], cols["p_b_des"][k] = out.p_des
+        duties[k] = duty
+        modes.append(sup.mode.value)
+        if telemetry is not None:
+            telemetry.log_tick(
+                tick=k, t=cols["t"][k], fresh=sample is not None, p_src=s.p_src, p_a=s.p_a, p_b=s.p_b,
+                temperature=s.temperature, alpha=s.alpha, beta=s.beta, p_a_des=out.p_des[0],
+                p_b_des=out.p_des[1], u=cols["u"][k], x_hat=np.asarray(ocs.x_hat), duties=np.asarray(duty),
+                mode=sup.mode.value, reason=sup.reason.value if sup.reason else None,
+                lateness_us=cols["late_s"][k] * 1e6 if realtime else 0.0,
+                compute_us=cols["compute_s"][k] * 1e6, overrun=bool(overrun),
+            )  # fmt: skip
+        if on_tick is not None:
+            on_tick(k, {"t": cols["t"][k], "alpha": s.alpha, "beta": s.beta, "p_a": s.p_a, "p_b": s.p_b,
+                        "late_s": cols["late_s"][k], "mode": sup.mode.value, "late_ticks": late})
+    for j in range(4):
+        cols[f"duty_{j + 1}"] = duties[:, j]
+    summary = summarize(cols, late_ticks=late, n_ticks=n_ticks, every=every)
+    summary.update({"safe_state_entered": safe_entered, "trips": trips, "final_mode": sup.mode.value,
+                    "max_consecutive_outer_overruns": max_outer_miss_streak})
+    return cols, summary
+
+
+def summarize(cols: dict[str, np.ndarray], *, late_ticks: int, n_ticks: int, every: int) -> dict:
+    """Balance and limit-cycle figures of a run (second half taken as steady state).
+
+    Angles are the true ones for the simulated plant, the measured ones otherwise.
+    """
+    beta = cols["beta_true"] if np.all(np.isfinite(cols["beta_true"])) else cols["beta"]
+    alpha = cols["alpha_true"] if np.all(np.isfinite(cols["alpha_true"])) else cols["alpha"]
     finite = bool(np.all(np.isfinite(beta)))
     balanced = finite and bool(np.max(np.abs(beta)) < np.pi / 2)
     half = slice(n_ticks // 2, None)
+    compute = cols["compute_s"]
+    outer = compute[::every]
+    inner = np.delete(compute, np.arange(0, n_ticks, every))
+    late = cols["late_s"][np.isfinite(cols["late_s"])]
     return {
         "balanced": balanced,
         "alpha_p2p_deg": float(np.degrees(np.ptp(alpha[half]))) if finite else None,
         "beta_rms_deg": float(np.degrees(np.sqrt(np.mean(beta[half] ** 2)))) if finite else None,
         "ticks": n_ticks,
         "late_ticks": int(late_ticks),
-        "safe_state_entered": not finite,
-        "compute_p99_us": float(np.percentile(cols["compute_s"], 99) * 1e6),
+        "lateness_p50_us": float(np.percentile(late, 50) * 1e6) if late.size else None,
+        "lateness_p99_us": float(np.percentile(late, 99) * 1e6) if late.size else None,
+        "lateness_max_us": float(np.max(late) * 1e6) if late.size else None,
+        "compute_p99_us_outer_ticks": float(np.percentile(outer, 99) * 1e6),
+        "compute_p99_us_inner_ticks": float(np.percentile(inner, 99) * 1e6) if inner.size else None,
     }
+
+
+def run_simulated(
+    controller: Controller, plant: PlantParams, step: StepConfig, noise: np.ndarray, *,
+    options: RunOptions, kicks: np.ndarray | None = None, telemetry=None, on_tick=None,
+) -> tuple[dict[str, np.ndarray], dict]:  # fmt: skip
+    """Run against the in-process numpy plant (see :class:`SimPlant`)."""
+    sim = SimPlant(plant, step, noise, beta0=options.beta0, kicks=kicks)
+    return run(controller, sim, n_ticks=noise.shape[0], realtime=options.realtime,
+               p0=plant.gas.p0, telemetry=telemetry, on_tick=on_tick)  # fmt: skip

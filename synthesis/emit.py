@@ -72,7 +72,7 @@ def replay(
     )
     beta_jax = np.asarray(sim(lqg_outer(controller.law)).x)[:, BETA]
     cols, summary = run_simulated(controller, plant, step, noise, options=options)
-    beta_np = cols["beta"]
+    beta_np = cols["beta_true"]
     return Replay(beta_jax, beta_np, float(np.max(np.abs(beta_jax - beta_np))), summary)
 
 
@@ -98,8 +98,8 @@ def emit(
     known_y = 0.01 * rng.standard_normal((20, law.C.shape[0]))
     limits = {
         "p_trip": 4.0e5 + plant.gas.p0,
-        "alpha_max": plant.arm.alpha_stop,
-        "beta_max": float(np.radians(30.0)),
+        "alpha_max": float(np.radians(50.0)),  # working range inside the +-55 deg end stops
+        "beta_max": float(np.radians(30.0)),  # beyond recovery for these controllers
         "u_max": float(np.max(law.u_max)),
     }
     meta = {

@@ -301,7 +301,9 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
     extra = set(data) - {"study", "scenarios", "candidate", "sweep", "tuning", "selection"}
     if extra:
         raise ConfigError(sorted(extra)[0], "unknown table")
-    st = _table(data, "study", {"name", "params", "duration", "substeps", "pwm", "seed"})
+    st = _table(data, "study", {"kind", "name", "params", "duration", "substeps", "pwm", "seed"})
+    if st.get("kind", "compare") != "compare":
+        raise ConfigError("study.kind", f"{st.get('kind')!r}: expected 'compare' or 'figure'")
     params_ref = st.get("params", "reference")
     if not isinstance(params_ref, str):
         raise ConfigError("study.params", "expected 'reference' or a parameter file path")
@@ -375,12 +377,17 @@ def shrink(study: Study) -> Study:
     return dataclasses.replace(study, scenarios=sc, candidates=tuple(keep), tuning=tuning)
 
 
-def load_study(path: str | Path, *, quick: bool = False) -> Study:
+def read_toml(path: str | Path) -> dict:
+    """Parse a study file; a missing or malformed file is a ConfigError naming it."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(str(path), "study file not found")
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from None
-    return study_from_mapping(data, base_dir=path.parent, quick=quick)
+
+
+def load_study(path: str | Path, *, quick: bool = False) -> Study:
+    """Read and validate a comparison study (``[study] kind = "compare"``, the default)."""
+    return study_from_mapping(read_toml(path), base_dir=Path(path).parent, quick=quick)

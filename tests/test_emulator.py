@@ -326,6 +326,7 @@ def _retry(attempt):
             {k: summary[k] for k in ("tick_cost_ms", "lateness_ms")}
             | {"max_command_gap_ms": summary["commands"]["max_gap_ms"]}
         )
+        print(f"not real time, repeating: {diagnostics[-1]}")
     pytest.fail(f"the link did not keep 200 Hz in {ATTEMPTS} attempts: {diagnostics}")
 
 

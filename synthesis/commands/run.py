@@ -27,6 +27,30 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
+    from synthesis.study import read_toml
+
+    data = read_toml(args.study)
+    if data.get("study", {}).get("kind", "compare") == "figure":
+        return _run_figure(args, data)
+    return _run_comparison(args)
+
+
+def _run_figure(args, data) -> int:
+    from synthesis.figures import prepare, run_figure
+
+    module, name, settings, seed = prepare(data)
+    if args.quick and hasattr(module, "quick"):
+        settings = module.quick(settings)
+    with staged_output(args.out) as stage:
+        summary = run_figure(module, name, settings, seed=seed if args.seed is None else args.seed, out=stage)
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"{name}: computed in {summary['compute_s']:.1f} s -> {args.out}/{name}.png")
+    return 0
+
+
+def _run_comparison(args) -> int:
     from synthesis.run import run_study
     from synthesis.study import METRICS, load_study
 
