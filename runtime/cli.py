@@ -1,11 +1,17 @@
 """The ``deploy`` command: run an emitted controller artifact.
 
-    deploy ARTIFACT_DIR [--plant sim] [--duration S] [--lockstep | --realtime] [--seed N] [--json]
+    deploy ARTIFACT_DIR [--plant sim|udp] [--duration S] [--lockstep | --realtime]
+                        [--log FILE.mcap] [--seed N] [--json]
+    deploy emulate --port P --peer-port Q (--key-file F | --key-env V) [...]
+    deploy inspect FILE.mcap --out DIR [--json]
+    deploy bench [--duration S] [--json]
 
-Default: the in-process simulated plant (numpy), paced in real time with a one-line live
-status on a terminal. ``--lockstep`` runs as fast as possible and deterministically.
-Exit codes: 0 done (balanced or not, see the summary), 2 bad input (unreadable or invalid
-artifact, unknown plant kind), 1 internal error.
+Default: the in-process simulated plant (numpy), paced in real time, with a one-line live
+status on a terminal. ``--lockstep`` runs as fast as possible and deterministically
+(simulated plant only). ``--plant udp`` talks to a valve/sensor bridge (or to
+``deploy emulate``) with the protocol of docs/protocol.md.
+Exit codes: 0 done (see the summary for balance and trips), 2 bad input (unreadable or
+invalid artifact, unknown plant kind, unreadable key, port in use), 1 internal error.
 """
 
 from __future__ import annotations
@@ -18,32 +24,32 @@ from pathlib import Path
 from runtime.cliutil import add_json_flag, print_json, run_main
 from runtime.errors import ConfigError
 
-PLANTS = ("sim",)
+PLANTS = ("sim", "udp")
+SUBCOMMANDS = ("emulate", "inspect", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument(
-        "artifact", type=Path, help="controller artifact directory (controller.json + .npz)"
-    )
+    p = argparse.ArgumentParser(prog="deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("artifact", type=Path, help="controller artifact directory (controller.json + .npz)")
     p.add_argument("--plant", default="sim", help=f"plant interface: {', '.join(PLANTS)}")
     p.add_argument("--duration", type=float, default=10.0, help="run time [s]")
     pacing = p.add_mutually_exclusive_group()
-    pacing.add_argument(
-        "--lockstep", action="store_true", help="as fast as possible, deterministic"
-    )
+    pacing.add_argument("--lockstep", action="store_true", help="as fast as possible, deterministic (sim)")
     pacing.add_argument("--realtime", action="store_true", help="paced at 200 Hz (the default)")
+    p.add_argument("--log", type=Path, default=None, help="write an MCAP telemetry log (Foxglove)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant")
-    p.add_argument(
-        "--substeps",
-        type=int,
-        default=None,
-        help="plant integrator sub-steps per tick (default: the artifact's evaluation, "
-        "or 2 in real time: the numpy plant costs ~1.4 ms per sub-step)",
-    )
-    p.add_argument("--beta0", type=float, default=5.0, help="initial pendulum deflection [deg]")
+    p.add_argument("--substeps", type=int, default=None,
+                   help="simulated plant: RK4 sub-steps per tick (default: the artifact's evaluation "
+                        "in lockstep, 2 in real time: the numpy plant costs ~1.4 ms per sub-step)")
+    p.add_argument("--beta0", type=float, default=5.0, help="simulated plant: initial beta [deg]")
+    udp = p.add_argument_group("udp plant")
+    udp.add_argument("--port", type=int, default=0, help="local UDP port (0: any free port)")
+    udp.add_argument("--peer-port", type=int, default=None, help="the bridge's UDP port")
+    udp.add_argument("--peer-host", default="127.0.0.1", help="the bridge's address")
+    udp.add_argument("--bind", default="127.0.0.1", help="local address (loopback unless told)")
+    key = udp.add_mutually_exclusive_group()
+    key.add_argument("--key-file", help="file holding the hex HMAC key (mode 0600)")
+    key.add_argument("--key-env", help="environment variable holding the hex HMAC key")
     add_json_flag(p)
     p.set_defaults(func=run)
     return p
@@ -54,58 +60,132 @@ def _status_line(k: int, rec: dict) -> None:
         sys.stderr.write(
             f"\rt={rec['t']:6.2f}s  alpha={math.degrees(rec['alpha']):+7.2f}deg  "
             f"beta={math.degrees(rec['beta']):+7.2f}deg  pA={(rec['p_a'] - 101325) / 1e5:5.2f}bar  "
-            f"pB={(rec['p_b'] - 101325) / 1e5:5.2f}bar  late={rec['late_s'] * 1e3:5.2f}ms"
+            f"pB={(rec['p_b'] - 101325) / 1e5:5.2f}bar  late={rec['late_ticks']}  {rec['mode']:8s}"
         )
         sys.stderr.flush()
 
 
-def run(args) -> int:
-    from runtime import artifact
-    from runtime.loop import RunOptions, noise_rows, run_simulated
+def _plant(args, controller, n_ticks: int, realtime: bool):
+    """Build the plant interface named by ``--plant`` (validated before anything starts)."""
+    from runtime.loop import SimPlant, UdpPlant, noise_rows
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
+
+    if args.plant == "sim":
+        evaluation = controller.meta.get("evaluation", {})
+        substeps = args.substeps or (2 if realtime else int(evaluation.get("substeps", 20)))
+        if not 1 <= substeps <= 1000:
+            raise ConfigError("--substeps", f"{substeps} is not in [1, 1000]")
+        step = StepConfig(substeps=substeps, history=int(math.ceil(0.01 * 200 * substeps)) + 2,
+                          pwm=evaluation.get("pwm", "averaged"))
+        plant = reference_params()
+        return SimPlant(plant, step, noise_rows(args.seed, n_ticks), beta0=math.radians(args.beta0)), plant.gas.p0
+    from runtime.io.protocol import load_key
+    from runtime.io.udp import UdpBridge
+
+    if args.peer_port is None:
+        raise ConfigError("--peer-port", "the udp plant needs the bridge's port")
+    if not (args.key_file or args.key_env):
+        raise ConfigError("--key-file", "the udp plant needs a key (--key-file or --key-env)")
+    key = load_key(key_file=args.key_file, key_env=args.key_env)
+    bridge = UdpBridge(key=key, peer_port=args.peer_port, port=args.port, host=args.bind, peer_host=args.peer_host)
+    return UdpPlant(bridge), reference_params().gas.p0
+
+
+def run(args) -> int:
+    from runtime import artifact
+    from runtime.loop import run as run_loop
 
     if args.plant not in PLANTS:
         raise ConfigError("--plant", f"{args.plant!r} is not one of {PLANTS}")
     if not (math.isfinite(args.duration) and 0 < args.duration <= 3600):
         raise ConfigError("--duration", f"{args.duration!r} s is not in (0, 3600]")
-    controller = artifact.load(args.artifact)
     realtime = not args.lockstep
-    evaluation = controller.meta.get("evaluation", {})
-    substeps = args.substeps or (2 if realtime else int(evaluation.get("substeps", 20)))
-    if not 1 <= substeps <= 1000:
-        raise ConfigError("--substeps", f"{substeps} is not in [1, 1000]")
-    pwm = evaluation.get("pwm", "averaged")
-    step = StepConfig(substeps=substeps, history=int(math.ceil(0.01 * 200 * substeps)) + 2, pwm=pwm)
-    plant = reference_params()
+    if args.plant == "udp" and not realtime:
+        raise ConfigError("--lockstep", "only the simulated plant can run in lockstep")
+    controller = artifact.load(args.artifact)
     n_ticks = int(round(args.duration * controller.inner_hz))
-    options = RunOptions(duration=args.duration, beta0=math.radians(args.beta0), realtime=realtime)
+    plant, p0 = _plant(args, controller, n_ticks, realtime)
+    telemetry = _open_log(args.log, controller) if args.log else None
     live = _status_line if (realtime and sys.stderr.isatty() and not args.json) else None
-    _, summary = run_simulated(
-        controller, plant, step, noise_rows(args.seed, n_ticks), options=options, on_tick=live
-    )
+    try:
+        _, summary = run_loop(controller, plant, n_ticks=n_ticks, realtime=realtime, p0=p0,
+                              telemetry=telemetry, on_tick=live)  # fmt: skip
+    finally:
+        if telemetry is not None:
+            stats = telemetry.close()
+        if hasattr(plant, "bridge"):
+            _vent_and_close(plant)
     if live:
         sys.stderr.write("\n")
-    summary.update(
-        {
-            "controller": controller.name,
-            "plant": args.plant,
-            "realtime": realtime,
-            "substeps": substeps,
-        }
-    )
+    summary.update({"controller": controller.name, "plant": args.plant, "realtime": realtime})
+    if telemetry is not None:
+        summary["log"] = {"path": str(args.log), "written": stats.written, "dropped": stats.dropped}
     if args.json:
         print_json(summary)
     else:
         print(
             f"{controller.name}: balanced={summary['balanced']} "
             f"alpha p2p={summary['alpha_p2p_deg']} deg beta rms={summary['beta_rms_deg']} deg "
-            f"ticks={summary['ticks']} late={summary['late_ticks']}"
+            f"ticks={summary['ticks']} late={summary['late_ticks']} trips={summary['trips']}"
         )
     return 0
 
 
+def _open_log(path: Path, controller):
+    from runtime.telemetry import DEFAULT_TICK_FIELDS, TelemetryWriter
+
+    fields = dict(DEFAULT_TICK_FIELDS, x_hat=f"number[{controller.law.A_d.shape[0]}]")
+    return TelemetryWriter(path, tick_fields=fields, metadata={"controller": controller.name})
+
+
+def _vent_and_close(plant) -> None:
+    """Leave the device venting (the watchdog would too, later) and close the socket."""
+    from runtime.io.protocol import CommandFlags
+
+    try:
+        plant.bridge.send_command((0.0, 1.0, 0.0, 1.0), CommandFlags.VENT)
+    finally:
+        plant.bridge.close()
+
+
+def _inspect(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="deploy inspect", description="Summarise an MCAP telemetry "
+                                "log and export OUT/ticks.parquet and OUT/ticks.png.")
+    p.add_argument("log", type=Path, help="MCAP file written by deploy --log")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    add_json_flag(p)
+
+    def func(args) -> int:
+        from runtime.cliutil import staged_output
+        from runtime.telemetry import inspect
+
+        if not args.log.is_file():
+            raise ConfigError(str(args.log), "log file not found")
+        with staged_output(args.out) as stage:
+            summary = inspect(args.log, stage)
+        if args.json:
+            print_json(summary)
+        else:
+            print("\n".join(f"{k}: {v}" for k, v in summary.items()))
+        return 0
+
+    p.set_defaults(func=func)
+    return run_main(p, argv)
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "emulate":
+        from runtime.io.emulator import main as emulate
+
+        return emulate(argv[1:])
+    if argv and argv[0] == "inspect":
+        return _inspect(argv[1:])
+    if argv and argv[0] == "bench":
+        from runtime.bench import main as bench
+
+        return bench(argv[1:])
     return run_main(build_parser(), argv)
 
 

@@ -183,8 +183,8 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
                 start += (lag // period) * period
             cols["late_s"][k] = max(lag, 0.0)
             late += overrun
-        t0 = time.perf_counter()
         sample = plant.sample(k)
+        t0 = time.perf_counter()
         sup = sv.update(cfg, sup, sv.SupervisorInput(
             tick=k, sensors=sample, duties=prev_duty, overrun=overrun,
             estimator_norm=float(np.linalg.norm(ocs.x_hat)),
@@ -207,13 +207,13 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
             controller.pressure, pls, np.array([s.p_src, s.p_a, s.p_b]), s.alpha, u, xp=np
         )
         duty = sv.select_duties(sup, controller=tuple(float(d) for d in out.duty), previous=prev_duty)
+        cols["compute_s"][k] = time.perf_counter() - t0  # supervisor + controllers, not the plant
         plant.apply(k, duty, sup.mode)
         prev_duty = duty
         if sup.mode in sv.SAFE_MODES and not safe_entered and sup.mode is not sv.Mode.CLOSED:
             safe_entered = True
         if sup.mode is sv.Mode.TRIPPED and (not trips or trips[-1] != sup.reason.value):
             trips.append(sup.reason.value)
-        cols["compute_s"][k] = time.perf_counter() - t0
         cols["t"][k] = (k + 1) * period
         cols["alpha"][k], cols["beta"][k], cols["p_a"][k], cols["p_b"][k] = s.alpha, s.beta, s.p_a, s.p_b
         for name, value in plant.truth().items():

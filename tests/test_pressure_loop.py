@@ -44,7 +44,7 @@ def test_duty_inverts_the_valve_model_outside_the_dead_band():
     f_in = iso6358_flow(SRC, p, PLANT.valve.C, PLANT.valve.b, PLANT.valve.r_lam, PLANT.gas, xp=np)
     f_out = iso6358_flow(p, P0, PLANT.valve.C, PLANT.valve.b, PLANT.valve.r_lam, PLANT.gas, xp=np)
     for mdot in (2e-3, -1.5e-3):
-        dc_in, dc_out = flow_duties(PR, mdot, p, SRC, xp=np)
+        dc_in, dc_out = (d[0] for d in flow_duties(PR, np.array([mdot]), np.array([p]), SRC, xp=np))
         assert (dc_in == 0.0) != (dc_out == 0.0)
         assert (dc_in * f_in if mdot > 0 else -dc_out * f_out) == pytest.approx(mdot, rel=1e-12)
 
@@ -55,14 +55,17 @@ def test_dead_band_duties_are_zeroed():
     f_in = iso6358_flow(SRC, p, PLANT.valve.C, PLANT.valve.b, PLANT.valve.r_lam, PLANT.gas, xp=np)
     just_below = 0.99 * dead_band_duty(f_in, PLANT.valve) * f_in
     just_above = 1.01 * dead_band_duty(f_in, PLANT.valve) * f_in
-    assert flow_duties(PR, just_below, p, SRC, xp=np) == (0.0, 0.0)
-    assert flow_duties(PR, just_above, p, SRC, xp=np)[0] > 0.0
+    def duties(mdot):
+        return tuple(float(d[0]) for d in flow_duties(PR, np.array([mdot]), np.array([p]), SRC, xp=np))
+
+    assert duties(just_below) == (0.0, 0.0)
+    assert duties(just_above)[0] > 0.0
 
 
 def test_no_valve_is_pulsed_when_no_flow_is_possible():
     """An inlet with the bladder at source pressure, or an exhaust at ambient, stays shut."""
-    assert flow_duties(PR, 1e-3, SRC, SRC, xp=np) == (0.0, 0.0)
-    assert flow_duties(PR, -1e-3, P0, SRC, xp=np) == (0.0, 0.0)
+    dc_in, dc_out = flow_duties(PR, np.array([1e-3, -1e-3]), np.array([SRC, P0]), SRC, xp=np)
+    assert np.all(dc_in == 0.0) and np.all(dc_out == 0.0)
 
 
 def test_desired_flow_is_eq10_plus_eq14():

@@ -152,22 +152,25 @@ def desired_mass_flow(params: PressureLoopParams, p, p_des, volume, volume_rate)
 
 
 def flow_duties(params: PressureLoopParams, mdot, p, p_src, *, xp: Any):
-    """Eq. (11)-(13) for one bladder: (inlet duty, exhaust duty) for desired flow ``mdot``.
+    """Eq. (11)-(13): (inlet duties, exhaust duties) for desired flows ``mdot`` [kg/s].
 
+    Args:
+        mdot, p: desired flows and (filtered) pressures [Pa] of the bladders, (..., B) with
+            B bladders (2 in the loop); p_src: source pressure [Pa], broadcastable.
     Each valve is inverted with its own full-open flow (inlet: p_src -> p, exhaust:
-    p -> p0); a duty inside the dead band, or for a valve through which no flow is
-    possible, is set to zero.
+    p -> p0), all in one ISO 6358 evaluation; a duty inside the dead band, or for a valve
+    through which no flow is possible, is set to zero.
     """
     v, gas = params.valve, params.gas
-    f_in = xp.maximum(iso6358_flow(p_src, p, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
-    f_out = xp.maximum(iso6358_flow(p, gas.p0, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
-    safe_in = xp.where(f_in > NO_FLOW, f_in, 1.0)
-    safe_out = xp.where(f_out > NO_FLOW, f_out, 1.0)
-    dc_in = xp.where((mdot > 0.0) & (f_in > NO_FLOW), xp.minimum(mdot / safe_in, 1.0), 0.0)
-    dc_out = xp.where((mdot < 0.0) & (f_out > NO_FLOW), xp.minimum(-mdot / safe_out, 1.0), 0.0)
-    dc_in = xp.where(dc_in >= dead_band_duty(f_in, v), dc_in, 0.0)
-    dc_out = xp.where(dc_out >= dead_band_duty(f_out, v), dc_out, 0.0)
-    return dc_in, dc_out
+    up = xp.concatenate([p_src + 0.0 * p, p], axis=-1)
+    down = xp.concatenate([p, gas.p0 + 0.0 * p], axis=-1)
+    full = xp.maximum(iso6358_flow(up, down, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
+    wanted = xp.concatenate([mdot, -mdot], axis=-1)
+    possible = full > NO_FLOW
+    dc = xp.where((wanted > 0.0) & possible, xp.minimum(wanted / xp.where(possible, full, 1.0), 1.0), 0.0)
+    dc = xp.where(dc >= dead_band_duty(full, v), dc, 0.0)
+    n = p.shape[-1]
+    return dc[..., :n], dc[..., n:]
 
 
 def pressure_track(
@@ -187,12 +190,11 @@ def pressure_track(
     rate_raw = (alpha_meas - state.alpha_prev) * params.rate
     alpha_rate = k * rate_raw + (1.0 - k) * state.alpha_rate  # exponential smoothing
     v_a, v_b, dv_a, dv_b = bladder_volumes(alpha_meas, params.bladder, xp=xp)
-    p_src = p_meas[..., 0]
-    m_a = desired_mass_flow(params, p_filt[..., 0], p_des[..., 0], v_a, dv_a * alpha_rate)
-    m_b = desired_mass_flow(params, p_filt[..., 1], p_des[..., 1], v_b, dv_b * alpha_rate)
-    in_a, out_a = flow_duties(params, m_a, p_filt[..., 0], p_src, xp=xp)
-    in_b, out_b = flow_duties(params, m_b, p_filt[..., 1], p_src, xp=xp)
-    duty = xp.stack([in_a, out_a, in_b, out_b], axis=-1)
+    volume = xp.stack([v_a, v_b], axis=-1)
+    volume_rate = xp.stack([dv_a, dv_b], axis=-1) * alpha_rate[..., None]
+    mdot = desired_mass_flow(params, p_filt, p_des, volume, volume_rate)
+    dc_in, dc_out = flow_duties(params, mdot, p_filt, p_meas[..., 0:1], xp=xp)
+    duty = xp.stack([dc_in[..., 0], dc_out[..., 0], dc_in[..., 1], dc_out[..., 1]], axis=-1)
     alpha = alpha_meas + 0.0 * alpha_rate
     return PressureLoopState(p_raw, p_filt, alpha, alpha_rate, state.tick + 1.0), duty
 
