@@ -18,7 +18,7 @@ from runtime.cliutil import add_json_flag, print_json, run_main
 
 def _run(args) -> int:
     from runtime import artifact
-    from runtime.loop import SimPlant, noise_rows, run
+    from runtime.loop import SimPlant, noise_rows, realtime_priority, run
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
 
@@ -27,7 +27,8 @@ def _run(args) -> int:
     step = StepConfig(substeps=2, history=6, pwm="averaged")
     n = int(round(args.duration * controller.inner_hz))
     sim = SimPlant(plant, step, noise_rows(args.seed, n), beta0=math.radians(5.0))
-    _, s = run(controller, sim, n_ticks=n, realtime=True, p0=plant.gas.p0)
+    with realtime_priority() as spin:
+        _, s = run(controller, sim, n_ticks=n, realtime=True, p0=plant.gas.p0, spin=spin)
     summary = {
         "ticks": s["ticks"],
         "late_ticks_over_0_5ms": s["late_ticks"],

@@ -17,6 +17,7 @@ invalid artifact, unknown plant kind, unreadable key, port in use), 1 internal e
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import sys
 from pathlib import Path
@@ -94,6 +95,7 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
 
 def run(args) -> int:
     from runtime import artifact
+    from runtime.loop import realtime_priority
     from runtime.loop import run as run_loop
 
     if args.plant not in PLANTS:
@@ -109,8 +111,9 @@ def run(args) -> int:
     telemetry = _open_log(args.log, controller) if args.log else None
     live = _status_line if (realtime and sys.stderr.isatty() and not args.json) else None
     try:
-        _, summary = run_loop(controller, plant, n_ticks=n_ticks, realtime=realtime, p0=p0,
-                              telemetry=telemetry, on_tick=live)  # fmt: skip
+        with realtime_priority() if realtime else contextlib.nullcontext(None) as spin:
+            _, summary = run_loop(controller, plant, n_ticks=n_ticks, realtime=realtime, p0=p0,
+                                  telemetry=telemetry, on_tick=live, spin=spin or 0.0)  # fmt: skip
     finally:
         if telemetry is not None:
             stats = telemetry.close()

@@ -18,6 +18,8 @@ counted and its missed deadlines are skipped, never caught up in a burst.
 
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 from dataclasses import dataclass
 
@@ -42,7 +44,8 @@ from runtime.physics.plant import (
     pressure_measurement,
 )
 
-SPIN_S = 1.5e-3  # sleep until this long before a deadline, then spin (DESIGN.md measurements)
+SPIN_S = 1.5e-3  # normal scheduling: sleep until this long before a deadline, then spin
+SPIN_FIFO_S = 1e-4  # under SCHED_FIFO the wake-up is prompt: spin only the last 0.1 ms
 LATE_S = 0.5e-3  # a tick starting later than this after its deadline counts as late
 
 
@@ -74,6 +77,10 @@ class SimPlant:
         self.x_prev = self.state.x
         self.latency = min(max(plant.sensors.mocap_latency * step.tick_rate, 0.0), 1.0)
 
+    def prepare(self) -> sv.SensorValues:
+        """The first sample, before arming (the plant does not move)."""
+        return self.sample(0)
+
     def sample(self, k: int) -> sv.SensorValues:
         x, nz = self.state.x, self.noise[k]
         seen = x + self.latency * (self.x_prev - x)
@@ -104,6 +111,21 @@ class UdpPlant:
         self.invalid = 0
         self.latched = False
 
+    def prepare(self, *, timeout: float = 2.0):
+        """Command VENT every 5 ms until a sensor frame arrives without the device's LATCHED
+        bit (the device refuses ARM after power-up or a watchdog stage until it has seen a
+        safe command); returns that frame, or None on timeout."""
+        from runtime.io.protocol import CommandFlags
+
+        deadline = time.perf_counter() + timeout
+        while time.perf_counter() < deadline:
+            self.bridge.send_command((0.0, 1.0, 0.0, 1.0), CommandFlags.VENT)
+            time.sleep(0.005)
+            frame = self.sample(0)
+            if frame is not None and not self.latched:
+                return frame
+        return None
+
     def sample(self, k: int):
         poll = self.bridge.poll()
         self.invalid = poll.invalid
@@ -121,11 +143,42 @@ class UdpPlant:
         return {}
 
 
-def _wait_until(deadline: float) -> float:
-    """Sleep until shortly before ``deadline``, spin the rest; return the lateness [s]."""
+@contextlib.contextmanager
+def realtime_priority():
+    """Raise this process's scheduling priority for a real-time run, where permitted.
+
+    Tries SCHED_FIFO (priority 10) first: a FIFO task is woken without delay even with every
+    core busy, so the loop sleeps to ``SPIN_FIFO_S`` before each deadline and spins only that
+    last stretch (1-2% of a tick, far below the kernel's RT throttling, which made long spins
+    under FIFO stall for 50 ms in DESIGN.md's measurements). Without that privilege it tries
+    nice -15 and spins the last ``SPIN_S``. Yields the spin window [s] to pass to :func:`run`;
+    the previous policy is restored afterwards.
+    """
+    policy, nice = os.sched_getscheduler(0), os.getpriority(os.PRIO_PROCESS, 0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+        spin = SPIN_FIFO_S
+    except (OSError, AttributeError):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, -15)
+        except OSError:
+            pass
+        spin = SPIN_S
+    try:
+        yield spin
+    finally:
+        try:
+            os.sched_setscheduler(0, policy, os.sched_param(0))
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError:
+            pass
+
+
+def _wait_until(deadline: float, spin: float) -> float:
+    """Sleep until ``spin`` before ``deadline``, spin the rest; return the lateness [s]."""
     now = time.perf_counter()
-    if deadline - now > SPIN_S:
-        time.sleep(deadline - now - SPIN_S)
+    if deadline - now > spin:
+        time.sleep(deadline - now - spin)
     while time.perf_counter() < deadline:
         pass
     return time.perf_counter() - deadline
@@ -140,24 +193,20 @@ def supervisor_config(controller: Controller, plant_p0: float) -> sv.SupervisorC
 
 
 def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: float, telemetry=None,
-        on_tick=None) -> tuple[dict[str, np.ndarray], dict]:  # fmt: skip
+        on_tick=None, spin: float = SPIN_S) -> tuple[dict[str, np.ndarray], dict]:  # fmt: skip
     """Run ``controller`` against ``plant`` (SimPlant or UdpPlant) for ``n_ticks`` ticks.
 
     Returns per-tick columns (measured and, for the simulated plant, true angles and
     pressures; duties; set points; timing; mode) and a summary. ``telemetry`` is an
-    optional ``runtime.telemetry.TelemetryWriter``; ``on_tick(k, record)`` a callback.
+    optional ``runtime.telemetry.TelemetryWriter``; ``on_tick(k, record)`` a callback;
+    ``spin`` the busy-wait window before each deadline (see :func:`realtime_priority`).
     """
     law, every, delay = controller.law, controller.outer_every, controller.compute_delay_ticks
     cfg = supervisor_config(controller, p0)
     sup = sv.init(cfg)
-    first = None
-    for _ in range(200):  # wait up to ~1 s for the first sensor sample before arming
-        first = plant.sample(0)
-        if first is not None:
-            break
-        time.sleep(0.005)
+    first = plant.prepare()
     if first is None:
-        raise sv.SafetyError("no sensor sample arrived: refusing to arm")
+        raise sv.SafetyError("no sensor sample from an unlatched device: refusing to arm")
     sup = sv.update(cfg, sup, sv.SupervisorInput(tick=0, sensors=first))
     sup = sv.rearm(cfg, sup, tick=0)
     pls = pressure_init(controller.pressure, np.array([first.p_src, first.p_a, first.p_b]), first.alpha, xp=np)
@@ -177,7 +226,7 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
     last_sample = first
     for k in range(n_ticks):
         if realtime:
-            lag = _wait_until(start + k * period)
+            lag = _wait_until(start + k * period, spin)
             overrun = lag > LATE_S
             if lag > period:  # overrun: skip the missed deadlines, do not catch up
                 start += (lag // period) * period

@@ -376,6 +376,12 @@ class Plan(NamedTuple):
 class MpcSolver:
     """The runtime MPC: one OSQP problem built once; :meth:`solve` per outer tick.
 
+    The problem is set up with the public ``osqp.OSQP`` interface; each tick then calls
+    the extension's solver object directly (``update_data_vec``, ``solve``, ``info``,
+    ``solution``), which is what ``OSQP.update`` and ``OSQP.solve`` wrap: the wrappers
+    cost about 50 us per tick in Python (clipping, caching for derivatives, copying the
+    info into a namespace), half the budget of a solve (``synthesize bench mpc``).
+
     Args:
         params: the MPC (validated here).
         settings: OSQP settings (keyword-only); defaults of :class:`OsqpSettings`.
@@ -393,9 +399,8 @@ class MpcSolver:
         self._xu = np.zeros(data.offset.shape[1])
         self._shift = np.empty_like(data.lower)
         self._k = params.K[0].copy()
-        self._n_vars = data.hessian.shape[0]
         self._rows = constraint_rows(params)
-        self._z = np.zeros(self._n_vars)
+        self._z = np.zeros(data.hessian.shape[0])
         self._problem = osqp.OSQP()
         self._problem.setup(
             data.hessian,
@@ -407,10 +412,11 @@ class MpcSolver:
             warm_starting=True,
             **self.settings.to_dict(),
         )
+        self._native = self._problem._solver
 
     def reset(self) -> None:
         """Forget the warm start: the next solve starts from zero (cold)."""
-        self._problem.warm_start(x=np.zeros(self._n_vars), y=np.zeros(self._lower.size))
+        self._native.warm_start(np.zeros(self._z.size), np.zeros(self._lower.size))
 
     def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
         """One tick: the first input of the MPC plan at state ``x0`` (n,).
@@ -427,27 +433,29 @@ class MpcSolver:
         """
         start = time.perf_counter()
         p = self.params
-        u_prev = min(max(float(u_prev), p.u_min), p.u_max)
         xu = self._xu
-        xu[:-1] = x0
-        xu[-1] = u_prev
+        try:
+            u_prev = min(max(float(u_prev), p.u_min), p.u_max)
+            xu[:-1] = x0
+            xu[-1] = u_prev
+        except (TypeError, ValueError):
+            return self._fail(math.nan, "malformed input", 0, start)
         if not math.isfinite(float(xu @ xu)):
-            return self._fallback(u_prev, "non-finite input", 0, start)
+            return self._fail(u_prev, "non-finite input", 0, start)
         np.matmul(self._offset, xu, out=self._shift)
         np.subtract(self._lower0, self._shift, out=self._lower)
         np.subtract(self._upper0, self._shift, out=self._upper)
-        self._problem.update(l=self._lower, u=self._upper)
-        result = self._problem.solve(raise_error=False)
-        info = result.info
+        native = self._native
+        native.update_data_vec(None, self._lower, self._upper)
+        native.solve()
+        info = native.info
         lqr = -float(self._k @ xu[:-1])
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            self.reset()
-            self._z = np.zeros(self._n_vars)
-            return self._fallback(self._rate_limited(lqr, u_prev), info.status, info.iter, start)
-        self._z = result.x
-        u0 = lqr + float(result.x[0])
+            return self._fail(self._rate_limited(lqr, u_prev), info.status, info.iter, start)
+        self._z = native.solution.x
         elapsed = time.perf_counter() - start
-        return u0, True, {"status": info.status, "iterations": info.iter, "solve_time_s": elapsed}
+        info_out = {"status": info.status, "iterations": info.iter, "solve_time_s": elapsed}
+        return lqr + float(self._z[0]), True, info_out
 
     def plan(self) -> Plan:
         """Predicted inputs, x_1 and slacks of the last solve (telemetry).
@@ -464,7 +472,8 @@ class MpcSolver:
         u = min(max(u, u_prev - p.du_max), u_prev + p.du_max)
         return min(max(u, p.u_min), p.u_max)
 
-    @staticmethod
-    def _fallback(u0: float, status: str, iterations: int, start: float):
+    def _fail(self, u0: float, status: str, iterations: int, start: float):
+        self.reset()
+        self._z = np.zeros(self._z.size)
         elapsed = time.perf_counter() - start
         return u0, False, {"status": status, "iterations": iterations, "solve_time_s": elapsed}

@@ -1,0 +1,113 @@
+"""Bypass throttle sweep (paper Sec. IV-A, V-A): C_bypass against pressure tracking.
+
+For each throttle C_bypass (the plant's bypass conductance, equal to the controller's
+compensation of eq. (14); 0 = bypass off) both bladders track the 0.1 bar staircase of
+Fig. 8 (``studies.figures.fig8``). The steady errors of the steps at low (0.1-0.3 bar)
+and high (0.7-1.0 bar) pressure are averaged in magnitude; the air drawn is reported too.
+All throttles run as one vmapped batch.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from runtime.errors import ConfigError
+from runtime.units import BAR
+from studies.figures.fig8 import (
+    HIGH_BAND,
+    L_PER_S_BAR,
+    LOW_BAND,
+    band_mean,
+    load_plant,
+    number_list,
+    simulate_steps,
+    staircase,
+    step_config,
+    step_errors,
+)
+from studies.figures.fig8 import validate as validate_steps
+
+KEYS = {"c_bypass_lsbar"}
+
+
+def validate(settings: dict) -> dict:
+    """The Fig. 8 settings (``studies.figures.fig8``) with a list ``c_bypass_lsbar``
+    [l/(s*bar)] instead of one value; returns SI settings."""
+    if not isinstance(settings, dict):
+        raise ConfigError("figure", "expected a table")
+    values = number_list(settings, "c_bypass_lsbar", lo=0.0, hi=2.0)
+    out = validate_steps({k: v for k, v in settings.items() if k not in KEYS})
+    out.pop("c_bypass")
+    top = out["top"] / BAR
+    if top < HIGH_BAND[1] - 1e-9:
+        raise ConfigError("figure.top_bar", f"must reach {HIGH_BAND[1]} bar (the high band)")
+    return {**out, "c_bypass": [v * L_PER_S_BAR for v in values]}
+
+
+def quick(settings: dict) -> dict:
+    """At most four throttles, each step held 0.6 s."""
+    c = settings["c_bypass"]
+    keep = sorted({c[0], c[len(c) // 3], c[(2 * len(c)) // 3], c[-1]})
+    return {**settings, "c_bypass": keep, "hold_s": 0.6}
+
+
+def compute(settings: dict, *, seed: int):
+    """One row per throttle: mean |steady error| [bar] at low and high pressure, air [g]."""
+    plant = load_plant(settings["params"])
+    step = step_config(settings["substeps"], settings["pwm"])
+    hold = int(round(settings["hold_s"] * step.tick_rate))
+    settle = int(round(settings["settle_s"] * step.tick_rate))
+    levels, gauge = staircase(settings["step"], settings["top"], hold)
+    c = np.asarray(settings["c_bypass"])
+    p_a, air = simulate_steps(plant, c, gauge, step=step, seed=seed)
+    err = step_errors(p_a, plant.gas.p0, levels, hold, settle) / BAR
+    low, high = band_mean(err, levels, LOW_BAND), band_mean(err, levels, HIGH_BAND)
+    columns = {
+        "c_bypass_lsbar": c / L_PER_S_BAR,
+        "abs_error_low_bar": low,
+        "abs_error_high_bar": high,
+        "air_g": 1e3 * air,
+    }
+    best = int(np.argmin(low + high))
+    summary = {
+        "low_band_bar": LOW_BAND,
+        "high_band_bar": HIGH_BAND,
+        "levels_bar": levels[1:] / BAR,
+        "errors_bar": {f"{v:g}": e for v, e in zip(c / L_PER_S_BAR, err, strict=True)},
+        "best_c_bypass_lsbar": float(c[best] / L_PER_S_BAR),
+        "improvement_low": float(1.0 - low[best] / low[0]) if c[0] == 0.0 else None,
+        "improvement_high": float(1.0 - high[best] / high[0]) if c[0] == 0.0 else None,
+        "duration_s": gauge.size / step.tick_rate,
+        "params": settings["params"],
+        "seed": seed,
+    }
+    return columns, summary
+
+
+def plot(columns: dict, summary: dict, path: Path) -> None:
+    """Mean |steady error| at low and high pressure against C_bypass; air drawn below."""
+    import matplotlib.pyplot as plt
+
+    import synthesis.plots  # noqa: F401  (Agg backend)
+
+    c = columns["c_bypass_lsbar"]
+    fig, (ax, ax_air) = plt.subplots(
+        2, 1, figsize=(8, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]},
+        constrained_layout=True,
+    )  # fmt: skip
+    lo, hi = summary["low_band_bar"], summary["high_band_bar"]
+    ax.plot(c, columns["abs_error_low_bar"] * 1e3, "C0o-", label=f"low: {lo[0]}-{lo[1]} bar")
+    ax.plot(c, columns["abs_error_high_bar"] * 1e3, "C3s-", label=f"high: {hi[0]}-{hi[1]} bar")
+    ax.set_ylabel("mean |steady error| of 0.1 bar steps [mbar]")
+    ax.set_title(r"bypass throttle $C_{bypass}$ (plant = controller compensation, eq. (14))")
+    ax.set_ylim(bottom=0.0)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    ax_air.plot(c, columns["air_g"], "ko-", ms=4)
+    ax_air.set_ylabel(f"air drawn in {summary['duration_s']:.0f} s [g]")
+    ax_air.set_xlabel(r"$C_{bypass}$ [l/(s bar)]")
+    ax_air.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
