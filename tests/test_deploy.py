@@ -56,15 +56,15 @@ def episode(controller_dir, key_path, *, seconds=2.0, drop=0.0, seed=1, telemetr
     device, host = free_port(), free_port()
     args = [sys.executable, "-m", "runtime.io.emulator", "--port", str(device), "--peer-port", str(host),
             "--key-file", str(key_path), "--duration", str(seconds + 3.0), "--seed", str(seed), "--json",
-            "--drop-commands", str(drop), "--drop-sensors", str(drop)]  # fmt: skip
+            "--drop-commands", str(drop), "--drop-sensors", str(drop), "--substeps", "1"]  # fmt: skip
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONPATH=str(ROOT)))  # fmt: skip
     try:
         bridge = UdpBridge(key=load_key(key_file=str(key_path)), peer_port=device, port=host)
         controller = artifact.load(controller_dir)
-        with bridge:
+        with bridge, realtime_priority() as spin:
             _, summary = run(controller, UdpPlant(bridge), n_ticks=int(seconds * 200), realtime=True,
-                             p0=PLANT.gas.p0, telemetry=telemetry)  # fmt: skip
+                             p0=PLANT.gas.p0, telemetry=telemetry, spin=spin)  # fmt: skip
     finally:
         proc.terminate()
         proc.communicate(timeout=30)

@@ -38,6 +38,12 @@ from runtime.errors import ConfigError
 
 OSQP_INFINITY = 1e30  # OSQP's own bound for "no bound" (OSQP_INFTY)
 CONSISTENCY_RTOL = 1e-7  # relative tolerance of the DARE / LQR consistency check
+# Statuses after which OSQP's iterate is still a good warm start (the budget ran out).
+_OUT_OF_BUDGET = (
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED,
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+)
 MATRIX_FIELDS = ("A_d", "B_d", "Q", "R", "P", "K")
 SCALAR_FIELDS = ("u_min", "u_max", "du_max", "x1_max", "slack_linear", "slack_quadratic")
 
@@ -427,8 +433,9 @@ class MpcSolver:
         Returns:
             (u0, ok, info). ``ok`` is True only when OSQP reports "solved"; otherwise ``u0``
             is the saturated LQR input -K x0 (clipped to the bounds and the rate limit;
-            ``u_prev`` held for a non-finite state) and the warm start is reset, so the
-            caller can fall back to its LQG. ``info`` holds ``status`` (str),
+            ``u_prev`` held for a non-finite state, NaN for a malformed call) so the caller
+            can fall back to its LQG; the warm start is kept when only the iteration or time
+            budget ran out, else reset. ``info`` holds ``status`` (str),
             ``iterations`` (int) and ``solve_time_s`` (wall time of this call [s]).
         """
         start = time.perf_counter()
@@ -451,7 +458,9 @@ class MpcSolver:
         info = native.info
         lqr = -float(self._k @ xu[:-1])
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            return self._fail(self._rate_limited(lqr, u_prev), info.status, info.iter, start)
+            keep = info.status_val in _OUT_OF_BUDGET
+            u0 = self._rate_limited(lqr, u_prev)
+            return self._fail(u0, info.status, info.iter, start, reset=not keep)
         self._z = native.solution.x
         elapsed = time.perf_counter() - start
         info_out = {"status": info.status, "iterations": info.iter, "solve_time_s": elapsed}
@@ -472,8 +481,9 @@ class MpcSolver:
         u = min(max(u, u_prev - p.du_max), u_prev + p.du_max)
         return min(max(u, p.u_min), p.u_max)
 
-    def _fail(self, u0: float, status: str, iterations: int, start: float):
-        self.reset()
+    def _fail(self, u0: float, status: str, iterations: int, start: float, *, reset=True):
+        if reset:
+            self.reset()
         self._z = np.zeros(self._z.size)
         elapsed = time.perf_counter() - start
         return u0, False, {"status": status, "iterations": iterations, "solve_time_s": elapsed}
