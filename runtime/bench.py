@@ -51,8 +51,11 @@ def _run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="deploy bench", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="deploy bench",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("artifact", type=Path, help="controller artifact directory")
     p.add_argument("--duration", type=float, default=10.0, help="run time [s]")
     p.add_argument("--seed", type=int, default=0)

@@ -30,18 +30,28 @@ SUBCOMMANDS = ("emulate", "inspect", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("artifact", type=Path, help="controller artifact directory (controller.json + .npz)")
+    p = argparse.ArgumentParser(
+        prog="deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument(
+        "artifact", type=Path, help="controller artifact directory (controller.json + .npz)"
+    )
     p.add_argument("--plant", default="sim", help=f"plant interface: {', '.join(PLANTS)}")
     p.add_argument("--duration", type=float, default=10.0, help="run time [s]")
     pacing = p.add_mutually_exclusive_group()
-    pacing.add_argument("--lockstep", action="store_true", help="as fast as possible, deterministic (sim)")
+    pacing.add_argument(
+        "--lockstep", action="store_true", help="as fast as possible, deterministic (sim)"
+    )
     pacing.add_argument("--realtime", action="store_true", help="paced at 200 Hz (the default)")
     p.add_argument("--log", type=Path, default=None, help="write an MCAP telemetry log (Foxglove)")
     p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant")
-    p.add_argument("--substeps", type=int, default=None,
-                   help="simulated plant: RK4 sub-steps per tick (default: the artifact's evaluation "
-                        "in lockstep, 2 in real time: the numpy plant costs ~1.4 ms per sub-step)")
+    p.add_argument(
+        "--substeps",
+        type=int,
+        default=None,
+        help="simulated plant: RK4 sub-steps per tick (default: the artifact's evaluation "
+        "in lockstep, 2 in real time: the numpy plant costs ~1.4 ms per sub-step)",
+    )
     p.add_argument("--beta0", type=float, default=5.0, help="simulated plant: initial beta [deg]")
     udp = p.add_argument_group("udp plant")
     udp.add_argument("--port", type=int, default=0, help="local UDP port (0: any free port)")
@@ -77,10 +87,15 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
         substeps = args.substeps or (2 if realtime else int(evaluation.get("substeps", 20)))
         if not 1 <= substeps <= 1000:
             raise ConfigError("--substeps", f"{substeps} is not in [1, 1000]")
-        step = StepConfig(substeps=substeps, history=int(math.ceil(0.01 * 200 * substeps)) + 2,
-                          pwm=evaluation.get("pwm", "averaged"))
+        step = StepConfig(
+            substeps=substeps,
+            history=int(math.ceil(0.01 * 200 * substeps)) + 2,
+            pwm=evaluation.get("pwm", "averaged"),
+        )
         plant = reference_params()
-        return SimPlant(plant, step, noise_rows(args.seed, n_ticks), beta0=math.radians(args.beta0)), plant.gas.p0
+        return SimPlant(
+            plant, step, noise_rows(args.seed, n_ticks), beta0=math.radians(args.beta0)
+        ), plant.gas.p0
     from runtime.io.protocol import load_key
     from runtime.io.udp import UdpBridge
 
@@ -89,7 +104,9 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
     if not (args.key_file or args.key_env):
         raise ConfigError("--key-file", "the udp plant needs a key (--key-file or --key-env)")
     key = load_key(key_file=args.key_file, key_env=args.key_env)
-    bridge = UdpBridge(key=key, peer_port=args.peer_port, port=args.port, host=args.bind, peer_host=args.peer_host)
+    bridge = UdpBridge(
+        key=key, peer_port=args.peer_port, port=args.port, host=args.bind, peer_host=args.peer_host
+    )
     return UdpPlant(bridge), reference_params().gas.p0
 
 
@@ -153,8 +170,11 @@ def _vent_and_close(plant) -> None:
 
 
 def _inspect(argv: list[str]) -> int:
-    p = argparse.ArgumentParser(prog="deploy inspect", description="Summarise an MCAP telemetry "
-                                "log and export OUT/ticks.parquet and OUT/ticks.png.")
+    p = argparse.ArgumentParser(
+        prog="deploy inspect",
+        description="Summarise an MCAP telemetry "
+        "log and export OUT/ticks.parquet and OUT/ticks.png.",
+    )
     p.add_argument("log", type=Path, help="MCAP file written by deploy --log")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     add_json_flag(p)

@@ -209,7 +209,9 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
         raise sv.SafetyError("no sensor sample from an unlatched device: refusing to arm")
     sup = sv.update(cfg, sup, sv.SupervisorInput(tick=0, sensors=first))
     sup = sv.rearm(cfg, sup, tick=0)
-    pls = pressure_init(controller.pressure, np.array([first.p_src, first.p_a, first.p_b]), first.alpha, xp=np)
+    pls = pressure_init(
+        controller.pressure, np.array([first.p_src, first.p_a, first.p_b]), first.alpha, xp=np
+    )
     ocs = lqg_init(law, xp=np)
     u_old = u_new = 0.0
     prev_duty = (0.0, 0.0, 0.0, 0.0)
@@ -237,7 +239,8 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
         sup = sv.update(cfg, sup, sv.SupervisorInput(
             tick=k, sensors=sample, duties=prev_duty, overrun=overrun,
             estimator_norm=float(np.linalg.norm(ocs.x_hat)),
-            sensor_invalid=getattr(plant, "invalid", 0) > 0, device_latched=getattr(plant, "latched", False),
+            sensor_invalid=getattr(plant, "invalid", 0) > 0,
+            device_latched=getattr(plant, "latched", False),
         ))  # fmt: skip
         if sample is not None:
             last_sample = sample
@@ -255,7 +258,9 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
         pls, out = pressure_update(
             controller.pressure, pls, np.array([s.p_src, s.p_a, s.p_b]), s.alpha, u, xp=np
         )
-        duty = sv.select_duties(sup, controller=tuple(float(d) for d in out.duty), previous=prev_duty)
+        duty = sv.select_duties(
+            sup, controller=tuple(float(d) for d in out.duty), previous=prev_duty
+        )
         cols["compute_s"][k] = time.perf_counter() - t0  # supervisor + controllers, not the plant
         plant.apply(k, duty, sup.mode)
         prev_duty = duty
@@ -264,7 +269,12 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
         if sup.mode is sv.Mode.TRIPPED and (not trips or trips[-1] != sup.reason.value):
             trips.append(sup.reason.value)
         cols["t"][k] = (k + 1) * period
-        cols["alpha"][k], cols["beta"][k], cols["p_a"][k], cols["p_b"][k] = s.alpha, s.beta, s.p_a, s.p_b
+        cols["alpha"][k], cols["beta"][k], cols["p_a"][k], cols["p_b"][k] = (
+            s.alpha,
+            s.beta,
+            s.p_a,
+            s.p_b,
+        )
         for name, value in plant.truth().items():
             cols[f"{name}_true"][k] = value
         cols["u"][k] = float(out.u_total)
@@ -273,21 +283,39 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
         modes.append(sup.mode.value)
         if telemetry is not None:
             telemetry.log_tick(
-                tick=k, t=cols["t"][k], fresh=sample is not None, p_src=s.p_src, p_a=s.p_a, p_b=s.p_b,
-                temperature=s.temperature, alpha=s.alpha, beta=s.beta, p_a_des=out.p_des[0],
-                p_b_des=out.p_des[1], u=cols["u"][k], x_hat=np.asarray(ocs.x_hat), duties=np.asarray(duty),
+                tick=k, t=cols["t"][k], fresh=sample is not None, p_src=s.p_src, p_a=s.p_a,
+                p_b=s.p_b, temperature=s.temperature, alpha=s.alpha, beta=s.beta,
+                p_a_des=out.p_des[0], p_b_des=out.p_des[1], u=cols["u"][k],
+                x_hat=np.asarray(ocs.x_hat), duties=np.asarray(duty),
                 mode=sup.mode.value, reason=sup.reason.value if sup.reason else None,
                 lateness_us=cols["late_s"][k] * 1e6 if realtime else 0.0,
                 compute_us=cols["compute_s"][k] * 1e6, overrun=bool(overrun),
             )  # fmt: skip
         if on_tick is not None:
-            on_tick(k, {"t": cols["t"][k], "alpha": s.alpha, "beta": s.beta, "p_a": s.p_a, "p_b": s.p_b,
-                        "late_s": cols["late_s"][k], "mode": sup.mode.value, "late_ticks": late})
+            on_tick(
+                k,
+                {
+                    "t": cols["t"][k],
+                    "alpha": s.alpha,
+                    "beta": s.beta,
+                    "p_a": s.p_a,
+                    "p_b": s.p_b,
+                    "late_s": cols["late_s"][k],
+                    "mode": sup.mode.value,
+                    "late_ticks": late,
+                },
+            )
     for j in range(4):
         cols[f"duty_{j + 1}"] = duties[:, j]
     summary = summarize(cols, late_ticks=late, n_ticks=n_ticks, every=every)
-    summary.update({"safe_state_entered": safe_entered, "trips": trips, "final_mode": sup.mode.value,
-                    "max_consecutive_outer_overruns": max_outer_miss_streak})
+    summary.update(
+        {
+            "safe_state_entered": safe_entered,
+            "trips": trips,
+            "final_mode": sup.mode.value,
+            "max_consecutive_outer_overruns": max_outer_miss_streak,
+        }
+    )
     return cols, summary
 
 

@@ -21,7 +21,11 @@ def weights(candidate: Candidate) -> tuple[np.ndarray, np.ndarray]:
         q = np.diag(np.exp(np.asarray(candidate.q_log)))
     else:
         q = PAPER_Q * candidate.q_scale
-    r = np.array([[np.exp(candidate.r_log)]]) if candidate.r_log is not None else PAPER_R * candidate.r_scale
+    r = (
+        np.array([[np.exp(candidate.r_log)]])
+        if candidate.r_log is not None
+        else PAPER_R * candidate.r_scale
+    )
     return q, r
 
 
@@ -50,4 +54,6 @@ def pressure_loop(candidate: Candidate, plant: PlantParams) -> PressureLoopParam
 
 def plant_for(candidate: Candidate, plant: PlantParams) -> PlantParams:
     """The plant as configured for the candidate: the bypass throttle open or shut."""
-    return plant.replace(**{"bypass.enabled": 1.0 if candidate.bypass else 0.0, "bypass.C": candidate.c_bypass})
+    return plant.replace(
+        **{"bypass.enabled": 1.0 if candidate.bypass else 0.0, "bypass.C": candidate.c_bypass}
+    )

@@ -45,7 +45,9 @@ def step_config(study: Study) -> StepConfig:
 
 
 def loop_config(study: Study, duration: float | None = None) -> LoopConfig:
-    return LoopConfig(step=step_config(study), n_outer=int(round((duration or study.duration) * 50)))
+    return LoopConfig(
+        step=step_config(study), n_outer=int(round((duration or study.duration) * 50))
+    )
 
 
 def run_set(study: Study, which: str) -> RunSet:

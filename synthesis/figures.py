@@ -28,10 +28,14 @@ def prepare(data: dict):
     st = data.get("study", {})
     extra = set(data) - {"study", "figure"}
     if extra:
-        raise ConfigError(sorted(extra)[0], "unknown table; a figure study has [study] and [figure]")
+        raise ConfigError(
+            sorted(extra)[0], "unknown table; a figure study has [study] and [figure]"
+        )
     unknown = set(st) - {"kind", "figure", "name", "seed"}
     if unknown:
-        raise ConfigError(f"study.{sorted(unknown)[0]}", "unknown key; allowed: kind, figure, name, seed")
+        raise ConfigError(
+            f"study.{sorted(unknown)[0]}", "unknown key; allowed: kind, figure, name, seed"
+        )
     figure = st.get("figure")
     if figure not in available():
         raise ConfigError("study.figure", f"{figure!r} is not one of {available()}")

@@ -34,7 +34,9 @@ class MetricWindows:
         return self.n_ticks // 2
 
 
-def run_metrics(x, duty, p_des, windows: MetricWindows, *, p0: float, alpha_limit: float, p_limit: float):
+def run_metrics(
+    x, duty, p_des, windows: MetricWindows, *, p0: float, alpha_limit: float, p_limit: float
+):
     """Metrics of one run from its per-tick trace: x (n, NX), duty (n, 4), p_des (n, 2)."""
     alpha, beta = x[:, ALPHA], x[:, BETA]
     fell = jnp.abs(beta) > FALL_ANGLE
@@ -53,7 +55,9 @@ def run_metrics(x, duty, p_des, windows: MetricWindows, *, p0: float, alpha_limi
         above = seg > RECOVERED_ANGLE
         last_above = jnp.max(jnp.where(above, jnp.arange(seg.shape[0]), -1))
         recoveries.append((last_above + 1) / windows.rate)
-    beta_peak = jnp.degrees(jnp.max(jnp.stack(peaks))) if peaks else jnp.degrees(jnp.max(jnp.abs(beta)))
+    beta_peak = (
+        jnp.degrees(jnp.max(jnp.stack(peaks))) if peaks else jnp.degrees(jnp.max(jnp.abs(beta)))
+    )
     recovery = jnp.mean(jnp.stack(recoveries)) if recoveries else jnp.asarray(0.0)
     p = jnp.stack([x[:, P_A], x[:, P_B]], axis=-1)
     track = jnp.sqrt(jnp.mean((p - p_des) ** 2)) / BAR

@@ -21,7 +21,9 @@ P_ATM = 101325.0
 def plot_traces(traces: dict[str, dict[str, np.ndarray]], disturbances, path: Path) -> None:
     """Fig. 9 style: alpha and beta [deg] on top, Delta p [bar] below, per candidate."""
     n = len(traces)
-    fig, axes = plt.subplots(2, n, figsize=(4.2 * n, 5.5), sharex=True, squeeze=False, constrained_layout=True)
+    fig, axes = plt.subplots(
+        2, n, figsize=(4.2 * n, 5.5), sharex=True, squeeze=False, constrained_layout=True
+    )
     for j, (name, tr) in enumerate(traces.items()):
         ax = axes[0, j]
         ax.plot(tr["t"], np.degrees(tr["alpha"]), label=r"$\alpha$")
@@ -35,7 +37,13 @@ def plot_traces(traces: dict[str, dict[str, np.ndarray]], disturbances, path: Pa
         ax.legend(fontsize=8, loc="upper right")
         ax = axes[1, j]
         ax.plot(tr["t"], (tr["p_a"] - tr["p_b"]) / 1e5, lw=0.8, label=r"$\Delta p$")
-        ax.plot(tr["t"], (tr["p_a_des"] - tr["p_b_des"]) / 1e5, lw=0.6, alpha=0.7, label=r"$\Delta p_{des}$")
+        ax.plot(
+            tr["t"],
+            (tr["p_a_des"] - tr["p_b_des"]) / 1e5,
+            lw=0.6,
+            alpha=0.7,
+            label=r"$\Delta p_{des}$",
+        )
         ax.set_xlabel("time [s]")
         ax.set_ylabel(r"$\Delta p$ [bar]")
         ax.grid(alpha=0.3)
@@ -63,7 +71,10 @@ def plot_sweep_heatmaps(ranked: list[Ranked], group: str, path: Path) -> bool:
     xs = sorted({p[axes_names[0]] for p in points})
     ys = sorted({p[axes_names[1]] for p in points})
     fig, axs = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
-    for ax, metric, label in ((axs[0], "alpha_p2p_deg", r"$\alpha$ p2p [deg]"), (axs[1], "air_g", "air [g]")):
+    for ax, metric, label in (
+        (axs[0], "alpha_p2p_deg", r"$\alpha$ p2p [deg]"),
+        (axs[1], "air_g", "air [g]"),
+    ):
         grid = np.full((len(ys), len(xs)), np.nan)
         for r, p in zip(members, points, strict=True):
             grid[ys.index(p[axes_names[1]]), xs.index(p[axes_names[0]])] = r.heldout[metric].mean
@@ -130,18 +141,29 @@ def _fmt(a) -> str:
     return f"{a.mean:.3g}" + (f" ± {a.ci95:.2g}" if math.isfinite(a.ci95) else "")
 
 
-def write_html(path: Path, *, title: str, summary_lines: list[str], ranked: list[Ranked], figures: list[Path],
-               columns: tuple[str, ...]) -> None:
+def write_html(
+    path: Path,
+    *,
+    title: str,
+    summary_lines: list[str],
+    ranked: list[Ranked],
+    figures: list[Path],
+    columns: tuple[str, ...],
+) -> None:
     """A self-contained report: summary, ranked table (held-out means ± 95% CI), figures."""
     rows = []
     for i, r in enumerate(ranked, 1):
         cells = "".join(f"<td>{_fmt(r.heldout[c])}</td>" for c in columns)
         why = html.escape("; ".join(r.reasons)) or "meets requirements"
         style = "" if r.qualified else ' class="fail"'
-        rows.append(f"<tr{style}><td>{i}</td><td>{html.escape(r.name)}</td>{cells}<td>{why}</td></tr>")
+        rows.append(
+            f"<tr{style}><td>{i}</td><td>{html.escape(r.name)}</td>{cells}<td>{why}</td></tr>"
+        )
     head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
     body = "\n".join(f"<p>{html.escape(line)}</p>" for line in summary_lines)
-    figs = "\n".join(f"<figure>{_img(f)}<figcaption>{html.escape(f.stem)}</figcaption></figure>" for f in figures)
+    figs = "\n".join(
+        f"<figure>{_img(f)}<figcaption>{html.escape(f.stem)}</figcaption></figure>" for f in figures
+    )
     path.write_text(
         f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>
 <style>body{{font-family:sans-serif;margin:2em;max-width:1400px}}table{{border-collapse:collapse;font-size:12px}}

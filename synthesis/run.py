@@ -26,8 +26,17 @@ from synthesis.select import Ranked, rank
 from synthesis.study import METRICS, Candidate, Study
 from synthesis.tune import tune
 
-TABLE_COLUMNS = ("balanced_rate", "alpha_p2p_deg", "beta_rms_deg", "beta_peak_deg", "recovery_s",
-                 "air_g", "p_track_rms_bar", "pulses_per_s", "p_peak_bar")
+TABLE_COLUMNS = (
+    "balanced_rate",
+    "alpha_p2p_deg",
+    "beta_rms_deg",
+    "beta_peak_deg",
+    "recovery_s",
+    "air_g",
+    "p_track_rms_bar",
+    "pulses_per_s",
+    "p_peak_bar",
+)
 REPLAY_SECONDS = 3.0
 
 
@@ -74,9 +83,16 @@ def _bar(ranked: list[Ranked], chosen: str | None, baseline: str) -> dict:
             "its limit cycle and recovery are undefined there; the chosen controller balances in all"
         )
     else:
-        better = best["alpha_p2p_deg"].mean < base["alpha_p2p_deg"].mean and best["recovery_s"].mean <= base[
-            "recovery_s"].mean and best["air_g"].mean <= base["air_g"].mean
-        out["verdict"] = "chosen beats the baseline" if better else "chosen does not beat the baseline on every count"
+        better = (
+            best["alpha_p2p_deg"].mean < base["alpha_p2p_deg"].mean
+            and best["recovery_s"].mean <= base["recovery_s"].mean
+            and best["air_g"].mean <= base["air_g"].mean
+        )
+        out["verdict"] = (
+            "chosen beats the baseline"
+            if better
+            else "chosen does not beat the baseline on every count"
+        )
     return out
 
 
@@ -91,7 +107,9 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
             task = progress.add_task("tuning", total=study.tuning.iterations)
             t0 = time.perf_counter()
             base = next(c for c in candidates if c.name == study.tuning.base)
-            tuned, history = tune(study, base, sets["train"], on_step=lambda: progress.advance(task))
+            tuned, history = tune(
+                study, base, sets["train"], on_step=lambda: progress.advance(task)
+            )
             candidates.append(tuned)
             timings["tuning_s"] = time.perf_counter() - t0
             timings["tuning_cost_first_last"] = [history[0], history[-1]]
@@ -125,9 +143,16 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         c = next(c for c in candidates if c.name == chosen)
         metrics = {m: ranked[0].heldout[m].mean for m in METRICS}
         _, replay = emit(
-            out / "controller", name=c.name, law=outer_design(c).law, pressure=pressure_loop(c, study.plant),
-            plant=plant_for(c, study.plant), step=step_config(study), compute_delay_ticks=1, seed=seed,
-            options=RunOptions(duration=REPLAY_SECONDS, beta0=study.scenarios.beta0), metrics=metrics,
+            out / "controller",
+            name=c.name,
+            law=outer_design(c).law,
+            pressure=pressure_loop(c, study.plant),
+            plant=plant_for(c, study.plant),
+            step=step_config(study),
+            compute_delay_ticks=1,
+            seed=seed,
+            options=RunOptions(duration=REPLAY_SECONDS, beta0=study.scenarios.beta0),
+            metrics=metrics,
         )
         replay_dbeta = replay.max_abs_dbeta
         timings["emit_s"] = time.perf_counter() - t0
@@ -143,14 +168,24 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         f"law shape, compilation included: {', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
     ]
     if replay_dbeta is not None:
-        lines.append(f"Runtime replay of the chosen controller: max |dbeta| = {replay_dbeta:.2e} rad over "
-                     f"{REPLAY_SECONDS:g} s.")
-    report.write_html(out / "report.html", title=f"Study {study.name}", summary_lines=lines, ranked=ranked,
-                      figures=figures, columns=TABLE_COLUMNS)
+        lines.append(
+            f"Runtime replay of the chosen controller: max |dbeta| = {replay_dbeta:.2e} rad over "
+            f"{REPLAY_SECONDS:g} s."
+        )
+    report.write_html(
+        out / "report.html",
+        title=f"Study {study.name}",
+        summary_lines=lines,
+        ranked=ranked,
+        figures=figures,
+        columns=TABLE_COLUMNS,
+    )
     return StudyResult(ranked, chosen, timings, replay_dbeta, bar)
 
 
-def _figures(study: Study, candidates, ranked: list[Ranked], chosen, out: Path, traces) -> list[Path]:
+def _figures(
+    study: Study, candidates, ranked: list[Ranked], chosen, out: Path, traces
+) -> list[Path]:
     """Fig. 9-style traces (first held-out run) of the leading candidates and the baseline,
     sweep heatmaps, the Pareto plot and the Bode plot of the chosen design model."""
     by_name = {c.name: c for c in candidates}

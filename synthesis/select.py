@@ -48,7 +48,9 @@ def _meets(value: float, rule: tuple[str, float]) -> bool:
     return math.isfinite(value) and (value >= bound if op == ">=" else value <= bound)
 
 
-def rank(results: dict[str, dict[str, np.ndarray]], groups: dict[str, str], selection: Selection) -> list[Ranked]:
+def rank(
+    results: dict[str, dict[str, np.ndarray]], groups: dict[str, str], selection: Selection
+) -> list[Ranked]:
     """Rank candidates by their held-out metrics (``results[name][metric]`` per run)."""
     baseline_air = aggregate(results[selection.baseline]["air_g"]).mean
     ranked = []

@@ -156,12 +156,14 @@ def _integer(table: dict, key: str, name: str, *, lo: int, hi: int, default=None
     return value
 
 
-def _quantity(table: dict, key: str, name: str, si_unit: str, *, lo=-math.inf, hi=math.inf, default=None):
+def _quantity(
+    table: dict, key: str, name: str, si_unit: str, *, lo=-math.inf, hi=math.inf, default=None
+):
     full = f"{key}.{name}"
     entry = table.get(name)
     if entry is None:
         if default is None:
-            raise ConfigError(full, f"missing (give {{ value = ..., unit = \"{si_unit}\" }})")
+            raise ConfigError(full, f'missing (give {{ value = ..., unit = "{si_unit}" }})')
         return default
     if not isinstance(entry, dict) or set(entry) - {"value", "unit"} or "value" not in entry:
         raise ConfigError(full, f"expected {{ value = ..., unit = ... }}, got {entry!r}")
@@ -172,8 +174,19 @@ def _quantity(table: dict, key: str, name: str, si_unit: str, *, lo=-math.inf, h
     return si
 
 
-CANDIDATE_KEYS = {"name", "design", "jitter", "jitter_flips", "bypass", "c_bypass", "mapping", "p_bias",
-                  "tau_p", "q_scale", "r_scale"}
+CANDIDATE_KEYS = {
+    "name",
+    "design",
+    "jitter",
+    "jitter_flips",
+    "bypass",
+    "c_bypass",
+    "mapping",
+    "p_bias",
+    "tau_p",
+    "q_scale",
+    "r_scale",
+}
 
 
 def _candidate(entry: dict, key: str, p0: float) -> Candidate:
@@ -181,7 +194,9 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
         raise ConfigError(key, "expected a table")
     extra = set(entry) - CANDIDATE_KEYS
     if extra:
-        raise ConfigError(f"{key}.{sorted(extra)[0]}", f"unknown key; allowed: {sorted(CANDIDATE_KEYS)}")
+        raise ConfigError(
+            f"{key}.{sorted(extra)[0]}", f"unknown key; allowed: {sorted(CANDIDATE_KEYS)}"
+        )
     name = entry.get("name")
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{key}.name", "missing or empty")
@@ -224,14 +239,21 @@ def _sweep_candidates(entry: dict, key: str, by_name: dict[str, Candidate]) -> l
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{key}.name", "missing or empty")
     if base not in by_name:
-        raise ConfigError(f"{key}.base", f"{base!r} is not a candidate; candidates: {sorted(by_name)}")
+        raise ConfigError(
+            f"{key}.base", f"{base!r} is not a candidate; candidates: {sorted(by_name)}"
+        )
     axes = []
     for axis in (k for k in entry if k in SWEEPABLE):
         values = entry[axis]
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{key}.{axis}", "a sweep range must be a non-empty list of numbers")
         for v in values:
-            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, int | float)
+                or not math.isfinite(v)
+                or v < 0
+            ):
                 raise ConfigError(f"{key}.{axis}", f"{v!r} is not a finite number >= 0")
         axes.append((axis, values))
     if not axes:
@@ -245,22 +267,35 @@ def _sweep_candidates(entry: dict, key: str, by_name: dict[str, Candidate]) -> l
             label.append(f"{axis}={v:g}")
         if "c_bypass" in changes:
             changes["bypass"] = True
-        out.append(dataclasses.replace(by_name[base], name=f"{name}[{','.join(label)}]", group=name, **changes))
+        out.append(
+            dataclasses.replace(
+                by_name[base], name=f"{name}[{','.join(label)}]", group=name, **changes
+            )
+        )
     return out
 
 
 def _selection(data: dict, names: set[str]) -> Selection:
-    table = _table(data, "selection", {"require", "minimize", "then", "baseline", "air_budget_factor"})
+    table = _table(
+        data, "selection", {"require", "minimize", "then", "baseline", "air_budget_factor"}
+    )
     require = {}
     for metric, rule in table.get("require", {}).items():
         if metric not in METRICS:
-            raise ConfigError(f"selection.require.{metric}", f"not a computed metric; metrics: {METRICS}")
+            raise ConfigError(
+                f"selection.require.{metric}", f"not a computed metric; metrics: {METRICS}"
+            )
         if not (isinstance(rule, list) and len(rule) == 2 and rule[0] in (">=", "<=")):
-            raise ConfigError(f"selection.require.{metric}", f"expected [\">=\" or \"<=\", number], got {rule!r}")
+            raise ConfigError(
+                f"selection.require.{metric}", f'expected [">=" or "<=", number], got {rule!r}'
+            )
         require[metric] = (rule[0], _number({"v": rule[1]}, f"selection.require.{metric}", "v"))
     for key in ("minimize", "then"):
         if table.get(key) not in METRICS:
-            raise ConfigError(f"selection.{key}", f"{table.get(key)!r} is not a computed metric; metrics: {METRICS}")
+            raise ConfigError(
+                f"selection.{key}",
+                f"{table.get(key)!r} is not a computed metric; metrics: {METRICS}",
+            )
     if table.get("baseline") not in names:
         raise ConfigError("selection.baseline", f"{table.get('baseline')!r} is not a candidate")
     return Selection(
@@ -268,13 +303,19 @@ def _selection(data: dict, names: set[str]) -> Selection:
         minimize=table["minimize"],
         then=table["then"],
         baseline=table["baseline"],
-        air_budget_factor=_number(table, "selection", "air_budget_factor", lo=0.1, hi=100.0, default=1.0),
+        air_budget_factor=_number(
+            table, "selection", "air_budget_factor", lo=0.1, hi=100.0, default=1.0
+        ),
     )
 
 
 def _tuning(data: dict, names: set[str]) -> Tuning:
-    table = _table(data, "tuning", {"enabled", "base", "parameters", "iterations", "learning_rate",
-                                    "horizon", "batch"}, required=False)
+    table = _table(
+        data,
+        "tuning",
+        {"enabled", "base", "parameters", "iterations", "learning_rate", "horizon", "batch"},
+        required=False,
+    )
     enabled = table.get("enabled", False)
     if not isinstance(enabled, bool):
         raise ConfigError("tuning.enabled", f"{enabled!r} is not true or false")
@@ -284,7 +325,9 @@ def _tuning(data: dict, names: set[str]) -> Tuning:
         raise ConfigError("tuning.base", f"{table.get('base')!r} is not a candidate")
     params = table.get("parameters", list(TUNABLE))
     if not isinstance(params, list) or not params or any(p not in TUNABLE for p in params):
-        raise ConfigError("tuning.parameters", f"{params!r}: choose a non-empty subset of {TUNABLE}")
+        raise ConfigError(
+            "tuning.parameters", f"{params!r}: choose a non-empty subset of {TUNABLE}"
+        )
     return Tuning(
         enabled=True,
         base=table["base"],
@@ -309,11 +352,25 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         raise ConfigError("study.params", "expected 'reference' or a parameter file path")
     plant = load_params(None if params_ref == "reference" else base_dir / params_ref)
     p0 = plant.gas.p0
-    sc = _table(data, "scenarios", {"beta0", "disturbance_times", "kick", "train_seeds", "heldout_seeds",
-                                     "train_draws", "heldout_draws", "uncertainty"})
+    sc = _table(
+        data,
+        "scenarios",
+        {
+            "beta0",
+            "disturbance_times",
+            "kick",
+            "train_seeds",
+            "heldout_seeds",
+            "train_draws",
+            "heldout_draws",
+            "uncertainty",
+        },
+    )
     times = sc.get("disturbance_times", [])
     if not isinstance(times, list) or any(not isinstance(t, int | float) or t < 0 for t in times):
-        raise ConfigError("scenarios.disturbance_times", f"{times!r} is not a list of times [s] >= 0")
+        raise ConfigError(
+            "scenarios.disturbance_times", f"{times!r} is not a list of times [s] >= 0"
+        )
     uncertainty = sc.get("uncertainty", {})
     known = plant.as_dict()
     for k, v in uncertainty.items():
@@ -322,9 +379,13 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         _number(uncertainty, "scenarios.uncertainty", k, lo=0.0, hi=0.9)
     duration = _quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
     if times and max(times) >= duration - 1.0:
-        raise ConfigError("scenarios.disturbance_times", "every disturbance must come >= 1 s before the end")
+        raise ConfigError(
+            "scenarios.disturbance_times", "every disturbance must come >= 1 s before the end"
+        )
     scenarios = Scenarios(
-        beta0=_quantity(sc, "scenarios", "beta0", "rad", lo=-0.5, hi=0.5, default=math.radians(5.0)),
+        beta0=_quantity(
+            sc, "scenarios", "beta0", "rad", lo=-0.5, hi=0.5, default=math.radians(5.0)
+        ),
         disturbance_times=tuple(float(t) for t in times),
         kick=_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
         train_seeds=_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
@@ -351,7 +412,9 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         plant=plant,
         duration=duration,
         substeps=_integer(st, "study", "substeps", lo=1, hi=100, default=10),
-        pwm=st.get("pwm", "resolved") if st.get("pwm", "resolved") in ("averaged", "resolved") else _bad_pwm(st),
+        pwm=st.get("pwm", "resolved")
+        if st.get("pwm", "resolved") in ("averaged", "resolved")
+        else _bad_pwm(st),
         seed=_integer(st, "study", "seed", lo=0, hi=2**31 - 1, default=0),
         scenarios=scenarios,
         candidates=tuple(candidates),
@@ -371,7 +434,9 @@ def shrink(study: Study) -> Study:
     compilation alone takes most of a minute)."""
     import dataclasses
 
-    sc = dataclasses.replace(study.scenarios, train_seeds=2, heldout_seeds=2, train_draws=0, heldout_draws=0)
+    sc = dataclasses.replace(
+        study.scenarios, train_seeds=2, heldout_seeds=2, train_draws=0, heldout_draws=0
+    )
     keep = [c for i, c in enumerate(study.candidates) if c.group == "candidate" or i % 3 == 0]
     tuning = dataclasses.replace(study.tuning, enabled=False)
     return dataclasses.replace(study, scenarios=sc, candidates=tuple(keep), tuning=tuning)

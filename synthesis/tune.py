@@ -92,9 +92,13 @@ def tune(
 
     def cost(theta):
         q_d, r_d = _extended_weights(theta["log_q"], theta["log_r"], n, law0.dt)
-        law = dataclasses.replace(law0, K=dlqr_gain(jnp.asarray(law0.A_d), jnp.asarray(law0.B_d), q_d, r_d))
+        law = dataclasses.replace(
+            law0, K=dlqr_gain(jnp.asarray(law0.A_d), jnp.asarray(law0.B_d), q_d, r_d)
+        )
         pressure = dataclasses.replace(
-            pressure0, jitter_amp=jnp.abs(theta["jitter_amp"]) * 1e4, tau_p=jnp.abs(theta["tau_p"]) / 100.0
+            pressure0,
+            jitter_amp=jnp.abs(theta["jitter_amp"]) * 1e4,
+            tau_p=jnp.abs(theta["tau_p"]) / 100.0,
         )
 
         def one(plant, key):
@@ -117,11 +121,17 @@ def tune(
         history.append(value)
         if value < best[0]:
             best = (value, theta)
-        grad = {k: (g if k in free and bool(jnp.all(jnp.isfinite(g))) else jnp.zeros_like(g)) for k, g in grad.items()}
+        grad = {
+            k: (g if k in free and bool(jnp.all(jnp.isfinite(g))) else jnp.zeros_like(g))
+            for k, g in grad.items()
+        }
         m = {k: 0.9 * m[k] + 0.1 * grad[k] for k in theta}
         v = {k: 0.999 * v[k] + 0.001 * grad[k] ** 2 for k in theta}
         theta = {
-            k: theta[k] - tuning.learning_rate * (m[k] / (1 - 0.9**step)) / (jnp.sqrt(v[k] / (1 - 0.999**step)) + 1e-8)
+            k: theta[k]
+            - tuning.learning_rate
+            * (m[k] / (1 - 0.9**step))
+            / (jnp.sqrt(v[k] / (1 - 0.999**step)) + 1e-8)
             for k in theta
         }
         if on_step is not None:

@@ -75,3 +75,14 @@ def test_linearize_json_is_the_normalised_model(capsys):
     assert a[1, 0] == pytest.approx(-50.0, rel=1e-3)  # paper eq. (7): A21 = -omega0^2/10
     assert b[1, 0] == pytest.approx(29.59, rel=1e-3)  # paper eq. (7): B2
     assert data["C"] == [[1, 0, 0, 0], [0, 0, 1, 0]]  # paper eq. (8)
+
+
+def test_bench_sim_json_has_the_summary_keys(capsys):
+    """Tiny settings: the benchmark runs every engine and reports its ratios (not timed)."""
+    args = ["bench", "sim", "--json", "--seconds", "0.05", "--batches", "1", "4", "--numpy-seconds", "0.02",
+            "--scipy-seconds", "0.02", "--grad-seconds", "0.05", "--grad-batch", "2"]  # fmt: skip
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    for key in ("ratio_vs_scipy", "ratio_vs_numpy", "grad_over_forward"):
+        assert summary[key] > 0
+    assert [e["engine"] for e in summary["engines"]][-1] == "scipy solve_ivp loop"

@@ -8,7 +8,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from runtime import artifact
@@ -96,13 +95,17 @@ def test_deploy_over_udp_balances_and_logs(controller_dir, key_path, tmp_path, c
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("loss", "runs", "required"), [(0.01, 5, 1.0), (0.05, 20, 0.95), (0.10, 5, None)])
+@pytest.mark.parametrize(
+    ("loss", "runs", "required"), [(0.01, 5, 1.0), (0.05, 20, 0.95), (0.10, 5, None)]
+)
 def test_balance_under_random_packet_loss(controller_dir, key_path, loss, runs, required):
     """Commands and sensor frames each dropped with probability ``loss``; at <= 5% loss the
     pendulum stays up (no trip, |beta| < 90 deg) in >= 95% of the runs (counts in README)."""
     results = [episode(controller_dir, key_path, drop=loss, seed=100 + i) for i in range(runs)]
     kept = sum(r["balanced"] and not r["trips"] for r in results)
-    print(f"loss {loss:.0%}: balance kept in {kept}/{runs} runs; trips: {[r['trips'] for r in results]}")
+    print(
+        f"loss {loss:.0%}: balance kept in {kept}/{runs} runs; trips: {[r['trips'] for r in results]}"
+    )
     assert all(r["ticks"] == 400 for r in results)
     if required is not None:
         assert kept / runs >= required
@@ -136,14 +139,34 @@ def test_real_time_with_one_busy_process_per_core(controller_dir):
     than 0.5 ms late, and never two outer-loop deadlines are missed in a row."""
     controller = artifact.load(controller_dir)
     n = 1200
-    busy = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    busy = [
+        subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        for _ in range(os.cpu_count() or 2)
+    ]
     try:
         with realtime_priority() as spin:
-            _, summary = run(controller, SensorReplay(n), n_ticks=n, realtime=True, p0=PLANT.gas.p0, spin=spin)
+            _, summary = run(
+                controller, SensorReplay(n), n_ticks=n, realtime=True, p0=PLANT.gas.p0, spin=spin
+            )
     finally:
         for p in busy:
             p.kill()
             p.wait()
-    print(json.dumps({k: summary[k] for k in ("late_ticks", "lateness_p99_us", "max_consecutive_outer_overruns")}))
+    print(
+        json.dumps(
+            {
+                k: summary[k]
+                for k in ("late_ticks", "lateness_p99_us", "max_consecutive_outer_overruns")
+            }
+        )
+    )
     assert summary["late_ticks"] <= 0.005 * n
     assert summary["max_consecutive_outer_overruns"] < 2
+
+
+def test_deploy_bench_json(controller_dir, capsys):
+    assert deploy_main(["bench", str(controller_dir), "--duration", "0.5", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["ticks"] == 100
+    for key in ("lateness_p99_us", "compute_p99_us_lqg", "compute_p99_us_mpc"):
+        assert key in summary

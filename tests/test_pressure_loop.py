@@ -55,8 +55,11 @@ def test_dead_band_duties_are_zeroed():
     f_in = iso6358_flow(SRC, p, PLANT.valve.C, PLANT.valve.b, PLANT.valve.r_lam, PLANT.gas, xp=np)
     just_below = 0.99 * dead_band_duty(f_in, PLANT.valve) * f_in
     just_above = 1.01 * dead_band_duty(f_in, PLANT.valve) * f_in
+
     def duties(mdot):
-        return tuple(float(d[0]) for d in flow_duties(PR, np.array([mdot]), np.array([p]), SRC, xp=np))
+        return tuple(
+            float(d[0]) for d in flow_duties(PR, np.array([mdot]), np.array([p]), SRC, xp=np)
+        )
 
     assert duties(just_below) == (0.0, 0.0)
     assert duties(just_above)[0] > 0.0

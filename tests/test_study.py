@@ -54,7 +54,9 @@ def test_jax_riccati_gain_matches_python_control(name):
     q = np.diag([20.0, 0.5, 100.0, 0.5] + ([0.1] + [0.0] * (n - 5) if n > 4 else [])) * law.dt
     r = np.array([[10.0]]) * law.dt
     k_ref, _, _ = control.dlqr(law.A_d, law.B_d, q, r)
-    k = np.asarray(dlqr_gain(jnp.asarray(law.A_d), jnp.asarray(law.B_d), jnp.asarray(q), jnp.asarray(r)))
+    k = np.asarray(
+        dlqr_gain(jnp.asarray(law.A_d), jnp.asarray(law.B_d), jnp.asarray(q), jnp.asarray(r))
+    )
     assert np.max(np.abs(k - k_ref)) <= 1e-8 * np.max(np.abs(k_ref))
     assert np.max(np.abs(k - law.K)) <= 1e-8 * np.max(np.abs(k_ref))
 

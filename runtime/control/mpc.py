@@ -118,20 +118,22 @@ class MpcParams:
 class OsqpSettings:
     """OSQP settings of the runtime problem (JSON-friendly; see the OSQP documentation).
 
-    The defaults were chosen by measurement (``synthesize bench mpc``): termination checked
-    every iteration, since warm-started closed-loop solves usually converge in a few; the
-    default ``check_termination = 25`` rounds every solve up to a multiple of 25 iterations.
+    Chosen by measurement on the closed loop of ``synthesize bench mpc``: with a warm
+    start most ticks converge in one iteration, so termination is checked every iteration
+    (OSQP's default of 25 rounds every solve up to a multiple of 25); eps 1e-5 is needed
+    for |u0 - u_exact| <= 1e-3 u_max when the alpha bound is active (1e-4 gave 3e-3);
+    polishing costs a factorisation (about 25 us) on every solve.
 
     Attributes:
         eps_abs, eps_rel: absolute and relative residual tolerances.
         max_iter: iteration limit; reaching it makes the tick not ok.
         check_termination: iterations between termination checks.
         polishing: refine the solution on the guessed active set.
-        time_limit: wall-clock limit of one solve [s]; reaching it makes the tick not ok.
+        time_limit: limit on one solve [s]; reaching it makes the tick not ok (overrun).
     """
 
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-4
+    eps_abs: float = 1e-5
+    eps_rel: float = 1e-5
     max_iter: int = 4000
     check_termination: int = 1
     polishing: bool = False
@@ -315,9 +317,13 @@ def condensed_cost(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
 class OsqpData(NamedTuple):
     """The OSQP problem min 1/2 z'Hz + q'z s.t. l <= C z <= u, with l, u affine in (x_0, u_prev).
 
-    hessian: (2N, 2N) sparse diagonal, linear: (2N,), constraints: (5N, 2N) sparse,
-    lower, upper: (5N,) bounds at x_0 = 0, u_prev = 0, offset: (5N, n + 1) so that the
-    bounds at (x_0, u_prev) are ``lower - offset @ [x_0, u_prev]`` (same for upper).
+    z = (v, s / slack_unit). hessian: (2N, 2N) sparse diagonal, linear: (2N,),
+    constraints: (5N, 2N) sparse, each row scaled to unit norm; lower, upper: (5N,) bounds
+    at x_0 = 0, u_prev = 0 (scaled alike); offset: (5N, n + 1) so that the bounds at
+    (x_0, u_prev) are ``lower - offset @ [x_0, u_prev]`` (same for upper). slack_unit:
+    the slack's unit, chosen so its cost curvature (or, if w2 = 0, its slope) matches
+    the input's. The two scalings precondition ADMM: on the closed loop of the benchmark
+    they halved the p99 iteration count when the alpha bound is active.
     """
 
     hessian: sparse.csc_matrix
@@ -326,6 +332,7 @@ class OsqpData(NamedTuple):
     lower: np.ndarray
     upper: np.ndarray
     offset: np.ndarray
+    slack_unit: float
 
 
 def constraint_rows(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
@@ -347,27 +354,30 @@ def constraint_rows(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
 
 def osqp_data(params: MpcParams) -> OsqpData:
     """Assemble the condensed QP of :class:`MpcParams` (rows as in the module docstring)."""
-    n_h = params.horizon
+    n_h, p = params.horizon, params
+    h = hessian_scale(params)
+    unit = math.sqrt(h / p.slack_quadratic) if p.slack_quadratic > 0 else 2 * h / p.slack_linear
     g, f = constraint_rows(params)
     g_x1, f_x1 = g[2 * n_h :], f[2 * n_h :]
-    eye, zero = np.eye(n_h), np.zeros((n_h, n_h))
+    eye, zero = unit * np.eye(n_h), np.zeros((n_h, n_h))
     constraints = np.block(
         [[g[: 2 * n_h], np.zeros((2 * n_h, n_h))], [g_x1, -eye], [g_x1, eye], [zero, eye]]
     )
+    row_scale = 1.0 / np.linalg.norm(constraints, axis=1)
     offset = np.vstack([f, f_x1, np.zeros_like(f_x1)])
     full = np.ones(n_h)
-    big, p = OSQP_INFINITY * full, params
+    big = OSQP_INFINITY * full
     lower = np.concatenate([p.u_min * full, -p.du_max * full, -big, -p.x1_max * full, 0 * full])
     upper = np.concatenate([p.u_max * full, p.du_max * full, p.x1_max * full, big, big])
-    h = hessian_scale(params)
-    hessian = sparse.diags(np.concatenate([2 * h * full, 2 * p.slack_quadratic * full]))
+    curvature = np.concatenate([2 * h * full, 2 * p.slack_quadratic * unit**2 * full])
     return OsqpData(
-        hessian=sparse.csc_matrix(hessian),
-        linear=np.concatenate([0 * full, p.slack_linear * full]),
-        constraints=sparse.csc_matrix(constraints),
-        lower=lower,
-        upper=upper,
-        offset=offset,
+        hessian=sparse.diags(curvature, format="csc"),
+        linear=np.concatenate([0 * full, p.slack_linear * unit * full]),
+        constraints=sparse.csc_matrix(row_scale[:, None] * constraints),
+        lower=np.maximum(row_scale * lower, -OSQP_INFINITY),
+        upper=np.minimum(row_scale * upper, OSQP_INFINITY),
+        offset=row_scale[:, None] * offset,
+        slack_unit=unit,
     )
 
 
@@ -407,6 +417,7 @@ class MpcSolver:
         self._k = params.K[0].copy()
         self._rows = constraint_rows(params)
         self._z = np.zeros(data.hessian.shape[0])
+        self._slack_unit = data.slack_unit
         self._problem = osqp.OSQP()
         self._problem.setup(
             data.hessian,
@@ -474,7 +485,7 @@ class MpcSolver:
         n_h = self.params.horizon
         g, f = self._rows
         w = g @ self._z[:n_h] + f @ self._xu
-        return Plan(u=w[:n_h], x1=w[2 * n_h :], slack=self._z[n_h:].copy())
+        return Plan(u=w[:n_h], x1=w[2 * n_h :], slack=self._slack_unit * self._z[n_h:])
 
     def _rate_limited(self, u: float, u_prev: float) -> float:
         p = self.params

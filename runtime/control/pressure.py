@@ -167,7 +167,9 @@ def flow_duties(params: PressureLoopParams, mdot, p, p_src, *, xp: Any):
     full = xp.maximum(iso6358_flow(up, down, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
     wanted = xp.concatenate([mdot, -mdot], axis=-1)
     possible = full > NO_FLOW
-    dc = xp.where((wanted > 0.0) & possible, xp.minimum(wanted / xp.where(possible, full, 1.0), 1.0), 0.0)
+    dc = xp.where(
+        (wanted > 0.0) & possible, xp.minimum(wanted / xp.where(possible, full, 1.0), 1.0), 0.0
+    )
     dc = xp.where(dc >= dead_band_duty(full, v), dc, 0.0)
     n = p.shape[-1]
     return dc[..., :n], dc[..., n:]

@@ -24,7 +24,7 @@ from runtime.control.pressure import default_pressure_params
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
 from runtime.physics.plant import M_SRC, P_A, PWM_MODES, StepConfig, initial_state
-from runtime.units import BAR, P_ATM
+from runtime.units import BAR
 from synthesis.closed_loop import simulate_pressure_schedule
 from synthesis.evaluate import stack
 from synthesis.study import _integer, _number, _table

@@ -7,7 +7,8 @@ rate at the disturbance times) over ``seeds`` noise seeds of the nominal plant
 (``synthesis.evaluate.evaluate_candidate``). The summary gives per candidate whether every
 run balanced, when runs fell, and the alpha limit cycle peak-to-peak over the steady window
 (1.5 s after the last disturbance to the end); the picture shows the first seed's alpha,
-beta and Delta p as in Fig. 9.
+beta and Delta p as in Fig. 9. ``params`` may list several plants (e.g. the reference and
+the calibrated one); every candidate runs on each.
 """
 
 from __future__ import annotations
@@ -39,9 +40,22 @@ def _study_path(value) -> Path:
     return path
 
 
+def _plant_list(value) -> list[str]:
+    """``figure.params``: one plant or a list; "study" (the study's), "reference" or a TOML."""
+    plants = value if isinstance(value, list) else [value]
+    if not plants:
+        raise ConfigError("figure.params", "give at least one plant")
+    for p in plants:
+        if p != "study":
+            load_plant(p)
+    if len(set(plants)) != len(plants):
+        raise ConfigError("figure.params", "plants must be unique")
+    return plants
+
+
 def validate(settings: dict) -> dict:
-    """``study`` (path), ``candidates`` (names in it), ``seeds``, ``params`` ("study" keeps
-    the study's plant, else "reference" or a plant TOML)."""
+    """``study`` (path), ``candidates`` (names in it), ``seeds``, ``params`` (one plant or
+    a list: "study" keeps the study's plant, else "reference" or a plant TOML)."""
     t = _table({"figure": settings}, "figure", KEYS)
     path = _study_path(t.get("study", "studies/paper.toml"))
     try:
@@ -54,14 +68,11 @@ def validate(settings: dict) -> dict:
         raise ConfigError("figure.candidates", f"{names!r}: choose names among {known}")
     if len(set(names)) != len(names):
         raise ConfigError("figure.candidates", "names must be unique")
-    params = t.get("params", "study")
-    if params != "study":
-        load_plant(params)
     return {
         "study": str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path),
         "candidates": names,
         "seeds": _integer(t, "figure", "seeds", lo=1, hi=64, default=4),
-        "params": params,
+        "params": _plant_list(t.get("params", "study")),
     }
 
 
@@ -70,14 +81,19 @@ def quick(settings: dict) -> dict:
     return {**settings, "seeds": 1}
 
 
-def _study(settings: dict):
-    """The comparison study with ``seeds`` train seeds, no parameter draws."""
+def _study(settings: dict, plant: str, seed: int):
+    """The comparison study on ``plant`` with ``seeds`` train seeds, no parameter draws."""
     study = load_study(_study_path(settings["study"]))
     sc = dataclasses.replace(study.scenarios, train_seeds=settings["seeds"], train_draws=0)
-    study = dataclasses.replace(study, scenarios=sc)
-    if settings["params"] != "study":
-        study = dataclasses.replace(study, plant=load_plant(settings["params"]))
-    return study
+    study = dataclasses.replace(study, scenarios=sc, seed=seed)
+    base = study.plant if plant == "study" else load_plant(plant)
+    # without provenance (jit metadata) the plants share one compilation per law
+    return dataclasses.replace(study, plant=dataclasses.replace(base, provenance=()))
+
+
+def tag(plant: str) -> str:
+    """Short name of a plant setting: "study", "reference" or the file's stem."""
+    return plant if plant in ("study", "reference") else Path(plant).stem
 
 
 def _candidate_summary(metrics: dict) -> dict:
@@ -108,31 +124,40 @@ def _jitter_effect(per: dict) -> dict:
     return out
 
 
-def compute(settings: dict, *, seed: int):
-    """Every candidate over the seeds; the first seed's traces as columns."""
-    study = dataclasses.replace(_study(settings), seed=seed)
+def _evaluate(study, names: list[str], prefix: str):
+    """Columns (first seed's traces, ``prefix:name:`` keys) and per-candidate summaries."""
     runs = run_set(study, "train")
     by_name = {c.name: c for c in study.candidates}
     columns, per = {}, {}
-    for name in settings["candidates"]:
+    for name in names:
         ev = evaluate_candidate(study, by_name[name], runs)
         tr = ev.trace
         columns["t"] = tr["t"]
-        columns[f"{name}:alpha_deg"] = np.degrees(tr["alpha"])
-        columns[f"{name}:beta_deg"] = np.degrees(tr["beta"])
-        columns[f"{name}:dp_bar"] = (tr["p_a"] - tr["p_b"]) / BAR
-        columns[f"{name}:dp_des_bar"] = (tr["p_a_des"] - tr["p_b_des"]) / BAR
+        columns[f"{prefix}:{name}:alpha_deg"] = np.degrees(tr["alpha"])
+        columns[f"{prefix}:{name}:beta_deg"] = np.degrees(tr["beta"])
+        columns[f"{prefix}:{name}:dp_bar"] = (tr["p_a"] - tr["p_b"]) / BAR
+        columns[f"{prefix}:{name}:dp_des_bar"] = (tr["p_a_des"] - tr["p_b_des"]) / BAR
         per[name] = _candidate_summary(ev.metrics)
+    return columns, per, runs.seeds
+
+
+def compute(settings: dict, *, seed: int):
+    """Every candidate on every plant over the seeds; the first seed's traces as columns."""
+    columns, plants = {}, {}
+    for plant in settings["params"]:
+        study = _study(settings, plant, seed)
+        cols, per, seeds = _evaluate(study, settings["candidates"], tag(plant))
+        columns |= cols
+        plants[tag(plant)] = {"candidates": per, "jitter_effect": _jitter_effect(per)}
     sc = study.scenarios
     summary = {
-        "candidates": per,
-        "jitter_effect": _jitter_effect(per),
+        "plants": plants,
         "paper": {"alpha_p2p_deg_without_jitter": 8.0, "alpha_p2p_deg_with_jitter": "< 2"},
         "disturbance_times_s": sc.disturbance_times,
         "kick_deg_s": float(np.degrees(sc.kick)),
         "beta0_deg": float(np.degrees(sc.beta0)),
         "steady_window_s": [max(sc.disturbance_times, default=0.0) + STEADY_AFTER, study.duration],
-        "seeds": runs.seeds,
+        "seeds": seeds,
         "study": settings["study"],
         "params": settings["params"],
     }
@@ -147,35 +172,38 @@ def _title(name: str, s: dict) -> str:
 
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
-    """One row per candidate: alpha, beta [deg] (left) and Delta p, Delta p_des [bar]."""
+    """One row per plant and candidate: alpha, beta [deg] (left), Delta p, Delta p_des [bar]."""
     import matplotlib.pyplot as plt
 
     import synthesis.plots  # noqa: F401  (Agg backend)
 
-    names = list(summary["candidates"])
+    rows = [(p, n) for p, v in summary["plants"].items() for n in v["candidates"]]
     fig, axes = plt.subplots(
-        len(names), 2, figsize=(15, 2.7 * len(names) + 0.6), sharex=True, squeeze=False,
+        len(rows), 2, figsize=(15, 2.4 * len(rows) + 0.6), sharex=True, squeeze=False,
         constrained_layout=True,
     )  # fmt: skip
     t = columns["t"]
     lim = np.degrees(FALL_ANGLE)
-    for row, name in zip(axes, names, strict=True):
-        ax, ax_p = row
-        ax.plot(t, np.clip(columns[f"{name}:alpha_deg"], -lim, lim), "C0", lw=0.9, label=r"$\alpha$")
-        ax.plot(t, np.clip(columns[f"{name}:beta_deg"], -lim, lim), "C1", lw=0.9, label=r"$\beta$")
+    for (ax, ax_p), (plant, name) in zip(axes, rows, strict=True):
+        key = f"{plant}:{name}"
+        ax.plot(t, np.clip(columns[f"{key}:alpha_deg"], -lim, lim), "C0", lw=0.9, label=r"$\alpha$")
+        ax.plot(t, np.clip(columns[f"{key}:beta_deg"], -lim, lim), "C1", lw=0.9, label=r"$\beta$")
         ax.axvspan(*summary["steady_window_s"], color="0.9", zorder=0)
         ax.set_ylabel("angle [deg]")
-        ax.set_title(_title(name, summary["candidates"][name]), fontsize=10, loc="left")
+        s = summary["plants"][plant]["candidates"][name]
+        ax.set_title(f"[{plant}] " + _title(name, s), fontsize=10, loc="left")
         ax.legend(loc="upper right", fontsize=8, ncol=2)
-        ax_p.plot(t, columns[f"{name}:dp_des_bar"], "0.6", lw=0.7, label=r"$\Delta p_{des}$")
-        ax_p.plot(t, columns[f"{name}:dp_bar"], "C2", lw=0.9, label=r"$\Delta p$")
+        ax_p.plot(t, columns[f"{key}:dp_des_bar"], "0.6", lw=0.7, label=r"$\Delta p_{des}$")
+        ax_p.plot(t, columns[f"{key}:dp_bar"], "C2", lw=0.9, label=r"$\Delta p$")
         ax_p.set_ylabel(r"$\Delta p$ [bar]")
         ax_p.legend(loc="upper right", fontsize=8, ncol=2)
-        for a in row:
+        for a in (ax, ax_p):
             for td in summary["disturbance_times_s"]:
                 a.axvline(td, color="k", ls=":", lw=0.8)
+            if s["fell_time_s"][0] is not None:  # the plotted first seed fell
+                a.axvline(s["fell_time_s"][0], color="r", lw=1.0)
             a.grid(alpha=0.3)
     for a in axes[-1]:
-        a.set_xlabel("time [s] (dotted: disturbances; grey: limit-cycle window)")
+        a.set_xlabel("time [s] (dotted: disturbances; red: fall; grey: limit-cycle window)")
     fig.savefig(path, dpi=100)
     plt.close(fig)

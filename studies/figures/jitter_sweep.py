@@ -15,6 +15,7 @@ Also holds the batched closed-loop runner the calibration study reuses.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -38,7 +39,9 @@ from synthesis.study import DESIGNS, Candidate, _integer, _number, _table
 
 KEYS = {"params", "design", "jitter_bar", "jitter_flips", "seeds", "duration_s", "beta0_deg",
         "substeps", "pwm", "chunk"}  # fmt: skip
-METRICS = ("balanced_rate", "alpha_p2p_deg", "beta_rms_deg", "air_g")
+QUICK_CHUNK = 18  # runs per call in --quick mode (calibration's quick mode uses it too, so
+# the two share one compilation of the aware-LQG batch within a process)
+QUICK_DURATION = 8.0  # s, run length in --quick mode (same reason)
 
 
 # ----------------------------------------------------------------------------- runner
@@ -83,9 +86,10 @@ def loop_config(duration: float, substeps: int, pwm: str, compute_delay_ticks: i
 def run_batch(runs: list[Run], law, config: LoopConfig, *, beta0: float, chunk: int):
     """Metrics (dict of (len(runs),) arrays) of every run, ``chunk`` runs per vmapped call.
 
-    The last chunk is padded with copies of its last run, so every call has the same
-    shapes and the function compiles once. Also returns the wall times of the calls [s]
-    (the first includes compilation).
+    The last chunk is padded with copies of its last run, and the plants' provenance (pytree
+    metadata) is dropped, so every call has the same structure and shapes and the function
+    compiles once, whatever files the plants came from. Also returns the wall times of the
+    calls [s] (the first includes compilation).
     """
     windows = MetricWindows(rate=config.step.tick_rate, n_ticks=config.n_ticks, disturbance_ticks=())
     s0 = initial_state(runs[0].plant, config.step, xp=jnp, beta=beta0)
@@ -97,7 +101,8 @@ def run_batch(runs: list[Run], law, config: LoopConfig, *, beta0: float, chunk: 
         keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in part])
         t0 = time.perf_counter()
         out = _chunk(
-            stack([r.plant for r in part]), stack([r.pressure for r in part]), keys, outer, s0,
+            stack([dataclasses.replace(r.plant, provenance=()) for r in part]),
+            stack([r.pressure for r in part]), keys, outer, s0,
             config, windows,
         )  # fmt: skip
         parts.append({k: np.asarray(v) for k, v in out.items()})
@@ -164,8 +169,8 @@ def quick(settings: dict) -> dict:
         "jitter_amp": three(settings["jitter_amp"]),
         "jitter_flips": three(settings["jitter_flips"]),
         "seeds": 2,
-        "duration": 8.0,
-        "chunk": 18,
+        "duration": QUICK_DURATION,
+        "chunk": QUICK_CHUNK,
     }
 
 

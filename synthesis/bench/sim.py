@@ -7,7 +7,8 @@ constant) on the same right-hand side. Throughput is quoted as integrator sub-st
 second: trajectories x simulated time / dt per wall-clock second (for scipy, the
 equivalent number of our fixed sub-steps). All engines run averaged PWM with the
 transport delay set to zero, so they integrate exactly the same ODE; compile time is
-reported apart. ``grad_over_forward`` is reverse-mode gradient time over forward time.
+reported apart. ``grad_over_forward`` is reverse-mode gradient time over forward time (gradient with
+respect to ``GRAD_PARAMETERS``).
 """
 
 from __future__ import annotations
@@ -117,25 +118,34 @@ def _time_scipy(params, config, duties) -> float:
     return time.perf_counter() - t0
 
 
+GRAD_PARAMETERS = ("arm.k", "arm.omega0", "valve.C", "bladder.V0")
+
+
 def _time_gradient(params, config, duties) -> tuple[float, float]:
-    """(forward s, gradient s) of a scalar cost with respect to plant parameters."""
+    """(forward s, gradient s), best of 3, of a scalar cost of the batch with respect to
+    the continuous plant parameters an identification or tuning would adjust."""
     state = _batched_state(params, config, duties.shape[0])
     d = jnp.asarray(duties)
+    values = {k: params.as_dict()[k] for k in GRAD_PARAMETERS}
 
-    def cost(p):
+    def cost(v):
+        p = params.replace(**v)
         xs = jax.vmap(lambda s, dd: rollout(p, s, dd, config).x)(state, d)
         return jnp.mean(xs[..., ALPHA] ** 2)
 
     fwd = jax.jit(cost)
     grad = jax.jit(jax.grad(cost))
-    fwd(params).block_until_ready()
-    jax.tree_util.tree_leaves(grad(params))[0].block_until_ready()
-    t0 = time.perf_counter()
-    fwd(params).block_until_ready()
-    t_fwd = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.tree_util.tree_leaves(grad(params))[0].block_until_ready()
-    return t_fwd, time.perf_counter() - t0
+    fwd(values).block_until_ready()
+    jax.block_until_ready(grad(values))
+    t_fwd, t_grad = [], []
+    for _ in range(3):
+        t0 = time.perf_counter()
+        fwd(values).block_until_ready()
+        t_fwd.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        jax.block_until_ready(grad(values))
+        t_grad.append(time.perf_counter() - t0)
+    return min(t_fwd), min(t_grad)
 
 
 def run(args) -> int:

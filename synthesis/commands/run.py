@@ -20,7 +20,9 @@ def add_parser(sub) -> None:
     )
     p.add_argument("study", type=Path, help="study TOML (default main job: studies/paper.toml)")
     p.add_argument("--out", type=Path, required=True, help="output directory (replaced)")
-    p.add_argument("--quick", action="store_true", help="reduced study for CI (well under a minute)")
+    p.add_argument(
+        "--quick", action="store_true", help="reduced study for CI (well under a minute)"
+    )
     p.add_argument("--seed", type=int, default=None, help="study seed (overrides the file)")
     add_json_flag(p)
     p.set_defaults(func=run)
@@ -42,7 +44,9 @@ def _run_figure(args, data) -> int:
     if args.quick and hasattr(module, "quick"):
         settings = module.quick(settings)
     with staged_output(args.out) as stage:
-        summary = run_figure(module, name, settings, seed=seed if args.seed is None else args.seed, out=stage)
+        summary = run_figure(
+            module, name, settings, seed=seed if args.seed is None else args.seed, out=stage
+        )
     if args.json:
         print_json(summary)
     else:
@@ -62,9 +66,14 @@ def _run_comparison(args) -> int:
     summary = {
         "chosen": result.chosen,
         "candidates": [
-            {"name": r.name, "group": r.group, "qualified": r.qualified, "reasons": list(r.reasons),
-             "metrics": {m: r.heldout[m].mean for m in METRICS},
-             "ci95": {m: r.heldout[m].ci95 for m in METRICS}}
+            {
+                "name": r.name,
+                "group": r.group,
+                "qualified": r.qualified,
+                "reasons": list(r.reasons),
+                "metrics": {m: r.heldout[m].mean for m in METRICS},
+                "ci95": {m: r.heldout[m].ci95 for m in METRICS},
+            }
             for r in result.ranked
         ],
         "bar": result.bar,
@@ -75,11 +84,16 @@ def _run_comparison(args) -> int:
     if args.json:
         print_json(summary)
     else:
-        print(f"{'#':>3s} {'candidate':45s} {'balanced':>8s} {'a p2p deg':>9s} {'b rms deg':>9s} {'air g':>7s}")
+        print(
+            f"{'#':>3s} {'candidate':45s} {'balanced':>8s} {'a p2p deg':>9s} "
+            f"{'b rms deg':>9s} {'air g':>7s}"
+        )
         for i, r in enumerate(result.ranked[:15], 1):
             h = r.heldout
-            print(f"{i:3d} {r.name:45s} {h['balanced_rate'].mean:8.2f} {h['alpha_p2p_deg'].mean:9.2f} "
-                  f"{h['beta_rms_deg'].mean:9.2f} {h['air_g'].mean:7.2f}{'' if r.qualified else '  (fails)'}")
+            print(
+                f"{i:3d} {r.name:45s} {h['balanced_rate'].mean:8.2f} {h['alpha_p2p_deg'].mean:9.2f} "
+                f"{h['beta_rms_deg'].mean:9.2f} {h['air_g'].mean:7.2f}{'' if r.qualified else '  (fails)'}"
+            )
         print(f"chosen: {result.chosen}; {result.bar['verdict']}")
         print(f"total {result.timings['total_s']:.1f} s -> {args.out}/report.html")
     return 0 if result.chosen is not None else EXIT_NO_CANDIDATE
