@@ -78,9 +78,10 @@ def _bar(ranked: list[Ranked], chosen: str | None, baseline: str) -> dict:
         out[f"chosen_{metric}"] = best[metric].mean
         out[f"baseline_{metric}"] = base[metric].mean
     if base["balanced_rate"].mean < 1.0:
+        fell = 100 * (1 - base["balanced_rate"].mean)
         out["verdict"] = (
-            f"the baseline falls in {100 * (1 - base['balanced_rate'].mean):.0f}% of held-out runs, so "
-            "its limit cycle and recovery are undefined there; the chosen controller balances in all"
+            f"the baseline falls in {fell:.0f}% of held-out runs, so its limit cycle and "
+            "recovery are undefined there; the chosen controller balances in all"
         )
     else:
         better = (
@@ -164,8 +165,9 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         f"{study.substeps} sub-steps per tick.",
         f"Chosen: {chosen or 'none (no candidate met the requirements)'}.",
         f"Against the paper's controller ({bar['baseline']}): {bar['verdict']}.",
-        f"Total time {timings['total_s']:.1f} s (evaluation {timings['evaluation_s']:.1f} s; first call per "
-        f"law shape, compilation included: {', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
+        f"Total time {timings['total_s']:.1f} s (evaluation {timings['evaluation_s']:.1f} s; "
+        "first call per law shape, compilation included: "
+        f"{', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
     ]
     if replay_dbeta is not None:
         lines.append(

@@ -11,14 +11,13 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
 from runtime.physics.plant import PWM_MODES, StepConfig
-from runtime.units import to_si
+from synthesis.config import get_choice, get_quantity, get_table, get_vector
 
 WAVEFORMS = ("constant", "sine", "square")
 INPUT_KINDS = ("duty", "dp")
@@ -62,61 +61,17 @@ class Scenario:
         return wave[:, 0]
 
 
-def _table(data: dict, key: str, allowed: set[str]) -> dict:
-    table = data.get(key)
-    if not isinstance(table, dict):
-        raise ConfigError(key, "missing table")
-    extra = set(table) - allowed
-    if extra:
-        raise ConfigError(f"{key}.{sorted(extra)[0]}", f"unknown key; allowed: {sorted(allowed)}")
-    return table
-
-
-def _quantity(table: dict, key: str, name: str, si_unit: str, default=None) -> float:
-    full = f"{key}.{name}"
-    if name not in table:
-        if default is None:
-            raise ConfigError(full, f'missing (give {{ value = ..., unit = "{si_unit}" }})')
-        return default
-    entry = table[name]
-    if not isinstance(entry, dict) or set(entry) - {"value", "unit"} or "value" not in entry:
-        raise ConfigError(full, f"expected {{ value = ..., unit = ... }}, got {entry!r}")
-    value = entry["value"]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(full, f"value must be a finite number, got {value!r}")
-    return to_si(full, value, str(entry.get("unit", si_unit)), si_unit)
-
-
-def _vector(table: dict, key: str, name: str, n: int) -> np.ndarray:
-    full = f"{key}.{name}"
-    value = table.get(name)
-    if not isinstance(value, list) or len(value) != n:
-        raise ConfigError(full, f"expected a list of {n} numbers, got {value!r}")
-    if not all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value
-    ):
-        raise ConfigError(full, f"entries must be finite numbers, got {value!r}")
-    return np.asarray(value, dtype=float)
-
-
-def _choice(table: dict, key: str, name: str, allowed, default=None) -> Any:
-    value = table.get(name, default)
-    if value not in allowed:
-        raise ConfigError(f"{key}.{name}", f"{value!r} is not one of {list(allowed)}")
-    return value
-
-
 def scenario_from_mapping(data: dict, *, base_dir: Path) -> Scenario:
     """Validate a parsed scenario mapping (see ``studies/scenarios/*.toml``)."""
     extra = set(data) - {"scenario", "initial", "input"}
     if extra:
         raise ConfigError(sorted(extra)[0], "unknown table; allowed: scenario, initial, input")
-    sc = _table(data, "scenario", {"params", "duration", "pwm", "substeps", "seed"})
+    sc = get_table(data, "scenario", {"params", "duration", "pwm", "substeps", "seed"})
     params_ref = sc.get("params", "reference")
     if not isinstance(params_ref, str):
         raise ConfigError("scenario.params", "expected 'reference' or a path to a parameter file")
     params = load_params(None if params_ref == "reference" else base_dir / params_ref)
-    duration = _quantity(sc, "scenario", "duration", "s")
+    duration = get_quantity(sc, "scenario", "duration", "s")
     if not 0.0 < duration <= 600.0:
         raise ConfigError("scenario.duration", f"{duration:g} s is outside (0, 600] s")
     substeps = sc.get("substeps", StepConfig.substeps)
@@ -125,30 +80,33 @@ def scenario_from_mapping(data: dict, *, base_dir: Path) -> Scenario:
     seed = sc.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError("scenario.seed", f"{seed!r} is not a non-negative integer")
-    pwm = _choice(sc, "scenario", "pwm", PWM_MODES, "averaged")
+    pwm = get_choice(sc, "scenario", "pwm", PWM_MODES, "averaged")
     history = int(math.ceil(max(params.arm.delay, 0.010) * 200.0 * substeps)) + 2
     config = StepConfig(substeps=substeps, history=max(history, 2), pwm=pwm)
-    init = _table(data, "initial", {"alpha", "beta", "p_a", "p_b"})
+    init = get_table(data, "initial", {"alpha", "beta", "p_a", "p_b"})
     p0 = params.gas.p0
-    inp = _table(data, "input", {"kind", "waveform", "offset", "amplitude", "frequency"})
-    kind = _choice(inp, "input", "kind", INPUT_KINDS)
-    waveform = _choice(inp, "input", "waveform", WAVEFORMS)
+    inp = get_table(data, "input", {"kind", "waveform", "offset", "amplitude", "frequency"})
+    kind = get_choice(inp, "input", "kind", INPUT_KINDS)
+    waveform = get_choice(inp, "input", "waveform", WAVEFORMS)
     n = 4 if kind == "duty" else 1
-    offset, amplitude = _vector(inp, "input", "offset", n), _vector(inp, "input", "amplitude", n)
+    offset, amplitude = (
+        get_vector(inp, "input", "offset", n),
+        get_vector(inp, "input", "amplitude", n),
+    )
     if kind == "duty" and (np.any(offset < 0) or np.any(offset > 1)):
         raise ConfigError("input.offset", f"duties must lie in [0, 1], got {offset.tolist()}")
     if kind == "dp":  # Delta p waveforms are given in bar
         offset, amplitude = offset * 1e5, amplitude * 1e5
-    frequency = _quantity(inp, "input", "frequency", "Hz", default=1.0)
+    frequency = get_quantity(inp, "input", "frequency", "Hz", default=1.0)
     return Scenario(
         params=params,
         config=config,
         duration=duration,
         seed=seed,
-        alpha0=_quantity(init, "initial", "alpha", "rad", default=0.0),
-        beta0=_quantity(init, "initial", "beta", "rad", default=0.0),
-        p_a0=_quantity(init, "initial", "p_a", "Pa", default=p0),
-        p_b0=_quantity(init, "initial", "p_b", "Pa", default=p0),
+        alpha0=get_quantity(init, "initial", "alpha", "rad", default=0.0),
+        beta0=get_quantity(init, "initial", "beta", "rad", default=0.0),
+        p_a0=get_quantity(init, "initial", "p_a", "Pa", default=p0),
+        p_b0=get_quantity(init, "initial", "p_b", "Pa", default=p0),
         kind=kind,
         waveform=waveform,
         offset=offset,

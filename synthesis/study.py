@@ -12,11 +12,10 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
-from runtime.units import to_si
+from synthesis.config import get_integer, get_number, get_quantity, get_table
 
 DESIGNS = ("lqg-paper", "lqg-aware")
 MAPPINGS = {"eq15": 0.0, "bias": 1.0}
@@ -123,57 +122,6 @@ class Study:
     source: Path = field(default=Path("."))
 
 
-def _table(data: dict, key: str, allowed: set[str], *, required=True) -> dict:
-    node: Any = data
-    for part in key.split("."):
-        node = node.get(part) if isinstance(node, dict) else None
-    if node is None and not required:
-        return {}
-    if not isinstance(node, dict):
-        raise ConfigError(key, "missing table")
-    extra = set(node) - allowed
-    if extra:
-        raise ConfigError(f"{key}.{sorted(extra)[0]}", f"unknown key; allowed: {sorted(allowed)}")
-    return node
-
-
-def _number(table: dict, key: str, name: str, *, lo=-math.inf, hi=math.inf, default=None) -> float:
-    full = f"{key}.{name}"
-    value = table.get(name, default)
-    if value is None:
-        raise ConfigError(full, "missing")
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(full, f"{value!r} is not a finite number")
-    if not lo <= value <= hi:
-        raise ConfigError(full, f"{value!r} is outside [{lo:g}, {hi:g}]")
-    return float(value)
-
-
-def _integer(table: dict, key: str, name: str, *, lo: int, hi: int, default=None) -> int:
-    value = table.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ConfigError(f"{key}.{name}", f"{value!r} is not an integer in [{lo}, {hi}]")
-    return value
-
-
-def _quantity(
-    table: dict, key: str, name: str, si_unit: str, *, lo=-math.inf, hi=math.inf, default=None
-):
-    full = f"{key}.{name}"
-    entry = table.get(name)
-    if entry is None:
-        if default is None:
-            raise ConfigError(full, f'missing (give {{ value = ..., unit = "{si_unit}" }})')
-        return default
-    if not isinstance(entry, dict) or set(entry) - {"value", "unit"} or "value" not in entry:
-        raise ConfigError(full, f"expected {{ value = ..., unit = ... }}, got {entry!r}")
-    value = _number(entry, full, "value")
-    si = to_si(full, value, str(entry.get("unit", si_unit)), si_unit)
-    if not lo <= si <= hi:
-        raise ConfigError(full, f"{si:g} {si_unit} is outside [{lo:g}, {hi:g}] {si_unit}")
-    return si
-
-
 CANDIDATE_KEYS = {
     "name",
     "design",
@@ -209,19 +157,19 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     bypass = entry.get("bypass", False)
     if not isinstance(bypass, bool):
         raise ConfigError(f"{key}.bypass", f"{bypass!r} is not true or false")
-    p_bias = _quantity(entry, key, "p_bias", "Pa", lo=p0, hi=6e5, default=p0 + 1e5)
+    p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=6e5, default=p0 + 1e5)
     return Candidate(
         name=name,
         design=design,
-        jitter_amp=_quantity(entry, key, "jitter", "Pa", lo=0.0, hi=0.5e5, default=0.0),
-        jitter_flips=_number(entry, key, "jitter_flips", lo=0.0, hi=200.0, default=60.0),
+        jitter_amp=get_quantity(entry, key, "jitter", "Pa", lo=0.0, hi=0.5e5, default=0.0),
+        jitter_flips=get_number(entry, key, "jitter_flips", lo=0.0, hi=200.0, default=60.0),
         bypass=bypass,
-        c_bypass=_quantity(entry, key, "c_bypass", "m3/(s*Pa)", lo=0.0, hi=2e-8, default=3e-9),
+        c_bypass=get_quantity(entry, key, "c_bypass", "m3/(s*Pa)", lo=0.0, hi=2e-8, default=3e-9),
         mapping=mapping,
         p_bias_offset=p_bias - p0,
-        tau_p=_quantity(entry, key, "tau_p", "s", lo=1e-3, hi=0.2, default=0.02),
-        q_scale=_number(entry, key, "q_scale", lo=1e-3, hi=1e3, default=1.0),
-        r_scale=_number(entry, key, "r_scale", lo=1e-3, hi=1e3, default=1.0),
+        tau_p=get_quantity(entry, key, "tau_p", "s", lo=1e-3, hi=0.2, default=0.02),
+        q_scale=get_number(entry, key, "q_scale", lo=1e-3, hi=1e3, default=1.0),
+        r_scale=get_number(entry, key, "r_scale", lo=1e-3, hi=1e3, default=1.0),
     )
 
 
@@ -276,7 +224,7 @@ def _sweep_candidates(entry: dict, key: str, by_name: dict[str, Candidate]) -> l
 
 
 def _selection(data: dict, names: set[str]) -> Selection:
-    table = _table(
+    table = get_table(
         data, "selection", {"require", "minimize", "then", "baseline", "air_budget_factor"}
     )
     require = {}
@@ -289,7 +237,7 @@ def _selection(data: dict, names: set[str]) -> Selection:
             raise ConfigError(
                 f"selection.require.{metric}", f'expected [">=" or "<=", number], got {rule!r}'
             )
-        require[metric] = (rule[0], _number({"v": rule[1]}, f"selection.require.{metric}", "v"))
+        require[metric] = (rule[0], get_number({"v": rule[1]}, f"selection.require.{metric}", "v"))
     for key in ("minimize", "then"):
         if table.get(key) not in METRICS:
             raise ConfigError(
@@ -303,14 +251,14 @@ def _selection(data: dict, names: set[str]) -> Selection:
         minimize=table["minimize"],
         then=table["then"],
         baseline=table["baseline"],
-        air_budget_factor=_number(
+        air_budget_factor=get_number(
             table, "selection", "air_budget_factor", lo=0.1, hi=100.0, default=1.0
         ),
     )
 
 
 def _tuning(data: dict, names: set[str]) -> Tuning:
-    table = _table(
+    table = get_table(
         data,
         "tuning",
         {"enabled", "base", "parameters", "iterations", "learning_rate", "horizon", "batch"},
@@ -332,10 +280,10 @@ def _tuning(data: dict, names: set[str]) -> Tuning:
         enabled=True,
         base=table["base"],
         parameters=tuple(params),
-        iterations=_integer(table, "tuning", "iterations", lo=1, hi=500, default=10),
-        learning_rate=_number(table, "tuning", "learning_rate", lo=1e-5, hi=1.0, default=0.05),
-        horizon=_quantity(table, "tuning", "horizon", "s", lo=0.5, hi=30.0, default=4.0),
-        batch=_integer(table, "tuning", "batch", lo=1, hi=256, default=8),
+        iterations=get_integer(table, "tuning", "iterations", lo=1, hi=500, default=10),
+        learning_rate=get_number(table, "tuning", "learning_rate", lo=1e-5, hi=1.0, default=0.05),
+        horizon=get_quantity(table, "tuning", "horizon", "s", lo=0.5, hi=30.0, default=4.0),
+        batch=get_integer(table, "tuning", "batch", lo=1, hi=256, default=8),
     )
 
 
@@ -344,7 +292,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
     extra = set(data) - {"study", "scenarios", "candidate", "sweep", "tuning", "selection"}
     if extra:
         raise ConfigError(sorted(extra)[0], "unknown table")
-    st = _table(data, "study", {"kind", "name", "params", "duration", "substeps", "pwm", "seed"})
+    st = get_table(data, "study", {"kind", "name", "params", "duration", "substeps", "pwm", "seed"})
     if st.get("kind", "compare") != "compare":
         raise ConfigError("study.kind", f"{st.get('kind')!r}: expected 'compare' or 'figure'")
     params_ref = st.get("params", "reference")
@@ -352,7 +300,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         raise ConfigError("study.params", "expected 'reference' or a parameter file path")
     plant = load_params(None if params_ref == "reference" else base_dir / params_ref)
     p0 = plant.gas.p0
-    sc = _table(
+    sc = get_table(
         data,
         "scenarios",
         {
@@ -373,25 +321,25 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         )
     uncertainty = sc.get("uncertainty", {})
     known = plant.as_dict()
-    for k, v in uncertainty.items():
+    for k in uncertainty:
         if k not in known:
             raise ConfigError(f"scenarios.uncertainty.{k}", "unknown plant parameter")
-        _number(uncertainty, "scenarios.uncertainty", k, lo=0.0, hi=0.9)
-    duration = _quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
+        get_number(uncertainty, "scenarios.uncertainty", k, lo=0.0, hi=0.9)
+    duration = get_quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
     if times and max(times) >= duration - 1.0:
         raise ConfigError(
             "scenarios.disturbance_times", "every disturbance must come >= 1 s before the end"
         )
     scenarios = Scenarios(
-        beta0=_quantity(
+        beta0=get_quantity(
             sc, "scenarios", "beta0", "rad", lo=-0.5, hi=0.5, default=math.radians(5.0)
         ),
         disturbance_times=tuple(float(t) for t in times),
-        kick=_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
-        train_seeds=_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
-        heldout_seeds=_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
-        train_draws=_integer(sc, "scenarios", "train_draws", lo=0, hi=64, default=2),
-        heldout_draws=_integer(sc, "scenarios", "heldout_draws", lo=0, hi=64, default=2),
+        kick=get_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
+        train_seeds=get_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
+        heldout_seeds=get_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
+        train_draws=get_integer(sc, "scenarios", "train_draws", lo=0, hi=64, default=2),
+        heldout_draws=get_integer(sc, "scenarios", "heldout_draws", lo=0, hi=64, default=2),
         uncertainty={k: float(v) for k, v in uncertainty.items()},
     )
     entries = data.get("candidate", [])
@@ -411,11 +359,11 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         name=str(st.get("name", "study")),
         plant=plant,
         duration=duration,
-        substeps=_integer(st, "study", "substeps", lo=1, hi=100, default=10),
+        substeps=get_integer(st, "study", "substeps", lo=1, hi=100, default=10),
         pwm=st.get("pwm", "resolved")
         if st.get("pwm", "resolved") in ("averaged", "resolved")
         else _bad_pwm(st),
-        seed=_integer(st, "study", "seed", lo=0, hi=2**31 - 1, default=0),
+        seed=get_integer(st, "study", "seed", lo=0, hi=2**31 - 1, default=0),
         scenarios=scenarios,
         candidates=tuple(candidates),
         tuning=_tuning(data, names),

@@ -30,7 +30,9 @@ def run_quick(name: str, out: Path) -> dict:
         code = main(["run", str(STUDIES / f"{name}.toml"), "--out", str(out), "--quick", "--json"])
     assert code == 0
     summary = json.loads(buffer.getvalue())
-    assert sorted(p.name for p in out.iterdir()) == [f"{name}.{e}" for e in ("json", "parquet", "png")]
+    assert sorted(p.name for p in out.iterdir()) == [
+        f"{name}.{e}" for e in ("json", "parquet", "png")
+    ]
     assert (out / f"{name}.png").stat().st_size > 20_000
     assert json.loads((out / f"{name}.json").read_text())["compute_s"] == summary["compute_s"]
     return summary
@@ -118,16 +120,29 @@ def test_calibration_paper_lqg_falls_at_20ms_and_a_best_set_exists(tmp_path):
         ("fig6", 'friction = "reference"', 'friction = "sticky"', "figure.friction"),
         ("fig8", "step_bar = 0.1", "step_bar = -0.1", "figure.step_bar"),
         ("fig8", 'params = "reference"', 'params = "nowhere.toml"', "figure.params"),
-        ("bypass_sweep", "c_bypass_lsbar = [0.0,", "c_bypass_lsbar = [-1.0,", "figure.c_bypass_lsbar"),
+        (
+            "bypass_sweep",
+            "c_bypass_lsbar = [0.0,",
+            "c_bypass_lsbar = [-1.0,",
+            "figure.c_bypass_lsbar",
+        ),
         ("fig9", 'candidates = ["paper-lqg"', 'candidates = ["nobody"', "figure.candidates"),
         ("jitter_sweep", "seeds = 8", "seeds = 0", "figure.seeds"),
         ("jitter_sweep", "chunk = 240", "chunk = 240\ncolour = 1", "figure.colour"),
-        ("calibration", "aware_dead_band = [[0.04, 15.0],", "aware_dead_band = [[0.04],",
-         "figure.aware_dead_band"),
-        ("calibration", "paper_compute_delay_ticks = [0, 1]", "paper_compute_delay_ticks = [0.5]",
-         "figure.paper_compute_delay_ticks"),
+        (
+            "calibration",
+            "aware_dead_band = [[0.04, 15.0],",
+            "aware_dead_band = [[0.04],",
+            "figure.aware_dead_band",
+        ),
+        (
+            "calibration",
+            "paper_compute_delay_ticks = [0, 1]",
+            "paper_compute_delay_ticks = [0.5]",
+            "figure.paper_compute_delay_ticks",
+        ),
     ],
-)  # fmt: skip
+)
 def test_bad_figure_settings_exit_2_naming_the_key(tmp_path, capsys, name, old, new, key):
     text = (STUDIES / f"{name}.toml").read_text()
     assert old in text, old

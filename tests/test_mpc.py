@@ -211,10 +211,12 @@ def test_params_round_trip_through_npz(params):
     buffer.seek(0)
     with np.load(buffer) as stored:
         loaded = MpcParams.from_arrays(dict(stored))
+    for name, value in params.to_arrays().items():
+        assert np.array_equal(loaded.to_arrays()[name], value), name
     x, u_prev = _random_cases(params, 5)
-    a, b = MpcSolver(params), MpcSolver(loaded)
+    a, b = MpcSolver(params, settings=TIGHT_OSQP), MpcSolver(loaded, settings=TIGHT_OSQP)
     for xi, ui in zip(x, u_prev, strict=True):
-        assert a.solve(xi, ui)[:2] == b.solve(xi, ui)[:2]
+        assert a.solve(xi, ui)[0] == pytest.approx(b.solve(xi, ui)[0], abs=1e-8)
 
 
 @pytest.mark.parametrize(

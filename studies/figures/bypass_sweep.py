@@ -94,9 +94,13 @@ def plot(columns: dict, summary: dict, path: Path) -> None:
 
     c = columns["c_bypass_lsbar"]
     fig, (ax, ax_air) = plt.subplots(
-        2, 1, figsize=(8, 7), sharex=True, gridspec_kw={"height_ratios": [3, 1.4]},
+        2,
+        1,
+        figsize=(8, 7),
+        sharex=True,
+        gridspec_kw={"height_ratios": [3, 1.4]},
         constrained_layout=True,
-    )  # fmt: skip
+    )
     lo, hi = summary["low_band_bar"], summary["high_band_bar"]
     ax.plot(c, columns["abs_error_low_bar"] * 1e3, "C0o-", label=f"low: {lo[0]}-{lo[1]} bar")
     ax.plot(c, columns["abs_error_high_bar"] * 1e3, "C3s-", label=f"high: {hi[0]}-{hi[1]} bar")

@@ -56,12 +56,29 @@ from synthesis.study import _integer, _number, _table
 PAPER_T = 0.006  # s, eq. (4)
 TICK = 0.005  # s, one 200 Hz tick (computation delay unit)
 KEYS = {
-    "plants", "seeds", "duration_s", "beta0_deg", "substeps", "pwm", "chunk", "jitter_bar",
-    "jitter_flips", "target_p2p_deg", "paper_tau_p_ms", "paper_mocap_latency_ms",
-    "paper_compute_delay_ticks", "paper_delay_includes_latency", "aware_base",
-    "aware_arm_delay_ms", "aware_friction_scale", "aware_dead_band", "aware_valve_C_lsbar",
-    "aware_bladder_l", "refine_top", "refine_seeds",
-}  # fmt: skip
+    "plants",
+    "seeds",
+    "duration_s",
+    "beta0_deg",
+    "substeps",
+    "pwm",
+    "chunk",
+    "jitter_bar",
+    "jitter_flips",
+    "target_p2p_deg",
+    "paper_tau_p_ms",
+    "paper_mocap_latency_ms",
+    "paper_compute_delay_ticks",
+    "paper_delay_includes_latency",
+    "aware_base",
+    "aware_arm_delay_ms",
+    "aware_friction_scale",
+    "aware_dead_band",
+    "aware_valve_C_lsbar",
+    "aware_bladder_l",
+    "refine_top",
+    "refine_seeds",
+}
 
 
 # ----------------------------------------------------------------------------- settings
@@ -76,15 +93,22 @@ def _pairs(t: dict, name: str, lo: tuple, hi: tuple) -> list[tuple[float, float]
     for v in values:
         if not isinstance(v, list) or len(v) != 2:
             raise ConfigError(f"figure.{name}", f"{v!r} is not a pair [x, y]")
-        out.append(tuple(_number({name: x}, "figure", name, lo=a, hi=b) for x, a, b in zip(v, lo, hi, strict=True)))
-    return out  # fmt: skip
+        out.append(
+            tuple(
+                _number({name: x}, "figure", name, lo=a, hi=b)
+                for x, a, b in zip(v, lo, hi, strict=True)
+            )
+        )
+    return out
 
 
 def _ticks(t: dict) -> list[int]:
     """``figure.paper_compute_delay_ticks``: integers in [0, 4] (200 Hz ticks)."""
     values = t.get("paper_compute_delay_ticks", [0, 1])
-    bad = not isinstance(values, list) or not values or any(
-        isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 4 for v in values
+    bad = (
+        not isinstance(values, list)
+        or not values
+        or any(isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 4 for v in values)
     )
     if bad:
         raise ConfigError("figure.paper_compute_delay_ticks", f"{values!r}: integers in [0, 4]")
@@ -134,11 +158,16 @@ def validate(settings: dict) -> dict:
         "arm_delay": [v * ms for v in number_list(t, "aware_arm_delay_ms", lo=0.0, hi=10.0)],
         "friction_scale": number_list(t, "aware_friction_scale", lo=0.01, hi=10.0),
         "dead_band": _pairs(t, "aware_dead_band", (0.0, 0.0), (0.5, 200.0)),
-        "valve_C": [v * L_PER_S_BAR for v in number_list(t, "aware_valve_C_lsbar", lo=0.05, hi=5.0)],
-        "bladder": [(v0 * 1e-3, v1 * 1e-3) for v0, v1 in _pairs(t, "aware_bladder_l", (0.01, 0.0), (2.0, 1.0))],
+        "valve_C": [
+            v * L_PER_S_BAR for v in number_list(t, "aware_valve_C_lsbar", lo=0.05, hi=5.0)
+        ],
+        "bladder": [
+            (v0 * 1e-3, v1 * 1e-3)
+            for v0, v1 in _pairs(t, "aware_bladder_l", (0.01, 0.0), (2.0, 1.0))
+        ],
         "refine_top": _integer(t, "figure", "refine_top", lo=0, hi=64, default=6),
         "refine_seeds": _integer(t, "figure", "refine_seeds", lo=1, hi=64, default=8),
-    }  # fmt: skip
+    }
     load_plant(out["aware_base"])
     return out
 
@@ -161,10 +190,13 @@ def quick(settings: dict) -> dict:
         "latency": settings["latency"][:1],
         "compute_delay": [1],
         "includes_latency": settings["includes_latency"][:1],
-        **{k: ends(settings[k]) for k in ("arm_delay", "friction_scale", "dead_band", "valve_C", "bladder")},
+        **{
+            k: ends(settings[k])
+            for k in ("arm_delay", "friction_scale", "dead_band", "valve_C", "bladder")
+        },
         "refine_top": 2,
         "refine_seeds": 2,
-    }  # fmt: skip
+    }
 
 
 # ----------------------------------------------------------------------------- part A
@@ -175,8 +207,9 @@ def linear_radius(tau_p: float, delay: float) -> float:
     (tau_p [s]) and an input delay [s], sampled exactly at 50 Hz (< 1: stable)."""
     law = design_law("lqg-paper")
     whole = int(np.floor(delay / law.dt + 1e-12))
-    plant = inner_loop_plant(base_model("paper"), tau_p=tau_p, delay=delay - whole * law.dt,
-                             dt=law.dt)  # fmt: skip
+    plant = inner_loop_plant(
+        base_model("paper"), tau_p=tau_p, delay=delay - whole * law.dt, dt=law.dt
+    )
     for _ in range(whole):
         plant = with_computation_delay(plant)
     return spectral_radius(closed_loop_matrix(plant, law))
@@ -190,19 +223,31 @@ def _paper_cases(settings: dict) -> list[dict]:
     ):
         delays = sorted({PAPER_T - lat if inc else PAPER_T for inc in settings["includes_latency"]})
         for delay in delays:
-            cases.append({"plant": plant, "tau_p": tau, "latency": lat, "arm_delay": delay,
-                          "compute_delay_ticks": cd})  # fmt: skip
+            cases.append(
+                {
+                    "plant": plant,
+                    "tau_p": tau,
+                    "latency": lat,
+                    "arm_delay": delay,
+                    "compute_delay_ticks": cd,
+                }
+            )
     return cases
 
 
 def _runs_for(plant, pressure_changes: dict, settings: dict, seeds: range) -> list[Run]:
     """Without and with jitter, each over ``seeds``: 2 * len(seeds) runs."""
     return [
-        Run(plant, default_pressure_params(plant, jitter_amp=a, jitter_flips=settings["jitter_flips"],
-                                           **pressure_changes), s)
+        Run(
+            plant,
+            default_pressure_params(
+                plant, jitter_amp=a, jitter_flips=settings["jitter_flips"], **pressure_changes
+            ),
+            s,
+        )
         for a in (0.0, settings["jitter_amp"])
         for s in seeds
-    ]  # fmt: skip
+    ]
 
 
 def _pair_stats(metrics: dict, n: int, seeds: int) -> dict[str, np.ndarray]:
@@ -234,14 +279,19 @@ def run_paper(settings: dict, seed: int) -> tuple[list[dict], dict]:
             )
             runs += _runs_for(plant, {"tau_p": c["tau_p"]}, settings, seeds)
         config = loop_config(settings["duration"], settings["substeps"], settings["pwm"], cd)
-        chunk = min(settings["chunk"], len(runs))
-        metrics, t = run_batch(runs, law, config, beta0=settings["beta0"], chunk=chunk)
-        timing[f"compute_delay_{cd}"] = timing_summary(t, len(runs), chunk)
+        metrics, t = run_batch(runs, law, config, beta0=settings["beta0"], chunk=settings["chunk"])
+        timing[f"compute_delay_{cd}"] = timing_summary(t, len(runs), settings["chunk"])
         stats = _pair_stats(metrics, len(group), settings["seeds"])
         for i, c in enumerate(group):
             total = c["arm_delay"] + c["latency"] + TICK * cd
-            rows.append({**c, "total_delay": total, "linear_radius": linear_radius(c["tau_p"], total),
-                         **{k: float(v[i]) for k, v in stats.items()}})  # fmt: skip
+            rows.append(
+                {
+                    **c,
+                    "total_delay": total,
+                    "linear_radius": linear_radius(c["tau_p"], total),
+                    **{k: float(v[i]) for k, v in stats.items()},
+                }
+            )
     return rows, timing
 
 
@@ -254,16 +304,18 @@ AWARE_AXES = ("arm_delay", "friction_scale", "dead_band", "valve_C", "bladder")
 def aware_plant(base, arm_delay, friction_scale, dead_band, valve_C, bladder):
     """The base plant with one set of the open parameters (SI; friction scales Fs, Fc)."""
     f = base.friction
-    return base.replace(**{
-        "arm.delay": arm_delay,
-        "friction.Fs": f.Fs * friction_scale,
-        "friction.Fc": f.Fc * friction_scale,
-        "valve.a0": dead_band[0],
-        "valve.a1": dead_band[1],
-        "valve.C": valve_C,
-        "bladder.V0": bladder[0],
-        "bladder.V1": bladder[1],
-    })  # fmt: skip
+    return base.replace(
+        **{
+            "arm.delay": arm_delay,
+            "friction.Fs": f.Fs * friction_scale,
+            "friction.Fc": f.Fc * friction_scale,
+            "valve.a0": dead_band[0],
+            "valve.a1": dead_band[1],
+            "valve.C": valve_C,
+            "bladder.V0": bladder[0],
+            "bladder.V1": bladder[1],
+        }
+    )
 
 
 def score(p2p_0, p2p_j, balanced, target) -> np.ndarray:
@@ -273,9 +325,10 @@ def score(p2p_0, p2p_j, balanced, target) -> np.ndarray:
     return np.where(balanced & np.isfinite(s), s, np.inf)
 
 
-def _aware_stats(sets, settings, seeds: range, law, chunk: int) -> tuple[dict, dict]:
+def _aware_stats(sets, settings, seeds: range, law) -> tuple[dict, dict]:
     """Pair stats and batch timing of the aware LQG over the plant sets (tuples of
-    AWARE_AXES values), ``chunk`` runs per call."""
+    AWARE_AXES values)."""
+    chunk = settings["chunk"]
     base = load_plant(settings["aware_base"])
     runs = [r for v in sets for r in _runs_for(aware_plant(base, *v), {}, settings, seeds)]
     config = loop_config(settings["duration"], settings["substeps"], settings["pwm"])
@@ -289,20 +342,19 @@ def _aware_stats(sets, settings, seeds: range, law, chunk: int) -> tuple[dict, d
 def run_aware(settings: dict, seed: int):
     """Part B: grid columns (refined numbers NaN where not refined) and batch timings.
 
-    The refinement runs in calls of the same size as the grid (padded), so it reuses the
-    grid's compilation."""
+    Every call holds ``chunk`` runs (padded), so the refinement reuses the grid's
+    compilation."""
     law = design_law("lqg-aware")
     sets = list(itertools.product(*(settings[a] for a in AWARE_AXES)))
-    chunk = min(settings["chunk"], len(sets) * 2 * settings["seeds"])
     seeds = range(seed, seed + settings["seeds"])
-    stats, timing = _aware_stats(sets, settings, seeds, law, chunk)
+    stats, timing = _aware_stats(sets, settings, seeds, law)
     timing = {"grid": timing}
     order = np.argsort(stats["score"], kind="stable")
     top = [int(i) for i in order[: settings["refine_top"]] if np.isfinite(stats["score"][i])]
     refined = {k: np.full(len(sets), np.nan) for k in ("p2p_0", "p2p_j", "score")}
     if top:
         fresh = range(seed + 100, seed + 100 + settings["refine_seeds"])
-        again, timing["refine"] = _aware_stats([sets[i] for i in top], settings, fresh, law, chunk)
+        again, timing["refine"] = _aware_stats([sets[i] for i in top], settings, fresh, law)
         for k in refined:
             refined[k][top] = again[k]
     columns = {
@@ -314,9 +366,11 @@ def run_aware(settings: dict, seed: int):
         "V0_l": np.array([v[4][0] for v in sets]) * 1e3,
         "V1_l_per_rad": np.array([v[4][1] for v in sets]) * 1e3,
         **{f"alpha_{k}_deg" if k.startswith("p2p") else k: v for k, v in stats.items()},
-        **{f"refined_alpha_{k}_deg" if k.startswith("p2p") else f"refined_{k}": v
-           for k, v in refined.items()},
-    }  # fmt: skip
+        **{
+            f"refined_alpha_{k}_deg" if k.startswith("p2p") else f"refined_{k}": v
+            for k, v in refined.items()
+        },
+    }
     return columns, timing
 
 
@@ -342,13 +396,16 @@ def compute(settings: dict, *, seed: int):
         "aware_best": _best(columns),
         "aware_base": settings["aware_base"],
         "target_p2p_deg": settings["target"],
-        "jitter": {"amp_bar": settings["jitter_amp"] / BAR, "flips_per_s": settings["jitter_flips"]},
+        "jitter": {
+            "amp_bar": settings["jitter_amp"] / BAR,
+            "flips_per_s": settings["jitter_flips"],
+        },
         "seeds": settings["seeds"],
         "refine_seeds": settings["refine_seeds"],
         "duration_s": settings["duration"],
         "steady_window_s": [settings["duration"] / 2, settings["duration"]],
         "timing": {"paper": timing_a, "aware": timing_b, "wall_s": time.perf_counter() - t0},
-    }  # fmt: skip
+    }
     return columns, summary
 
 
@@ -361,7 +418,8 @@ def _cell_text(row: dict) -> str:
     def one(bal, p2p):
         return f"{p2p:.0f}" if bal == 1.0 else ("fell" if bal == 0.0 else f"{p2p:.0f}*")
 
-    return f"{one(row['balanced_0'], row['p2p_0'])} / {one(row['balanced_j'], row['p2p_j'])}\nr={row['linear_radius']:.2f}"
+    without = one(row["balanced_0"], row["p2p_0"])
+    return f"{without} / {one(row['balanced_j'], row['p2p_j'])}\nr={row['linear_radius']:.2f}"
 
 
 def _plot_paper(ax, rows: list[dict], plant: str) -> None:
@@ -372,17 +430,26 @@ def _plot_paper(ax, rows: list[dict], plant: str) -> None:
     keys = sorted({(r["latency"], r["arm_delay"], r["compute_delay_ticks"]) for r in rows})
     image = np.full((len(keys), len(taus)), np.nan)
     for r in rows:
-        i, j = keys.index((r["latency"], r["arm_delay"], r["compute_delay_ticks"])), taus.index(r["tau_p"])
+        i, j = (
+            keys.index((r["latency"], r["arm_delay"], r["compute_delay_ticks"])),
+            taus.index(r["tau_p"]),
+        )
         image[i, j] = r["p2p_0"] if r["balanced_0"] == 1.0 else np.nan
         ax.text(j, i, _cell_text(r), ha="center", va="center", fontsize=7.5)
     cmap = plt.get_cmap("viridis_r").with_extremes(bad="0.85")
     mesh = ax.imshow(image, cmap=cmap, vmin=0.0, vmax=30.0, aspect="auto")
     ax.set_xticks(range(len(taus)), [f"{1e3 * t:g}" for t in taus])
-    ax.set_yticks(range(len(keys)), [f"lat {1e3 * a:g}, arm {1e3 * d:g} ms, cd {c}" for a, d, c in keys],
-                  fontsize=8)  # fmt: skip
+    ax.set_yticks(
+        range(len(keys)),
+        [f"lat {1e3 * a:g}, arm {1e3 * d:g} ms, cd {c}" for a, d, c in keys],
+        fontsize=8,
+    )
     ax.set_xlabel(r"inner-loop $\tau_p$ [ms]")
-    ax.set_title(f"paper LQG on {Path(plant).stem}: alpha p2p [deg]\nno jitter / jitter; "
-                 "r: linear radius (>1 unstable)", fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"paper LQG on {Path(plant).stem}: alpha p2p [deg]\nno jitter / jitter; "
+        "r: linear radius (>1 unstable)",
+        fontsize=9,
+    )
     return mesh
 
 
@@ -392,12 +459,22 @@ def _plot_aware(ax, columns: dict, summary: dict) -> None:
     bands = sorted(set(zip(columns["a0"], columns["a1_s_per_kg"], strict=True)), reverse=True)
     for k, (a0, a1) in enumerate(bands):
         pick = ok & (columns["a0"] == a0) & (columns["a1_s_per_kg"] == a1)
-        ax.scatter(columns["alpha_p2p_0_deg"][pick], columns["alpha_p2p_j_deg"][pick],
-                   s=12 + 40 * columns["friction_scale"][pick], color=f"C{k}", alpha=0.6,
-                   label=f"a0 = {a0:g}, a1 = {a1:g} s/kg")  # fmt: skip
+        ax.scatter(
+            columns["alpha_p2p_0_deg"][pick],
+            columns["alpha_p2p_j_deg"][pick],
+            s=12 + 40 * columns["friction_scale"][pick],
+            color=f"C{k}",
+            alpha=0.6,
+            label=f"a0 = {a0:g}, a1 = {a1:g} s/kg",
+        )
     ref = np.isfinite(columns["refined_score"])
-    ax.plot(columns["refined_alpha_p2p_0_deg"][ref], columns["refined_alpha_p2p_j_deg"][ref], "k+",
-            ms=10, label=f"refined ({summary['refine_seeds']} fresh seeds)")  # fmt: skip
+    ax.plot(
+        columns["refined_alpha_p2p_0_deg"][ref],
+        columns["refined_alpha_p2p_j_deg"][ref],
+        "k+",
+        ms=10,
+        label=f"refined ({summary['refine_seeds']} fresh seeds)",
+    )
     t0, tj = summary["target_p2p_deg"]
     ax.plot([t0], [tj], "r*", ms=16, label=f"paper: {t0:g} / {tj:g} deg")
     best = summary["aware_best"]
@@ -409,8 +486,11 @@ def _plot_aware(ax, columns: dict, summary: dict) -> None:
     ax.set_xlabel(r"$\alpha$ p2p without jitter [deg]")
     ax.set_ylabel(r"$\alpha$ p2p with jitter [deg]")
     n_fell = int((~ok).sum())
-    ax.set_title(f"pressure-aware LQG, {ok.size} plant sets ({n_fell} with a fall not shown);\n"
-                 "marker size: friction scale", fontsize=9)  # fmt: skip
+    ax.set_title(
+        f"pressure-aware LQG, {ok.size} plant sets ({n_fell} with a fall not shown);\n"
+        "marker size: friction scale",
+        fontsize=9,
+    )
     ax.grid(which="both", alpha=0.3)
     ax.legend(fontsize=7, loc="upper left")
 
@@ -422,12 +502,17 @@ def plot(columns: dict, summary: dict, path: Path) -> None:
     import synthesis.plots  # noqa: F401  (Agg backend)
 
     plants = list(dict.fromkeys(r["plant"] for r in summary["paper_lqg"]))
-    fig, axes = plt.subplots(1, len(plants) + 1, figsize=(6.2 * (len(plants) + 1), 6.2),
-                             constrained_layout=True)  # fmt: skip
+    fig, axes = plt.subplots(
+        1, len(plants) + 1, figsize=(6.2 * (len(plants) + 1), 6.2), constrained_layout=True
+    )
     for ax, plant in zip(axes, plants, strict=False):
         mesh = _plot_paper(ax, [r for r in summary["paper_lqg"] if r["plant"] == plant], plant)
-    fig.colorbar(mesh, ax=axes[: len(plants)], label="alpha p2p without jitter [deg] (grey: fell)",
-                 shrink=0.8)  # fmt: skip
+    fig.colorbar(
+        mesh,
+        ax=axes[: len(plants)],
+        label="alpha p2p without jitter [deg] (grey: fell)",
+        shrink=0.8,
+    )
     _plot_aware(axes[-1], columns, summary)
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -21,8 +21,17 @@ from synthesis import identify as ident
 from synthesis.commands.identify import arm_summary, frf_columns, plot_bode
 from synthesis.study import _integer, _number, _table
 
-KEYS = {"params", "friction", "period_s", "n_average", "n_discard", "f_min_hz", "f_max_hz",
-        "dp_peak_bar", "noise"}  # fmt: skip
+KEYS = {
+    "params",
+    "friction",
+    "period_s",
+    "n_average",
+    "n_discard",
+    "f_min_hz",
+    "f_max_hz",
+    "dp_peak_bar",
+    "noise",
+}
 FRICTION = ("reference", "negligible")
 
 
@@ -63,9 +72,7 @@ def compute(settings: dict, *, seed: int):
     if settings["friction"] == "negligible":
         plant = ident.negligible_friction(plant)
     band = {"f_min": settings["f_min"], "f_max": settings["f_max"]}
-    excitation = ident.newman_multisine(
-        period=settings["period"], peak=settings["dp_peak"], **band
-    )
+    excitation = ident.newman_multisine(period=settings["period"], peak=settings["dp_peak"], **band)
     periods = {"n_average": settings["n_average"], "n_discard": settings["n_discard"]}
     data = ident.simulate_arm_experiment(
         plant, excitation, n_periods=sum(periods.values()), noise=settings["noise"], seed=seed

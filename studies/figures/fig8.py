@@ -152,6 +152,11 @@ def band_mean(errors, levels, band) -> np.ndarray:
     return np.mean(np.abs(errors[:, pick]), axis=1)
 
 
+def _off_on(pair) -> dict[str, float]:
+    """(bypass off, bypass on) values as a labelled dict."""
+    return {"off": float(pair[0]), "on": float(pair[1])}
+
+
 def compute(settings: dict, *, seed: int):
     """Two runs (bypass off, on); columns per tick, steady errors per step in the summary."""
     plant = load_plant(settings["params"])
@@ -173,9 +178,9 @@ def compute(settings: dict, *, seed: int):
         "error_on_bar": err[1],
         "low_band_bar": LOW_BAND,
         "high_band_bar": HIGH_BAND,
-        "mean_abs_error_low_bar": dict(zip(("off", "on"), band_mean(err, levels, LOW_BAND))),
-        "mean_abs_error_high_bar": dict(zip(("off", "on"), band_mean(err, levels, HIGH_BAND))),
-        "air_g": {"off": 1e3 * float(air[0]), "on": 1e3 * float(air[1])},
+        "mean_abs_error_low_bar": _off_on(band_mean(err, levels, LOW_BAND)),
+        "mean_abs_error_high_bar": _off_on(band_mean(err, levels, HIGH_BAND)),
+        "air_g": _off_on(1e3 * air),
         "c_bypass_lsbar": settings["c_bypass"] / L_PER_S_BAR,
         "params": settings["params"],
         "pwm": settings["pwm"],

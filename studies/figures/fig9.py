@@ -105,10 +105,12 @@ def _candidate_summary(metrics: dict) -> dict:
         "balanced_rate": float(balanced.mean()),
         "alpha_p2p_deg": p2p,
         "alpha_p2p_deg_mean": float(np.mean(metrics["alpha_p2p_deg"])) if balanced.all() else None,
-        "fell_time_s": [None if b else float(t) for t, b in zip(metrics["fell_time_s"], balanced, strict=True)],
+        "fell_time_s": [
+            None if b else float(t) for t, b in zip(metrics["fell_time_s"], balanced, strict=True)
+        ],
         "beta_rms_deg_mean": float(np.mean(metrics["beta_rms_deg"])) if balanced.all() else None,
         "air_g_mean": float(np.mean(metrics["air_g"])),
-    }  # fmt: skip
+    }
 
 
 def _jitter_effect(per: dict) -> dict:
@@ -179,9 +181,13 @@ def plot(columns: dict, summary: dict, path: Path) -> None:
 
     rows = [(p, n) for p, v in summary["plants"].items() for n in v["candidates"]]
     fig, axes = plt.subplots(
-        len(rows), 2, figsize=(15, 2.4 * len(rows) + 0.6), sharex=True, squeeze=False,
+        len(rows),
+        2,
+        figsize=(15, 2.4 * len(rows) + 0.6),
+        sharex=True,
+        squeeze=False,
         constrained_layout=True,
-    )  # fmt: skip
+    )
     t = columns["t"]
     lim = np.degrees(FALL_ANGLE)
     for (ax, ax_p), (plant, name) in zip(axes, rows, strict=True):

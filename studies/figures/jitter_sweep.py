@@ -37,8 +37,18 @@ from synthesis.evaluate import stack
 from synthesis.metrics import MetricWindows, run_metrics
 from synthesis.study import DESIGNS, Candidate, _integer, _number, _table
 
-KEYS = {"params", "design", "jitter_bar", "jitter_flips", "seeds", "duration_s", "beta0_deg",
-        "substeps", "pwm", "chunk"}  # fmt: skip
+KEYS = {
+    "params",
+    "design",
+    "jitter_bar",
+    "jitter_flips",
+    "seeds",
+    "duration_s",
+    "beta0_deg",
+    "substeps",
+    "pwm",
+    "chunk",
+}
 QUICK_CHUNK = 18  # runs per call in --quick mode (calibration's quick mode uses it too, so
 # the two share one compilation of the aware-LQG batch within a process)
 QUICK_DURATION = 8.0  # s, run length in --quick mode (same reason)
@@ -65,9 +75,14 @@ def _chunk(plants, pressures, keys, outer, s0, config, windows):
         noise = standard_noise(key, config)
         tr = simulate_closed_loop(plant, pressure, outer, s0, noise, kicks, config)
         m = run_metrics(
-            tr.x, tr.duty, tr.p_des, windows,
-            p0=plant.gas.p0, alpha_limit=plant.arm.alpha_stop, p_limit=pressure.p_max,
-        )  # fmt: skip
+            tr.x,
+            tr.duty,
+            tr.p_des,
+            windows,
+            p0=plant.gas.p0,
+            alpha_limit=plant.arm.alpha_stop,
+            p_limit=pressure.p_max,
+        )
         m["status"] = tr.status.astype(jnp.float64)
         return m
 
@@ -91,7 +106,9 @@ def run_batch(runs: list[Run], law, config: LoopConfig, *, beta0: float, chunk: 
     compiles once, whatever files the plants came from. Also returns the wall times of the
     calls [s] (the first includes compilation).
     """
-    windows = MetricWindows(rate=config.step.tick_rate, n_ticks=config.n_ticks, disturbance_ticks=())
+    windows = MetricWindows(
+        rate=config.step.tick_rate, n_ticks=config.n_ticks, disturbance_ticks=()
+    )
     s0 = initial_state(runs[0].plant, config.step, xp=jnp, beta=beta0)
     outer = lqg_outer(law)
     parts, times = [], []
@@ -102,9 +119,13 @@ def run_batch(runs: list[Run], law, config: LoopConfig, *, beta0: float, chunk: 
         t0 = time.perf_counter()
         out = _chunk(
             stack([dataclasses.replace(r.plant, provenance=()) for r in part]),
-            stack([r.pressure for r in part]), keys, outer, s0,
-            config, windows,
-        )  # fmt: skip
+            stack([r.pressure for r in part]),
+            keys,
+            outer,
+            s0,
+            config,
+            windows,
+        )
         parts.append({k: np.asarray(v) for k, v in out.items()})
         times.append(time.perf_counter() - t0)
     metrics = {k: np.concatenate([p[k] for p in parts])[: len(runs)] for k in parts[0]}
@@ -209,7 +230,7 @@ def compute(settings: dict, *, seed: int):
     ]
     t0 = time.perf_counter()
     law = design_law(settings["design"])
-    chunk = min(settings["chunk"], len(runs))
+    chunk = settings["chunk"]
     metrics, times = run_batch(runs, law, config, beta0=settings["beta0"], chunk=chunk)
     per_distinct = _cell_stats(metrics, len(distinct), settings["seeds"])
     index = [distinct.index((a, f if a > 0.0 else 0.0)) for a, f in cells]
@@ -245,9 +266,10 @@ def _best(columns):
 def _row(columns, pick) -> list[dict]:
     """The cells chosen by ``pick(jitter_bar, flips)`` as dicts (empty if none)."""
     rows = [
-        i for i, (a, f) in enumerate(zip(columns["jitter_bar"], columns["jitter_flips"], strict=True))
+        i
+        for i, (a, f) in enumerate(zip(columns["jitter_bar"], columns["jitter_flips"], strict=True))
         if pick(a, f)
-    ]  # fmt: skip
+    ]
     return [{k: float(v[i]) for k, v in columns.items()} for i in rows]
 
 
@@ -278,16 +300,25 @@ def plot(columns: dict, summary: dict, path: Path) -> None:
     import synthesis.plots  # noqa: F401  (Agg backend)
 
     fig, axes = plt.subplots(1, 2, figsize=(14, 5.8), constrained_layout=True)
-    panels = (("alpha_p2p_deg", r"$\alpha$ limit cycle p2p [deg]", "viridis"),
-              ("air_g", f"air drawn in {summary['duration_s']:g} s [g]", "magma"))  # fmt: skip
+    panels = (
+        ("alpha_p2p_deg", r"$\alpha$ limit cycle p2p [deg]", "viridis"),
+        ("air_g", f"air drawn in {summary['duration_s']:g} s [g]", "magma"),
+    )
     for ax, (key, label, cmap) in zip(axes, panels, strict=True):
         amps, flips, image = _grid(columns, key)
         mesh = ax.pcolormesh(_edges(flips), _edges(amps), image, cmap=cmap, shading="flat")
         fig.colorbar(mesh, ax=ax, label=label)
         _, _, bal = _grid(columns, "balanced_rate")
         for i, j in zip(*np.nonzero(bal < 1.0), strict=True):
-            ax.text(flips[j], amps[i], f"{bal[i, j]:.0%}", ha="center", va="center", fontsize=7,
-                    color="red")  # fmt: skip
+            ax.text(
+                flips[j],
+                amps[i],
+                f"{bal[i, j]:.0%}",
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="red",
+            )
         ax.plot([60.0], [0.04], "wx", ms=10, mew=2.5, label="paper: 0.04 bar, 60/s")
         ax.set_xlabel("jitter sign flips per second [1/s] (sampled at 200 Hz)")
         ax.set_ylabel("jitter amplitude [bar]")

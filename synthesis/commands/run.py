@@ -90,9 +90,11 @@ def _run_comparison(args) -> int:
         )
         for i, r in enumerate(result.ranked[:15], 1):
             h = r.heldout
+            flag = "" if r.qualified else "  (fails)"
             print(
-                f"{i:3d} {r.name:45s} {h['balanced_rate'].mean:8.2f} {h['alpha_p2p_deg'].mean:9.2f} "
-                f"{h['beta_rms_deg'].mean:9.2f} {h['air_g'].mean:7.2f}{'' if r.qualified else '  (fails)'}"
+                f"{i:3d} {r.name:45s} {h['balanced_rate'].mean:8.2f} "
+                f"{h['alpha_p2p_deg'].mean:9.2f} {h['beta_rms_deg'].mean:9.2f} "
+                f"{h['air_g'].mean:7.2f}{flag}"
             )
         print(f"chosen: {result.chosen}; {result.bar['verdict']}")
         print(f"total {result.timings['total_s']:.1f} s -> {args.out}/report.html")
