@@ -129,8 +129,16 @@ def run(args) -> int:
     live = _status_line if (realtime and sys.stderr.isatty() and not args.json) else None
     try:
         with realtime_priority() if realtime else contextlib.nullcontext(None) as spin:
-            _, summary = run_loop(controller, plant, n_ticks=n_ticks, realtime=realtime, p0=p0,
-                                  telemetry=telemetry, on_tick=live, spin=spin or 0.0)  # fmt: skip
+            _, summary = run_loop(
+                controller,
+                plant,
+                n_ticks=n_ticks,
+                realtime=realtime,
+                p0=p0,
+                telemetry=telemetry,
+                on_tick=live,
+                spin=spin or 0.0,
+            )
     finally:
         if telemetry is not None:
             stats = telemetry.close()

@@ -87,9 +87,13 @@ class SimPlant:
         mocap = mocap_measurement(self.plant, seen, nz[0:2], xp=np)
         p = pressure_measurement(self.plant, x, nz[2:5], xp=np)
         return sv.SensorValues(
-            p_src=float(p[0]), p_a=float(p[1]), p_b=float(p[2]), temperature=self.plant.gas.T,
-            alpha=float(mocap[0]), beta=float(mocap[1]),
-        )  # fmt: skip
+            p_src=float(p[0]),
+            p_a=float(p[1]),
+            p_b=float(p[2]),
+            temperature=self.plant.gas.T,
+            alpha=float(mocap[0]),
+            beta=float(mocap[1]),
+        )
 
     def apply(self, k: int, duty, mode: sv.Mode) -> None:
         x = self.state.x.copy()
@@ -192,8 +196,17 @@ def supervisor_config(controller: Controller, plant_p0: float) -> sv.SupervisorC
     )
 
 
-def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: float, telemetry=None,
-        on_tick=None, spin: float = SPIN_S) -> tuple[dict[str, np.ndarray], dict]:  # fmt: skip
+def run(
+    controller: Controller,
+    plant,
+    *,
+    n_ticks: int,
+    realtime: bool,
+    p0: float,
+    telemetry=None,
+    on_tick=None,
+    spin: float = SPIN_S,
+) -> tuple[dict[str, np.ndarray], dict]:
     """Run ``controller`` against ``plant`` (SimPlant or UdpPlant) for ``n_ticks`` ticks.
 
     Returns per-tick columns (measured and, for the simulated plant, true angles and
@@ -215,8 +228,22 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
     ocs = lqg_init(law, xp=np)
     u_old = u_new = 0.0
     prev_duty = (0.0, 0.0, 0.0, 0.0)
-    names = ("t", "alpha", "beta", "p_a", "p_b", "alpha_true", "beta_true", "p_a_true", "p_b_true",
-             "u", "late_s", "compute_s", "p_a_des", "p_b_des")  # fmt: skip
+    names = (
+        "t",
+        "alpha",
+        "beta",
+        "p_a",
+        "p_b",
+        "alpha_true",
+        "beta_true",
+        "p_a_true",
+        "p_b_true",
+        "u",
+        "late_s",
+        "compute_s",
+        "p_a_des",
+        "p_b_des",
+    )
     cols = {k: np.full(n_ticks, np.nan) for k in names}
     duties = np.zeros((n_ticks, 4))
     modes: list[str] = []
@@ -236,12 +263,19 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
             late += overrun
         sample = plant.sample(k)
         t0 = time.perf_counter()
-        sup = sv.update(cfg, sup, sv.SupervisorInput(
-            tick=k, sensors=sample, duties=prev_duty, overrun=overrun,
-            estimator_norm=float(np.linalg.norm(ocs.x_hat)),
-            sensor_invalid=getattr(plant, "invalid", 0) > 0,
-            device_latched=getattr(plant, "latched", False),
-        ))  # fmt: skip
+        sup = sv.update(
+            cfg,
+            sup,
+            sv.SupervisorInput(
+                tick=k,
+                sensors=sample,
+                duties=prev_duty,
+                overrun=overrun,
+                estimator_norm=float(np.linalg.norm(ocs.x_hat)),
+                sensor_invalid=getattr(plant, "invalid", 0) > 0,
+                device_latched=getattr(plant, "latched", False),
+            ),
+        )
         if sample is not None:
             last_sample = sample
         s = last_sample
@@ -283,14 +317,26 @@ def run(controller: Controller, plant, *, n_ticks: int, realtime: bool, p0: floa
         modes.append(sup.mode.value)
         if telemetry is not None:
             telemetry.log_tick(
-                tick=k, t=cols["t"][k], fresh=sample is not None, p_src=s.p_src, p_a=s.p_a,
-                p_b=s.p_b, temperature=s.temperature, alpha=s.alpha, beta=s.beta,
-                p_a_des=out.p_des[0], p_b_des=out.p_des[1], u=cols["u"][k],
-                x_hat=np.asarray(ocs.x_hat), duties=np.asarray(duty),
-                mode=sup.mode.value, reason=sup.reason.value if sup.reason else None,
+                tick=k,
+                t=cols["t"][k],
+                fresh=sample is not None,
+                p_src=s.p_src,
+                p_a=s.p_a,
+                p_b=s.p_b,
+                temperature=s.temperature,
+                alpha=s.alpha,
+                beta=s.beta,
+                p_a_des=out.p_des[0],
+                p_b_des=out.p_des[1],
+                u=cols["u"][k],
+                x_hat=np.asarray(ocs.x_hat),
+                duties=np.asarray(duty),
+                mode=sup.mode.value,
+                reason=sup.reason.value if sup.reason else None,
                 lateness_us=cols["late_s"][k] * 1e6 if realtime else 0.0,
-                compute_us=cols["compute_s"][k] * 1e6, overrun=bool(overrun),
-            )  # fmt: skip
+                compute_us=cols["compute_s"][k] * 1e6,
+                overrun=bool(overrun),
+            )
         if on_tick is not None:
             on_tick(
                 k,
@@ -348,10 +394,24 @@ def summarize(cols: dict[str, np.ndarray], *, late_ticks: int, n_ticks: int, eve
 
 
 def run_simulated(
-    controller: Controller, plant: PlantParams, step: StepConfig, noise: np.ndarray, *,
-    options: RunOptions, kicks: np.ndarray | None = None, telemetry=None, on_tick=None,
-) -> tuple[dict[str, np.ndarray], dict]:  # fmt: skip
+    controller: Controller,
+    plant: PlantParams,
+    step: StepConfig,
+    noise: np.ndarray,
+    *,
+    options: RunOptions,
+    kicks: np.ndarray | None = None,
+    telemetry=None,
+    on_tick=None,
+) -> tuple[dict[str, np.ndarray], dict]:
     """Run against the in-process numpy plant (see :class:`SimPlant`)."""
     sim = SimPlant(plant, step, noise, beta0=options.beta0, kicks=kicks)
-    return run(controller, sim, n_ticks=noise.shape[0], realtime=options.realtime,
-               p0=plant.gas.p0, telemetry=telemetry, on_tick=on_tick)  # fmt: skip
+    return run(
+        controller,
+        sim,
+        n_ticks=noise.shape[0],
+        realtime=options.realtime,
+        p0=plant.gas.p0,
+        telemetry=telemetry,
+        on_tick=on_tick,
+    )

@@ -122,9 +122,15 @@ def evaluate_candidate(study: Study, candidate: Candidate, runs: RunSet) -> Eval
         disturbance_ticks=tuple(int(round(t * 200)) for t in study.scenarios.disturbance_times),
     )
     metrics = _batch_metrics(
-        x, duty, p_des, status, windows,
-        float(study.plant.gas.p0), float(study.plant.arm.alpha_stop), float(pressure.p_max),
-    )  # fmt: skip
+        x,
+        duty,
+        p_des,
+        status,
+        windows,
+        float(study.plant.gas.p0),
+        float(study.plant.arm.alpha_stop),
+        float(pressure.p_max),
+    )
     x0, p0_des = np.asarray(x[0]), np.asarray(p_des[0])
     trace = {
         "t": np.arange(1, x0.shape[0] + 1) / config.step.tick_rate,

@@ -79,8 +79,24 @@ def test_linearize_json_is_the_normalised_model(capsys):
 
 def test_bench_sim_json_has_the_summary_keys(capsys):
     """Tiny settings: the benchmark runs every engine and reports its ratios (not timed)."""
-    args = ["bench", "sim", "--json", "--seconds", "0.05", "--batches", "1", "4", "--numpy-seconds", "0.02",
-            "--scipy-seconds", "0.02", "--grad-seconds", "0.05", "--grad-batch", "2"]  # fmt: skip
+    args = [
+        "bench",
+        "sim",
+        "--json",
+        "--seconds",
+        "0.05",
+        "--batches",
+        "1",
+        "4",
+        "--numpy-seconds",
+        "0.02",
+        "--scipy-seconds",
+        "0.02",
+        "--grad-seconds",
+        "0.05",
+        "--grad-batch",
+        "2",
+    ]
     assert main(args) == 0
     summary = json.loads(capsys.readouterr().out)
     for key in ("ratio_vs_scipy", "ratio_vs_numpy", "grad_over_forward"):

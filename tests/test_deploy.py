@@ -31,9 +31,18 @@ PLANT = reference_params()
 def controller_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("deploy") / "controller"
     law = design("lqg-aware", u_max=3.0, delay=0.016).law
-    emit(out, name="lqg-aware", law=law, pressure=default_pressure_params(PLANT, jitter_amp=4000.0),
-         plant=PLANT, step=StepConfig(substeps=5, history=14), compute_delay_ticks=1, seed=0,
-         options=RunOptions(duration=1.0), metrics={})  # fmt: skip
+    emit(
+        out,
+        name="lqg-aware",
+        law=law,
+        pressure=default_pressure_params(PLANT, jitter_amp=4000.0),
+        plant=PLANT,
+        step=StepConfig(substeps=5, history=14),
+        compute_delay_ticks=1,
+        seed=0,
+        options=RunOptions(duration=1.0),
+        metrics={},
+    )
     return out
 
 
@@ -53,17 +62,48 @@ def free_port() -> int:
 def episode(controller_dir, key_path, *, seconds=2.0, drop=0.0, seed=1, telemetry=None):
     """One real-time run of the deploy loop against an emulator subprocess; its summary."""
     device, host = free_port(), free_port()
-    args = [sys.executable, "-m", "runtime.io.emulator", "--port", str(device), "--peer-port", str(host),
-            "--key-file", str(key_path), "--duration", str(seconds + 3.0), "--seed", str(seed), "--json",
-            "--drop-commands", str(drop), "--drop-sensors", str(drop), "--substeps", "1"]  # fmt: skip
-    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONPATH=str(ROOT)))  # fmt: skip
+    args = [
+        sys.executable,
+        "-m",
+        "runtime.io.emulator",
+        "--port",
+        str(device),
+        "--peer-port",
+        str(host),
+        "--key-file",
+        str(key_path),
+        "--duration",
+        str(seconds + 3.0),
+        "--seed",
+        str(seed),
+        "--json",
+        "--drop-commands",
+        str(drop),
+        "--drop-sensors",
+        str(drop),
+        "--substeps",
+        "1",
+    ]
+    proc = subprocess.Popen(
+        args,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     try:
         bridge = UdpBridge(key=load_key(key_file=str(key_path)), peer_port=device, port=host)
         controller = artifact.load(controller_dir)
         with bridge, realtime_priority() as spin:
-            _, summary = run(controller, UdpPlant(bridge), n_ticks=int(seconds * 200), realtime=True,
-                             p0=PLANT.gas.p0, telemetry=telemetry, spin=spin)  # fmt: skip
+            _, summary = run(
+                controller,
+                UdpPlant(bridge),
+                n_ticks=int(seconds * 200),
+                realtime=True,
+                p0=PLANT.gas.p0,
+                telemetry=telemetry,
+                spin=spin,
+            )
     finally:
         proc.terminate()
         proc.communicate(timeout=30)
@@ -73,15 +113,45 @@ def episode(controller_dir, key_path, *, seconds=2.0, drop=0.0, seed=1, telemetr
 def test_deploy_over_udp_balances_and_logs(controller_dir, key_path, tmp_path, capsys):
     device, host = free_port(), free_port()
     emu = subprocess.Popen(
-        [sys.executable, "-m", "runtime.io.emulator", "--port", str(device), "--peer-port", str(host),
-         "--key-file", str(key_path), "--duration", "6", "--json"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)),
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "runtime.io.emulator",
+            "--port",
+            str(device),
+            "--peer-port",
+            str(host),
+            "--key-file",
+            str(key_path),
+            "--duration",
+            "6",
+            "--json",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )
     log = tmp_path / "run.mcap"
     try:
-        code = deploy_main([str(controller_dir), "--plant", "udp", "--peer-port", str(device), "--port",
-                            str(host), "--key-file", str(key_path), "--duration", "2", "--log", str(log),
-                            "--json"])  # fmt: skip
+        code = deploy_main(
+            [
+                str(controller_dir),
+                "--plant",
+                "udp",
+                "--peer-port",
+                str(device),
+                "--port",
+                str(host),
+                "--key-file",
+                str(key_path),
+                "--duration",
+                "2",
+                "--log",
+                str(log),
+                "--json",
+            ]
+        )
     finally:
         emu.terminate()
         emu.communicate(timeout=30)
@@ -103,9 +173,8 @@ def test_balance_under_random_packet_loss(controller_dir, key_path, loss, runs, 
     pendulum stays up (no trip, |beta| < 90 deg) in >= 95% of the runs (counts in README)."""
     results = [episode(controller_dir, key_path, drop=loss, seed=100 + i) for i in range(runs)]
     kept = sum(r["balanced"] and not r["trips"] for r in results)
-    print(
-        f"loss {loss:.0%}: balance kept in {kept}/{runs} runs; trips: {[r['trips'] for r in results]}"
-    )
+    trips = [r["trips"] for r in results]
+    print(f"loss {loss:.0%}: balance kept in {kept}/{runs} runs; trips: {trips}")
     assert all(r["ticks"] == 400 for r in results)
     if required is not None:
         assert kept / runs >= required
@@ -124,8 +193,14 @@ class SensorReplay:
 
     def sample(self, k):
         nz = self.noise[k]
-        return SensorValues(p_src=4.01e5 + 200 * nz[2], p_a=1.5e5 + 200 * nz[3], p_b=1.5e5 + 200 * nz[4],
-                            temperature=293.15, alpha=5e-4 * nz[0], beta=5e-4 * nz[1])  # fmt: skip
+        return SensorValues(
+            p_src=4.01e5 + 200 * nz[2],
+            p_a=1.5e5 + 200 * nz[3],
+            p_b=1.5e5 + 200 * nz[4],
+            temperature=293.15,
+            alpha=5e-4 * nz[0],
+            beta=5e-4 * nz[1],
+        )
 
     def apply(self, k, duty, mode):
         pass
