@@ -30,9 +30,10 @@ def weights(candidate: Candidate) -> tuple[np.ndarray, np.ndarray]:
 
 
 def outer_design(candidate: Candidate):
-    """The candidate's outer design (a ``synthesis.lqg.DesignResult``)."""
+    """The candidate's outer design (a ``synthesis.lqg.DesignResult``); for ``mpc`` the
+    pressure-aware LQG whose estimator the MPC runs on."""
     q, r = weights(candidate)
-    if candidate.design == "lqg-aware":
+    if candidate.design in ("lqg-aware", "mpc"):
         tau = candidate.design_tau_p if candidate.design_tau_p is not None else candidate.tau_p
         return design("lqg-aware", u_max=U_MAX, Q=q, R=r, tau_p=tau, delay=AWARE_DELAY)
     return design(candidate.design, u_max=U_MAX, Q=q, R=r)
@@ -57,3 +58,42 @@ def plant_for(candidate: Candidate, plant: PlantParams) -> PlantParams:
     return plant.replace(
         **{"bypass.enabled": 1.0 if candidate.bypass else 0.0, "bypass.C": candidate.c_bypass}
     )
+
+
+def extended_weights(candidate: Candidate, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The continuous weights on an n-state design model: Q (4) extended as the pressure-aware
+    design does it (0.1 on the Delta-p state, 0 on the Pade state), and R."""
+    q, r = weights(candidate)
+    extra = [0.1] + [0.0] * (n - 5) if n > 4 else []
+    return np.diag(np.concatenate([np.diag(q), extra])), r
+
+
+def du_max(plant: PlantParams, dt: float) -> float:
+    """Largest change of u per outer tick the valves allow [normalised]: one bladder filled
+    by a fully open inlet at choked flow from the source, kappa R T mdot / V0, over dt."""
+    gas, v = plant.gas, plant.valve
+    mdot = v.C * gas.rho0 * plant.supply.p_src * np.sqrt(gas.T0 / gas.T)
+    return float(gas.kappa * gas.R * gas.T * mdot / plant.bladder.V0 * dt / 1e5)
+
+
+def mpc_params(candidate: Candidate, plant: PlantParams, law):
+    """The MPC (runtime.control.mpc.MpcParams) on the estimator's model, same weights, so
+    that with no active constraint it is the LQG's state feedback."""
+    from synthesis.mpc import design_mpc
+
+    q, r = extended_weights(candidate, law.A_d.shape[0])
+    return design_mpc(
+        law.A_d, law.B_d, Q=q * law.dt, R=r * law.dt, u_min=-U_MAX, u_max=U_MAX,
+        du_max=du_max(plant, law.dt), alpha_max=np.radians(50.0),
+    )  # fmt: skip
+
+
+def outer_controller(candidate: Candidate, plant: PlantParams):
+    """The jax outer controller of a candidate: LQG, or MPC on the LQG's estimate."""
+    from synthesis.closed_loop import lqg_outer, mpc_outer
+    from synthesis.mpc import jax_qp
+
+    law = outer_design(candidate).law
+    if candidate.design == "mpc":
+        return mpc_outer(law, jax_qp(mpc_params(candidate, plant, law)))
+    return lqg_outer(law)

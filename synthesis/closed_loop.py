@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 
 import synthesis.pytrees  # noqa: F401
-from runtime.control.lqg import lqg_init, lqg_update
+from runtime.control.lqg import LqgState, lqg_estimate, lqg_init, lqg_update
 from runtime.control.pressure import (
     PressureLoopParams,
     pressure_init,
@@ -34,6 +34,7 @@ from runtime.physics.plant import (
     mocap_measurement,
     pressure_measurement,
 )
+from synthesis.mpc import jax_solve
 from synthesis.simulate import STATUS_OK, _health, make_tick
 
 N_NOISE = 5  # per tick: mocap alpha, beta; pressure p_src, p_A, p_B
@@ -229,6 +230,21 @@ def simulate_pressure_schedule(
 def _lqg_on_physical(params, state, y):
     """LQG update on physical (alpha, beta, Delta p): uses the first p, normalised."""
     return lqg_update(params, state, y[: params.C.shape[0]] / params.y_scale, xp=jnp)
+
+
+def _mpc_on_physical(params, state, y):
+    """LQG estimate, then the MPC input from the jax QP (failures are values: the solver
+    returns its best iterate; it has no time limit, unlike the runtime's OSQP)."""
+    law, qp = params
+    x_hat = lqg_estimate(law, state, y[: law.C.shape[0]] / law.y_scale, xp=jnp)
+    u = jax_solve(qp, x_hat, state.u_prev[0]).u0
+    u = jnp.reshape(u, (1,))
+    return LqgState(x_hat=x_hat, u_prev=u), u
+
+
+def mpc_outer(law, qp) -> OuterController:
+    """The MPC (``synthesis.mpc.jax_qp``) on the LQG's current estimate, as an outer law."""
+    return OuterController((law, qp), lqg_init(law, xp=jnp), _mpc_on_physical)
 
 
 def lqg_outer(law) -> OuterController:

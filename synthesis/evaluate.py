@@ -18,8 +18,8 @@ import numpy as np
 
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import ALPHA, BETA, P_A, P_B, StepConfig, initial_state
-from synthesis.candidates import outer_design, plant_for, pressure_loop
-from synthesis.closed_loop import LoopConfig, kick_sequence, lqg_outer, simulate_closed_loop
+from synthesis.candidates import outer_controller, plant_for, pressure_loop
+from synthesis.closed_loop import LoopConfig, kick_sequence, simulate_closed_loop
 from synthesis.metrics import MetricWindows, run_metrics
 from synthesis.study import Candidate, Study
 
@@ -106,7 +106,7 @@ class Evaluation:
 def evaluate_candidate(study: Study, candidate: Candidate, runs: RunSet) -> Evaluation:
     """Simulate one candidate over a run set (one vmapped call) and compute its metrics."""
     config = loop_config(study)
-    law = outer_design(candidate).law
+    outer = outer_controller(candidate, study.plant)
     plants = [plant_for(candidate, p) for p in runs.plants]
     pressure = pressure_loop(candidate, study.plant)
     labels = runs.labels
@@ -114,7 +114,7 @@ def evaluate_candidate(study: Study, candidate: Candidate, runs: RunSet) -> Eval
     keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
     x, duty, p_des, u, status = _batch_traces(
-        batch, pressure, lqg_outer(law), s0, keys, kicks_for(study, config), config
+        batch, pressure, outer, s0, keys, kicks_for(study, config), config
     )
     windows = MetricWindows(
         rate=config.step.tick_rate,

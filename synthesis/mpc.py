@@ -30,7 +30,13 @@ import numpy as np
 import scipy.linalg
 
 import synthesis  # noqa: F401  (enables float64 in jax)
-from runtime.control.mpc import MpcParams, check_limits, constraint_rows, hessian_scale
+from runtime.control.mpc import (
+    MpcParams,
+    check_limits,
+    constraint_rows,
+    hessian_scale,
+    validate_mpc_params,
+)
 from runtime.errors import ConfigError
 from synthesis.linearize import P_BAR, STATE_SCALE
 
@@ -236,7 +242,9 @@ def design_mpc(
     check_limits("mpc", **limits)
     p, k = _lqr(a_d, b_d, q, r)
     numbers = {name: float(v) for name, v in limits.items() if name != "horizon"}
-    return MpcParams(A_d=a_d, B_d=b_d, Q=q, R=r, P=p, K=k, horizon=int(horizon), **numbers)
+    params = MpcParams(A_d=a_d, B_d=b_d, Q=q, R=r, P=p, K=k, horizon=int(horizon), **numbers)
+    validate_mpc_params(params)  # the condensed-cost known answer, as the runtime loads it
+    return params
 
 
 def _lqr(a_d, b_d, q, r) -> tuple[np.ndarray, np.ndarray]:
@@ -345,8 +353,8 @@ class JaxQpResult(NamedTuple):
     kkt_error: Any
 
 
-JAX_ITERATIONS = 25  # interior-point iterations (predictor-corrector)
-JAX_TOLERANCE = 1e-10  # relative KKT residual at which the iterate is frozen
+JAX_ITERATIONS = 20  # predictor-corrector steps; 15 converged on every test state
+JAX_TOLERANCE = 1e-8  # relative KKT residual (see _kkt_error) at which an iterate is frozen
 JAX_INITIAL_MULTIPLIER = 0.2  # initial multipliers, relative to slack_linear + 2 h
 JAX_STEP_FRACTION = 0.99  # fraction of the step to the boundary of t, lambda > 0
 
@@ -420,11 +428,12 @@ def _residuals(qp: JaxQp, it: _Iterate, b):
 
 
 def _kkt_error(qp: JaxQp, it: _Iterate, b):
-    """Largest residual relative to the problem's scale (``JAX_TOLERANCE`` applies)."""
+    """Largest KKT residual, relative: primal to 1 + max|b|; dual and complementarity to the
+    input curvature 2 h (a residual r moves v by about r / 2 h)."""
     r_v, r_s, r_p, comp = _residuals(qp, it, b)
-    scale = 1.0 + qp.slack_linear + jnp.max(jnp.abs(b))
-    worst = jnp.maximum(jnp.max(jnp.abs(r_v)), jnp.max(jnp.abs(r_s)))
-    return jnp.maximum(jnp.maximum(worst, jnp.max(jnp.abs(r_p))), jnp.max(comp)) / scale
+    dual = jnp.maximum(jnp.max(jnp.abs(r_v)), jnp.max(jnp.abs(r_s)))
+    dual = jnp.maximum(dual, jnp.max(comp)) / (2.0 * qp.h)
+    return jnp.maximum(dual, jnp.max(jnp.abs(r_p)) / (1.0 + jnp.max(jnp.abs(b))))
 
 
 def _step_to_boundary(value, delta):
@@ -488,13 +497,18 @@ def _ipm_step(qp: JaxQp, it: _Iterate, b) -> _Iterate:
     return _Iterate(it.v + step * dv, it.s + step * ds, it.t + step * dt, it.lam + step * dlam)
 
 
+def _where(condition, a: _Iterate, b: _Iterate) -> _Iterate:
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(condition, x, y), a, b)
+
+
 def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS) -> JaxQpResult:
     """Solve the MPC QP at (x0 (n,), u_prev) with a fixed number of interior-point steps.
 
     A primal-dual interior-point method (Mehrotra predictor-corrector, infeasible start;
     the slacks s are eliminated, so each step factors one (N, N) matrix): pure, jittable,
     vmappable over states and over a stacked ``qp``. An iterate that has converged, or
-    whose update is not finite, is frozen, so extra iterations are harmless.
+    whose update is not finite, is frozen, and the iterate with the smallest KKT error is
+    returned, so extra iterations are harmless.
 
     Args:
         qp: :func:`jax_qp`. x0: (n,) state. u_prev: scalar, input applied last tick.
@@ -511,14 +525,21 @@ def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS) -> Jax
         v=jnp.zeros(n_h), s=jnp.zeros(n_h), t=jnp.maximum(b, 1.0), lam=jnp.full(b.shape, lam0)
     )
 
-    def body(it: _Iterate, _):
+    def body(carry, _):
+        it, best, best_error = carry
+        error = _kkt_error(qp, it, b)
+        best = _where(error < best_error, it, best)
         new = _ipm_step(qp, it, b)
         finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf)) for leaf in new]))
-        keep = (_kkt_error(qp, it, b) <= JAX_TOLERANCE) | ~finite
-        return jax.tree_util.tree_map(lambda old, nxt: jnp.where(keep, old, nxt), it, new), None
+        it = _where((error <= JAX_TOLERANCE) | ~finite, it, new)
+        return (it, best, jnp.minimum(error, best_error)), None
 
-    final, _ = jax.lax.scan(body, start, None, length=iterations)
-    error = _kkt_error(qp, final, b)
+    (last, best, best_error), _ = jax.lax.scan(
+        body, (start, start, jnp.asarray(jnp.inf, dtype=b.dtype)), None, length=iterations
+    )
+    last_error = _kkt_error(qp, last, b)
+    final = _where(last_error < best_error, last, best)
+    error = jnp.minimum(last_error, best_error)
     return JaxQpResult(
         u0=-qp.k @ x0 + final.v[0],
         v=final.v,

@@ -23,7 +23,7 @@ from synthesis.candidates import outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
 from synthesis.evaluate import evaluate_candidate, run_set, step_config
 from synthesis.select import Ranked, rank
-from synthesis.study import METRICS, Candidate, Study
+from synthesis.study import EMITTABLE, METRICS, Candidate, Study
 from synthesis.tune import tune
 
 TABLE_COLUMNS = (
@@ -132,7 +132,10 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         timings["first_call_per_design_s"] = first_call  # includes compilation
     groups = {c.name: c.group for c in candidates}
     ranked = rank(results["heldout"], groups, study.selection)
-    chosen = ranked[0].name if ranked and ranked[0].qualified else None
+    designs = {c.name: c.design for c in candidates}
+    emittable = [x.name for x in ranked if x.qualified and designs[x.name] in EMITTABLE]
+    chosen = emittable[0] if emittable else None
+    best = next((x.name for x in ranked if x.qualified), None)
     labels = {w: s.labels for w, s in sets.items()}
     write_parquet(_metrics_table(results, labels, groups), out / "metrics.parquet")
     t0 = time.perf_counter()
@@ -163,7 +166,9 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         f"Study {study.name}: {len(candidates)} candidates, {len(sets['train'].labels)} train and "
         f"{len(sets['heldout'].labels)} held-out runs each, {study.duration:g} s, {study.pwm} PWM, "
         f"{study.substeps} sub-steps per tick.",
-        f"Chosen: {chosen or 'none (no candidate met the requirements)'}.",
+        f"Chosen: {chosen or 'none (no candidate met the requirements)'}."
+        + (f" (Ranked first: {best}, an MPC; the runtime artifact holds LQG laws only.)"
+           if best is not None and best != chosen else ""),
         f"Against the paper's controller ({bar['baseline']}): {bar['verdict']}.",
         f"Total time {timings['total_s']:.1f} s (evaluation {timings['evaluation_s']:.1f} s; "
         "first call per law shape, compilation included: "

@@ -17,7 +17,8 @@ from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
 from synthesis.config import get_integer, get_number, get_quantity, get_table
 
-DESIGNS = ("lqg-paper", "lqg-aware")
+DESIGNS = ("lqg-paper", "lqg-aware", "mpc")
+EMITTABLE = ("lqg-paper", "lqg-aware")  # artifact kinds the runtime loads
 MAPPINGS = {"eq15": 0.0, "bias": 1.0}
 METRICS = (
     "balanced_rate",

@@ -11,19 +11,21 @@ from runtime.control.pressure import default_pressure_params
 from runtime.physics.params import reference_params
 from runtime.physics.plant import ALPHA, BETA, StepConfig, initial_state
 from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, standard_noise
+from synthesis.candidates import outer_controller
 from synthesis.lqg import design
+from synthesis.study import Candidate
 
 PLANT = reference_params()
 
 
-def run(law, *, seconds=20.0, jitter=0.0, seed=0, plant=PLANT, pwm="averaged"):
+def run(law, *, seconds=20.0, jitter=0.0, seed=0, plant=PLANT, pwm="averaged", outer=None):
     config = LoopConfig(step=StepConfig(pwm=pwm), n_outer=int(seconds * 50))
     pressure = default_pressure_params(plant, jitter_amp=jitter)
     s0 = initial_state(plant, config.step, xp=jnp, beta=np.radians(5.0))  # beta0 = 5 deg
     noise = standard_noise(jax.random.PRNGKey(seed), config)
     kicks = jnp.zeros(config.n_ticks)
     sim = jax.jit(lambda o: simulate_closed_loop(plant, pressure, o, s0, noise, kicks, config))
-    return sim(lqg_outer(law))
+    return sim(lqg_outer(law) if outer is None else outer)
 
 
 @pytest.mark.slow
@@ -35,6 +37,18 @@ def test_pressure_aware_lqg_balances_the_nonlinear_plant_for_20_s():
     beta = np.asarray(trace.x)[:, BETA]
     assert int(trace.status) == 0
     assert np.max(np.abs(beta)) < np.radians(30.0)
+
+
+@pytest.mark.slow
+def test_mpc_balances_the_nonlinear_plant_for_20_s():
+    """MPC over the pressure-limited model (input bounds from eq. (15), rate bound from the
+    valve capacity, soft |alpha| bound), on the pressure-aware LQG's estimate, from 5 deg."""
+    outer = outer_controller(Candidate(name="mpc", design="mpc"), PLANT)
+    trace = run(None, outer=outer)
+    beta = np.asarray(trace.x)[:, BETA]
+    assert int(trace.status) == 0
+    assert np.max(np.abs(beta)) < np.radians(30.0)
+    assert np.max(np.abs(np.asarray(trace.u))) <= 3.0 + 1e-9  # input bounds, eq. (15)
 
 
 def test_paper_lqg_at_50hz_falls_behind_the_real_inner_loop():

@@ -69,12 +69,17 @@ def test_fig8_dead_band_error_and_bypass(tmp_path):
 
 
 def test_bypass_sweep_has_an_optimum_and_costs_air(tmp_path):
-    """An open throttle beats the closed one at low pressure; air grows with C_bypass."""
-    run_quick("bypass_sweep", tmp_path / "bp")
+    """An open throttle beats the closed one at low pressure; air grows with C_bypass. With
+    eq. (14) tuned by hand at 0.2 bar (the paper's reading, Sec. V-A) the bypass helps at
+    low pressure and hurts at high pressure, where eq. (14) underestimates the leak."""
+    summary = run_quick("bypass_sweep", tmp_path / "bp")
     c = read_parquet(tmp_path / "bp" / "bypass_sweep.parquet")
     assert c["c_bypass_lsbar"][0] == 0.0
     assert np.min(c["abs_error_low_bar"][1:]) < c["abs_error_low_bar"][0]
     assert np.all(np.diff(c["air_g"]) > 0.0)
+    assert 0.5 < summary["tuning_factor"] < 1.0  # subsonic throttle at 0.2 bar
+    assert c["abs_error_low_bar_tuned"][-1] < 0.5 * c["abs_error_low_bar"][0]
+    assert c["abs_error_high_bar_tuned"][-1] > c["abs_error_high_bar"][0]
 
 
 @pytest.mark.slow

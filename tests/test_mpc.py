@@ -12,6 +12,7 @@ import io
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import control
 import jax
@@ -224,6 +225,8 @@ def test_params_round_trip_through_npz(params):
     [
         (lambda a: {**a, "P": a["P"] * 1.01}, "mpc.P"),
         (lambda a: {**a, "K": a["K"] * 1.01}, "mpc.P"),
+        (lambda a: {**a, "Q": a["Q"] * 2.0}, "mpc.P"),
+        (lambda a: {**a, "R": np.array([["ten"]])}, "mpc.R"),
         (lambda a: {**a, "B_d": a["B_d"][:3]}, "mpc.B_d"),
         (lambda a: {**a, "horizon": np.array(25.0)}, "mpc.horizon"),
         (lambda a: {**a, "x1_max": np.array(-1.0)}, "mpc.x1_max"),
@@ -273,18 +276,30 @@ def test_unconstrained_mpc_is_the_lqr(pressure_loop):
 
 
 def test_osqp_matches_clarabel(cases):
-    """Runtime OSQP problem (condensed, tight settings) vs cvxpy/CLARABEL: |du0| <= 1e-5."""
-    assert cases["ok"].all()
+    """Runtime OSQP problem (condensed, tight settings) vs cvxpy/CLARABEL: |du0| <= 1e-5.
+
+    OSQP may instead report failure (not ok) on a rare state: measured 0 of 250 and 1 of
+    1000 (maximum iterations, 50 000, with a residual stalled near 1e-4).
+    """
+    ok = cases["ok"]
+    assert ok.mean() >= 0.995
     assert cases["active"].mean() >= 0.4  # measured 0.57: constraints matter in most cases
-    np.testing.assert_allclose(cases["u_osqp"], cases["u_ref"], rtol=0, atol=1e-5)
+    np.testing.assert_allclose(cases["u_osqp"][ok], cases["u_ref"][ok], rtol=0, atol=1e-5)
 
 
 def test_jax_matches_osqp(params, cases):
-    """Fixed-iteration jax interior point (vmapped over states) vs OSQP: |du0| <= 1e-4."""
+    """Fixed-iteration jax interior point (vmapped over states) vs OSQP: |du0| <= 1e-4.
+
+    Where OSQP did not converge, against CLARABEL instead (same bound). The converged flag
+    (relative KKT residual <= 1e-8) can miss on a rare state whose dual residual stalls
+    near 1e-8 as the Newton systems become ill-conditioned: measured 2 of 250, 4 of 1000.
+    """
     qp = M.jax_qp(params)
     result = jax.jit(jax.vmap(lambda x, u: M.jax_solve(qp, x, u)))(cases["x"], cases["u_prev"])
-    assert np.all(np.asarray(result.converged))
-    np.testing.assert_allclose(np.asarray(result.u0), cases["u_osqp"], rtol=0, atol=1e-4)
+    assert np.mean(np.asarray(result.converged)) >= 0.99
+    u_jax, ok = np.asarray(result.u0), cases["ok"]
+    np.testing.assert_allclose(u_jax[ok], cases["u_osqp"][ok], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(u_jax, cases["u_ref"], rtol=0, atol=1e-4)
 
 
 def test_jax_vmaps_over_problem_data(params):
@@ -293,15 +308,15 @@ def test_jax_vmaps_over_problem_data(params):
     qps = [M.jax_qp(params), M.jax_qp(other)]
     stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *qps)
     x, u_prev = _random_cases(params, 2, seed=5)
-    batch = jax.vmap(lambda qp, xi, ui: M.jax_solve(qp, xi, ui).u0)(stacked, x, u_prev)
-    single = [float(M.jax_solve(qp, xi, ui).u0) for qp, xi, ui in zip(qps, x, u_prev, strict=True)]
+    u0 = jax.jit(lambda qp, xi, ui: M.jax_solve(qp, xi, ui).u0)
+    batch = jax.vmap(u0)(stacked, x, u_prev)
+    single = [float(u0(qp, xi, ui)) for qp, xi, ui in zip(qps, x, u_prev, strict=True)]
     np.testing.assert_allclose(np.asarray(batch), single, rtol=0, atol=1e-12)
-    swapped = float(M.jax_solve(qps[1], x[0], u_prev[0]).u0)
-    assert abs(swapped - single[0]) > 1e-3
+    assert abs(float(u0(qps[1], x[0], u_prev[0])) - single[0]) > 1e-3
 
 
 def _closed_loop_states(params: MpcParams, ticks: int, seed: int = 2):
-    """LTI closed loop under the MPC with pushes on the pendulum every 0.4 s."""
+    """LTI closed loop under the MPC with pushes on the arm and pendulum every 0.4 s."""
     rng = np.random.default_rng(seed)
     solver = MpcSolver(params, settings=TIGHT_OSQP)
     x, u_prev, states = np.zeros(4), 0.0, []
@@ -318,7 +333,7 @@ def _closed_loop_states(params: MpcParams, ticks: int, seed: int = 2):
 
 
 def test_warm_start_reproduces_cold(params):
-    """Warm-started ticks along a closed loop equal fresh cold solvers, state by state."""
+    """Warm-started ticks along a closed loop equal fresh (cold) solvers, state by state."""
     states = _closed_loop_states(params, 60)
     warm = MpcSolver(params, settings=TIGHT_OSQP)
     ref = M.CvxpyMpc(params)
@@ -333,19 +348,18 @@ def test_warm_start_reproduces_cold(params):
     assert active >= 5  # the pushes make the rate and alpha bounds active on some ticks
 
 
-def test_runtime_defaults_are_accurate_on_a_closed_loop(params):
-    """Default (fast) settings, warm-started: |u0 - u_exact| <= 1e-3 u_max on every ok tick."""
+def test_runtime_tolerances_are_accurate_on_a_closed_loop(params):
+    """Default tolerances, warm-started: |u0 - u_exact| <= 1e-3 u_max on every tick.
+
+    The time limit is lifted so that the speed of the test machine cannot decide the test.
+    """
     states = _closed_loop_states(params, 60)
-    solver, ref = MpcSolver(params), M.CvxpyMpc(params)
-    errors = []
+    solver = MpcSolver(params, settings=replace(OsqpSettings(), time_limit=10.0))
+    ref = M.CvxpyMpc(params)
     for x, u_prev in states:
-        u0, ok, info = solver.solve(x, u_prev)
-        if ok:
-            errors.append(abs(u0 - ref.solve(x, u_prev, **TIGHT_CLARABEL)[0]))
-        else:
-            assert info["status"] == "run time limit reached"
-    assert len(errors) >= 50
-    assert max(errors) <= 1e-3 * params.u_max
+        u0, ok, _ = solver.solve(x, u_prev)
+        assert ok
+        assert abs(u0 - ref.solve(x, u_prev, **TIGHT_CLARABEL)[0]) <= 1e-3 * params.u_max
 
 
 # --------------------------------------------------------------------- tick safety

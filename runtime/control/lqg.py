@@ -75,17 +75,25 @@ def lqg_init(params: LqgParams, *, xp: Any) -> LqgState:
     return LqgState(x_hat=xp.zeros(n), u_prev=xp.zeros(m))
 
 
+def lqg_estimate(params: LqgParams, state: LqgState, y, *, xp: Any):
+    """Current estimate at this tick: predict with the last input, correct with ``y`` (..., p).
+
+    Returns x_hat (..., n); the input chosen from it is committed with :class:`LqgState`.
+    """
+    a, b, c = xp.asarray(params.A_d), xp.asarray(params.B_d), xp.asarray(params.C)
+    x_pred = state.x_hat @ a.T + state.u_prev @ b.T
+    return x_pred + (y - x_pred @ c.T) @ xp.asarray(params.L).T
+
+
 def lqg_update(params: LqgParams, state: LqgState, y, *, xp: Any) -> tuple[LqgState, Any]:
-    """One outer tick: predict, correct with ``y`` (..., p), then u = sat(-K x_hat).
+    """One outer tick: estimate (:func:`lqg_estimate`), then u = sat(-K x_hat).
 
     Returns:
         (new state, u) with u of shape (..., m) in normalised units.
     """
-    a, b, c = xp.asarray(params.A_d), xp.asarray(params.B_d), xp.asarray(params.C)
-    k, gain, u_max = xp.asarray(params.K), xp.asarray(params.L), xp.asarray(params.u_max)
-    x_pred = state.x_hat @ a.T + state.u_prev @ b.T
-    x_hat = x_pred + (y - x_pred @ c.T) @ gain.T
-    u = xp.clip(-(x_hat @ k.T), -u_max, u_max)
+    x_hat = lqg_estimate(params, state, y, xp=xp)
+    u_max = xp.asarray(params.u_max)
+    u = xp.clip(-(x_hat @ xp.asarray(params.K).T), -u_max, u_max)
     return LqgState(x_hat=x_hat, u_prev=u), u
 
 

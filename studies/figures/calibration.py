@@ -35,6 +35,7 @@ from runtime.errors import ConfigError
 from runtime.units import BAR
 from studies.figures.fig8 import L_PER_S_BAR, load_plant, number_list, pwm_setting
 from studies.figures.jitter_sweep import (
+    LOG_TICKS,
     QUICK_CHUNK,
     QUICK_DURATION,
     Run,
@@ -44,6 +45,7 @@ from studies.figures.jitter_sweep import (
     run_batch,
     timing_summary,
 )
+from synthesis.config import get_integer, get_number, get_table
 from synthesis.lqg import (
     base_model,
     closed_loop_matrix,
@@ -51,7 +53,6 @@ from synthesis.lqg import (
     spectral_radius,
     with_computation_delay,
 )
-from synthesis.study import _integer, _number, _table
 
 PAPER_T = 0.006  # s, eq. (4)
 TICK = 0.005  # s, one 200 Hz tick (computation delay unit)
@@ -95,7 +96,7 @@ def _pairs(t: dict, name: str, lo: tuple, hi: tuple) -> list[tuple[float, float]
             raise ConfigError(f"figure.{name}", f"{v!r} is not a pair [x, y]")
         out.append(
             tuple(
-                _number({name: x}, "figure", name, lo=a, hi=b)
+                get_number({name: x}, "figure", name, lo=a, hi=b)
                 for x, a, b in zip(v, lo, hi, strict=True)
             )
         )
@@ -134,21 +135,21 @@ def _plants(t: dict) -> list[str]:
 
 def validate(settings: dict) -> dict:
     """All grids and run settings (SI out: s, Pa, m^3/(s Pa), m^3, m^3/rad)."""
-    t = _table({"figure": settings}, "figure", KEYS)
+    t = get_table({"figure": settings}, "figure", KEYS)
     ms = 1e-3
     target = number_list(t, "target_p2p_deg", lo=0.01, hi=90.0, default=[8.0, 2.0])
     if len(target) != 2:
         raise ConfigError("figure.target_p2p_deg", "give [without jitter, with jitter] in deg")
     out = {
         "plants": _plants(t),
-        "seeds": _integer(t, "figure", "seeds", lo=1, hi=64, default=4),
-        "duration": _number(t, "figure", "duration_s", lo=2.0, hi=60.0, default=12.0),
-        "beta0": np.radians(_number(t, "figure", "beta0_deg", lo=-20.0, hi=20.0, default=5.0)),
-        "substeps": _integer(t, "figure", "substeps", lo=1, hi=100, default=10),
+        "seeds": get_integer(t, "figure", "seeds", lo=1, hi=64, default=4),
+        "duration": get_number(t, "figure", "duration_s", lo=2.0, hi=60.0, default=12.0),
+        "beta0": np.radians(get_number(t, "figure", "beta0_deg", lo=-20.0, hi=20.0, default=5.0)),
+        "substeps": get_integer(t, "figure", "substeps", lo=1, hi=100, default=10),
         "pwm": pwm_setting(t),
-        "chunk": _integer(t, "figure", "chunk", lo=1, hi=4096, default=192),
-        "jitter_amp": _number(t, "figure", "jitter_bar", lo=0.0, hi=0.5, default=0.04) * BAR,
-        "jitter_flips": _number(t, "figure", "jitter_flips", lo=0.0, hi=200.0, default=60.0),
+        "chunk": get_integer(t, "figure", "chunk", lo=1, hi=4096, default=192),
+        "jitter_amp": get_number(t, "figure", "jitter_bar", lo=0.0, hi=0.5, default=0.04) * BAR,
+        "jitter_flips": get_number(t, "figure", "jitter_flips", lo=0.0, hi=200.0, default=60.0),
         "target": target,
         "tau_p": [v * ms for v in number_list(t, "paper_tau_p_ms", lo=1.0, hi=200.0)],
         "latency": [v * ms for v in number_list(t, "paper_mocap_latency_ms", lo=0.0, hi=5.0)],
@@ -165,8 +166,8 @@ def validate(settings: dict) -> dict:
             (v0 * 1e-3, v1 * 1e-3)
             for v0, v1 in _pairs(t, "aware_bladder_l", (0.01, 0.0), (2.0, 1.0))
         ],
-        "refine_top": _integer(t, "figure", "refine_top", lo=0, hi=64, default=6),
-        "refine_seeds": _integer(t, "figure", "refine_seeds", lo=1, hi=64, default=8),
+        "refine_top": get_integer(t, "figure", "refine_top", lo=0, hi=64, default=6),
+        "refine_seeds": get_integer(t, "figure", "refine_seeds", lo=1, hi=64, default=8),
     }
     load_plant(out["aware_base"])
     return out
@@ -422,8 +423,12 @@ def _cell_text(row: dict) -> str:
     return f"{without} / {one(row['balanced_j'], row['p2p_j'])}\nr={row['linear_radius']:.2f}"
 
 
-def _plot_paper(ax, rows: list[dict], plant: str) -> None:
-    """Part A for one plant: rows (latency, arm delay, computation delay) x columns tau_p."""
+P2P_SCALE = 30.0  # deg, top of the part A colour scale
+
+
+def _plot_paper(ax, rows: list[dict], plant: str):
+    """Part A for one plant: rows (latency, arm delay, computation delay) x columns tau_p;
+    returns the image (for the colour bar)."""
     import matplotlib.pyplot as plt
 
     taus = sorted({r["tau_p"] for r in rows})
@@ -435,9 +440,11 @@ def _plot_paper(ax, rows: list[dict], plant: str) -> None:
             taus.index(r["tau_p"]),
         )
         image[i, j] = r["p2p_0"] if r["balanced_0"] == 1.0 else np.nan
-        ax.text(j, i, _cell_text(r), ha="center", va="center", fontsize=7.5)
+        dark = r["balanced_0"] == 1.0 and r["p2p_0"] > 0.5 * P2P_SCALE
+        ax.text(j, i, _cell_text(r), ha="center", va="center", fontsize=8,
+                color="w" if dark else "k")  # fmt: skip
     cmap = plt.get_cmap("viridis_r").with_extremes(bad="0.85")
-    mesh = ax.imshow(image, cmap=cmap, vmin=0.0, vmax=30.0, aspect="auto")
+    mesh = ax.imshow(image, cmap=cmap, vmin=0.0, vmax=P2P_SCALE, aspect="auto")
     ax.set_xticks(range(len(taus)), [f"{1e3 * t:g}" for t in taus])
     ax.set_yticks(
         range(len(keys)),
@@ -446,8 +453,8 @@ def _plot_paper(ax, rows: list[dict], plant: str) -> None:
     )
     ax.set_xlabel(r"inner-loop $\tau_p$ [ms]")
     ax.set_title(
-        f"paper LQG on {Path(plant).stem}: alpha p2p [deg]\nno jitter / jitter; "
-        "r: linear radius (>1 unstable)",
+        f"paper LQG on {Path(plant).stem}: alpha p2p [deg], no jitter / jitter\n"
+        "(* some seeds fell; r: linear spectral radius, > 1 unstable)",
         fontsize=9,
     )
     return mesh
@@ -481,8 +488,15 @@ def _plot_aware(ax, columns: dict, summary: dict) -> None:
     if best is not None:
         b0, bj = best["refined_alpha_p2p_0_deg"], best["refined_alpha_p2p_j_deg"]
         ax.annotate("best", (b0, bj), (b0 * 1.6, bj * 1.6), arrowprops={"arrowstyle": "->"})
+    from matplotlib.ticker import NullFormatter
+
     ax.set_xscale("log")
     ax.set_yscale("log")
+    for axis, key in ((ax.xaxis, "alpha_p2p_0_deg"), (ax.yaxis, "alpha_p2p_j_deg")):
+        values = columns[key][ok]
+        ticks = [t for t in LOG_TICKS if values.min() / 1.3 <= t <= values.max() * 1.3]
+        axis.set_ticks(ticks, [f"{t:g}" for t in ticks])
+        axis.set_minor_formatter(NullFormatter())
     ax.set_xlabel(r"$\alpha$ p2p without jitter [deg]")
     ax.set_ylabel(r"$\alpha$ p2p with jitter [deg]")
     n_fell = int((~ok).sum())
@@ -510,7 +524,7 @@ def plot(columns: dict, summary: dict, path: Path) -> None:
     fig.colorbar(
         mesh,
         ax=axes[: len(plants)],
-        label="alpha p2p without jitter [deg] (grey: fell)",
+        label="alpha p2p without jitter [deg] (grey: a seed fell)",
         shrink=0.8,
     )
     _plot_aware(axes[-1], columns, summary)

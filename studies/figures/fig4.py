@@ -14,22 +14,19 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.errors import ConfigError
 from runtime.units import BAR
-from studies.figures.fig8 import load_plant, number_list
+from studies.figures.fig8 import flag, load_plant, number_list
 from synthesis import identify as ident
 from synthesis.commands.identify import L_PER_S_BAR, plot_valve, valve_summary
-from synthesis.study import _table
+from synthesis.config import get_table
 
 KEYS = {"params", "noise", "source_bar"}
 
 
 def validate(settings: dict) -> dict:
     """``params`` (plant), ``noise`` (bool), ``source_bar``: source pressures [bar gauge]."""
-    t = _table({"figure": settings}, "figure", KEYS)
-    noise = t.get("noise", True)
-    if not isinstance(noise, bool):
-        raise ConfigError("figure.noise", f"{noise!r} is not true or false")
+    t = get_table({"figure": settings}, "figure", KEYS)
+    noise = flag(t, "noise", True)
     default = list(ident.VALVE_SOURCE_GAUGE / BAR)
     source = number_list(t, "source_bar", lo=0.05, hi=5.0, default=default)
     out = {"params": t.get("params", "reference"), "noise": noise, "source": source}

@@ -16,10 +16,10 @@ import numpy as np
 
 from runtime.errors import ConfigError
 from runtime.units import BAR
-from studies.figures.fig8 import load_plant
+from studies.figures.fig8 import flag, load_plant
 from synthesis import identify as ident
 from synthesis.commands.identify import arm_summary, frf_columns, plot_bode
-from synthesis.study import _integer, _number, _table
+from synthesis.config import get_choice, get_integer, get_number, get_table
 
 KEYS = {
     "params",
@@ -37,22 +37,19 @@ FRICTION = ("reference", "negligible")
 
 def validate(settings: dict) -> dict:
     """Experiment settings (period [s], band [Hz], peak [bar], periods) and the plant."""
-    t = _table({"figure": settings}, "figure", KEYS)
-    friction, noise = t.get("friction", "reference"), t.get("noise", True)
-    if friction not in FRICTION:
-        raise ConfigError("figure.friction", f"{friction!r} is not one of {list(FRICTION)}")
-    if not isinstance(noise, bool):
-        raise ConfigError("figure.noise", f"{noise!r} is not true or false")
+    t = get_table({"figure": settings}, "figure", KEYS)
+    friction = get_choice(t, "figure", "friction", FRICTION, default="reference")
+    noise = flag(t, "noise", True)
     out = {
         "params": t.get("params", "reference"),
         "friction": friction,
         "noise": noise,
-        "period": _number(t, "figure", "period_s", lo=1.0, hi=100.0, default=10.0),
-        "n_average": _integer(t, "figure", "n_average", lo=1, hi=100, default=12),
-        "n_discard": _integer(t, "figure", "n_discard", lo=0, hi=10, default=1),
-        "f_min": _number(t, "figure", "f_min_hz", lo=0.01, hi=50.0, default=0.1),
-        "f_max": _number(t, "figure", "f_max_hz", lo=0.02, hi=50.0, default=4.0),
-        "dp_peak": _number(t, "figure", "dp_peak_bar", lo=0.01, hi=1.0, default=0.3) * BAR,
+        "period": get_number(t, "figure", "period_s", lo=1.0, hi=100.0, default=10.0),
+        "n_average": get_integer(t, "figure", "n_average", lo=1, hi=100, default=12),
+        "n_discard": get_integer(t, "figure", "n_discard", lo=0, hi=10, default=1),
+        "f_min": get_number(t, "figure", "f_min_hz", lo=0.01, hi=50.0, default=0.1),
+        "f_max": get_number(t, "figure", "f_max_hz", lo=0.02, hi=50.0, default=4.0),
+        "dp_peak": get_number(t, "figure", "dp_peak_bar", lo=0.01, hi=1.0, default=0.3) * BAR,
     }
     if out["f_min"] >= out["f_max"]:
         raise ConfigError("figure.f_min_hz", "must be below f_max_hz")

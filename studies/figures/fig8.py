@@ -7,7 +7,7 @@ compensation ``c_bypass`` of eq. (14) when the bypass is on and closed when it i
 The steady error of a step is the mean of p_A - p_des over the last ``settle_s`` of it.
 
 Also holds the settings helpers the other figure studies share (``load_plant``,
-``number_list``, ``pwm_setting``) and the staircase simulation reused by ``bypass_sweep``.
+``number_list``, ``flag``, ``pwm_setting``) and the staircase simulation reused by ``bypass_sweep``.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from runtime.physics.params import PlantParams, load_params
 from runtime.physics.plant import M_SRC, P_A, PWM_MODES, StepConfig, initial_state
 from runtime.units import BAR
 from synthesis.closed_loop import simulate_pressure_schedule
+from synthesis.config import get_choice, get_integer, get_number, get_table
 from synthesis.evaluate import stack
-from synthesis.study import _integer, _number, _table
 
 REPO = Path(__file__).resolve().parents[2]
 L_PER_S_BAR = 1e-3 / BAR  # 1 l/(s*bar) in m^3/(s*Pa)
@@ -56,15 +56,20 @@ def number_list(table: dict, name: str, *, lo: float, hi: float, default=None) -
     values = table.get(name, default)
     if not isinstance(values, list) or not values:
         raise ConfigError(f"figure.{name}", f"{values!r} is not a non-empty list of numbers")
-    return [_number({name: v}, "figure", name, lo=lo, hi=hi) for v in values]
+    return [get_number({name: v}, "figure", name, lo=lo, hi=hi) for v in values]
+
+
+def flag(table: dict, name: str, default: bool) -> bool:
+    """``figure.<name>``: true or false."""
+    value = table.get(name, default)
+    if not isinstance(value, bool):
+        raise ConfigError(f"figure.{name}", f"{value!r} is not true or false")
+    return value
 
 
 def pwm_setting(table: dict) -> str:
     """``figure.pwm``: ``"resolved"`` (default) or ``"averaged"``."""
-    pwm = table.get("pwm", "resolved")
-    if pwm not in PWM_MODES:
-        raise ConfigError("figure.pwm", f"{pwm!r} is not one of {list(PWM_MODES)}")
-    return pwm
+    return get_choice(table, "figure", "pwm", PWM_MODES, default="resolved")
 
 
 def step_config(substeps: int, pwm: str) -> StepConfig:
@@ -74,16 +79,16 @@ def step_config(substeps: int, pwm: str) -> StepConfig:
 
 def validate(settings: dict) -> dict:
     """Check the ``[figure]`` table; returns SI settings (Pa, s, m^3/(s Pa))."""
-    t = _table({"figure": settings}, "figure", KEYS)
+    t = get_table({"figure": settings}, "figure", KEYS)
     out = {
         "params": t.get("params", "reference"),
-        "step": _number(t, "figure", "step_bar", lo=0.01, hi=1.0, default=0.1) * BAR,
-        "top": _number(t, "figure", "top_bar", lo=0.02, hi=2.5, default=1.0) * BAR,
-        "hold_s": _number(t, "figure", "hold_s", lo=0.2, hi=10.0, default=1.0),
-        "settle_s": _number(t, "figure", "settle_s", lo=0.01, hi=5.0, default=0.25),
-        "c_bypass": _number(t, "figure", "c_bypass_lsbar", lo=0.0, hi=2.0, default=0.3)
+        "step": get_number(t, "figure", "step_bar", lo=0.01, hi=1.0, default=0.1) * BAR,
+        "top": get_number(t, "figure", "top_bar", lo=0.02, hi=2.5, default=1.0) * BAR,
+        "hold_s": get_number(t, "figure", "hold_s", lo=0.2, hi=10.0, default=1.0),
+        "settle_s": get_number(t, "figure", "settle_s", lo=0.01, hi=5.0, default=0.25),
+        "c_bypass": get_number(t, "figure", "c_bypass_lsbar", lo=0.0, hi=2.0, default=0.3)
         * L_PER_S_BAR,
-        "substeps": _integer(t, "figure", "substeps", lo=1, hi=100, default=10),
+        "substeps": get_integer(t, "figure", "substeps", lo=1, hi=100, default=10),
         "pwm": pwm_setting(t),
     }
     if out["settle_s"] >= out["hold_s"]:
@@ -123,14 +128,20 @@ def bypass_plant(plant: PlantParams, c_bypass: float) -> PlantParams:
     return plant.replace(**{"bypass.enabled": on, "bypass.C": c_bypass})
 
 
-def simulate_steps(plant: PlantParams, c_values, gauge_des, *, step: StepConfig, seed: int):
+def simulate_steps(
+    plant: PlantParams, c_values, gauge_des, *, step: StepConfig, seed: int, compensation=None
+):
     """p_A (B, n) [Pa abs] and air drawn (B,) [kg] for each throttle c of ``c_values``
     (m^3/(s Pa); 0 = bypass off), both bladders tracking ``gauge_des`` (n,) [Pa gauge].
 
-    The controller compensates the throttle it is given (eq. (14)); one vmapped call.
+    The controller compensates with eq. (14) the throttle it is given, or, where
+    ``compensation`` (B,) is given, with those C_bypass values [m^3/(s Pa)]; one vmapped call.
     """
     plants = [bypass_plant(plant, c) for c in c_values]
-    pressures = stack([default_pressure_params(p) for p in plants])
+    comp = c_values if compensation is None else compensation
+    pressures = stack(
+        [default_pressure_params(p, c_bypass=c) for p, c in zip(plants, comp, strict=True)]
+    )
     target = jnp.asarray(np.repeat((gauge_des + plant.gas.p0)[:, None], 2, axis=1))
     noise = jax.random.normal(jax.random.PRNGKey(seed), (gauge_des.size, 5), dtype=jnp.float64)
     s0 = initial_state(plant, step, xp=jnp)

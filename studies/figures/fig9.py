@@ -21,9 +21,10 @@ import numpy as np
 from runtime.errors import ConfigError
 from runtime.units import BAR
 from studies.figures.fig8 import REPO, load_plant
+from synthesis.config import get_integer, get_table
 from synthesis.evaluate import evaluate_candidate, run_set
 from synthesis.metrics import FALL_ANGLE
-from synthesis.study import _integer, _table, load_study
+from synthesis.study import load_study
 
 KEYS = {"study", "candidates", "seeds", "params"}
 DEFAULT_CANDIDATES = ["paper-lqg", "paper-lqg-jitter", "aware-lqg", "aware-lqg-jitter"]
@@ -56,7 +57,7 @@ def _plant_list(value) -> list[str]:
 def validate(settings: dict) -> dict:
     """``study`` (path), ``candidates`` (names in it), ``seeds``, ``params`` (one plant or
     a list: "study" keeps the study's plant, else "reference" or a plant TOML)."""
-    t = _table({"figure": settings}, "figure", KEYS)
+    t = get_table({"figure": settings}, "figure", KEYS)
     path = _study_path(t.get("study", "studies/paper.toml"))
     try:
         study = load_study(path)
@@ -71,7 +72,7 @@ def validate(settings: dict) -> dict:
     return {
         "study": str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path),
         "candidates": names,
-        "seeds": _integer(t, "figure", "seeds", lo=1, hi=64, default=4),
+        "seeds": get_integer(t, "figure", "seeds", lo=1, hi=64, default=4),
         "params": _plant_list(t.get("params", "study")),
     }
 

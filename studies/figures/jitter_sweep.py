@@ -26,16 +26,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from runtime.control.pressure import PressureLoopParams, default_pressure_params
-from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import initial_state
 from runtime.units import BAR
 from studies.figures.fig8 import load_plant, number_list, pwm_setting, step_config
 from synthesis.candidates import outer_design
 from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, standard_noise
+from synthesis.config import get_choice, get_integer, get_number, get_table
 from synthesis.evaluate import stack
 from synthesis.metrics import MetricWindows, run_metrics
-from synthesis.study import DESIGNS, Candidate, _integer, _number, _table
+from synthesis.study import DESIGNS, Candidate
 
 KEYS = {
     "params",
@@ -49,6 +49,7 @@ KEYS = {
     "pwm",
     "chunk",
 }
+LOG_TICKS = (0.5, 1, 1.5, 2, 3, 5, 8, 10, 20, 30, 50, 100)  # deg, labelled log-scale ticks
 QUICK_CHUNK = 18  # runs per call in --quick mode (calibration's quick mode uses it too, so
 # the two share one compilation of the aware-LQG batch within a process)
 QUICK_DURATION = 8.0  # s, run length in --quick mode (same reason)
@@ -158,22 +159,20 @@ def design_law(design: str):
 
 def validate(settings: dict) -> dict:
     """Grid (jitter_bar [bar], jitter_flips [1/s]), seeds, run settings; SI settings out."""
-    t = _table({"figure": settings}, "figure", KEYS)
-    design = t.get("design", "lqg-aware")
-    if design not in DESIGNS:
-        raise ConfigError("figure.design", f"{design!r} is not one of {list(DESIGNS)}")
+    t = get_table({"figure": settings}, "figure", KEYS)
+    design = get_choice(t, "figure", "design", DESIGNS, default="lqg-aware")
     amps = number_list(t, "jitter_bar", lo=0.0, hi=0.5)
     out = {
         "params": t.get("params", "reference"),
         "design": design,
         "jitter_amp": [a * BAR for a in amps],
         "jitter_flips": number_list(t, "jitter_flips", lo=0.0, hi=200.0),
-        "seeds": _integer(t, "figure", "seeds", lo=1, hi=64, default=8),
-        "duration": _number(t, "figure", "duration_s", lo=2.0, hi=60.0, default=12.0),
-        "beta0": np.radians(_number(t, "figure", "beta0_deg", lo=-20.0, hi=20.0, default=5.0)),
-        "substeps": _integer(t, "figure", "substeps", lo=1, hi=100, default=10),
+        "seeds": get_integer(t, "figure", "seeds", lo=1, hi=64, default=8),
+        "duration": get_number(t, "figure", "duration_s", lo=2.0, hi=60.0, default=12.0),
+        "beta0": np.radians(get_number(t, "figure", "beta0_deg", lo=-20.0, hi=20.0, default=5.0)),
+        "substeps": get_integer(t, "figure", "substeps", lo=1, hi=100, default=10),
         "pwm": pwm_setting(t),
-        "chunk": _integer(t, "figure", "chunk", lo=1, hi=4096, default=240),
+        "chunk": get_integer(t, "figure", "chunk", lo=1, hi=4096, default=240),
     }
     load_plant(out["params"])
     return out
@@ -249,7 +248,7 @@ def compute(settings: dict, *, seed: int):
         "steady_window_s": [settings["duration"] / 2, settings["duration"]],
         "timing": timing_summary(times, len(runs), chunk)
         | {"sweep_wall_s": time.perf_counter() - t0},
-        "no_jitter": _row(columns, lambda a, f: a == 0.0),
+        "no_jitter": _row(columns, lambda a, f: a == 0.0)[:1],
         "paper_jitter": _row(columns, lambda a, f: abs(a - 0.04) < 1e-9 and f == 60.0),
         "smallest_p2p": _row(columns, _best(columns)),
     }
@@ -293,41 +292,57 @@ def _edges(values):
     return np.concatenate([[2 * values[0] - mid[0]], mid, [2 * values[-1] - mid[-1]]])
 
 
+def _mark_falls(ax, columns) -> None:
+    """Write the balanced fraction into every cell where a run fell (red)."""
+    amps, flips, bal = _grid(columns, "balanced_rate")
+    for i, j in zip(*np.nonzero(bal < 1.0), strict=True):
+        ax.text(
+            flips[j], amps[i], f"{bal[i, j]:.0%}", ha="center", va="center", fontsize=7, color="red"
+        )
+
+
 def plot(columns: dict, summary: dict, path: Path) -> None:
-    """Heatmaps of the alpha limit cycle and the air used; fallen cells hatched, paper x."""
+    """Heatmaps of the alpha limit cycle (log colour scale) and the air used; the balanced
+    fraction is written into cells where a run fell; the paper's jitter is marked."""
     import matplotlib.pyplot as plt
+    from matplotlib.colors import LogNorm
 
     import synthesis.plots  # noqa: F401  (Agg backend)
 
     fig, axes = plt.subplots(1, 2, figsize=(14, 5.8), constrained_layout=True)
+    p2p = columns["alpha_p2p_deg"][np.isfinite(columns["alpha_p2p_deg"])]
     panels = (
-        ("alpha_p2p_deg", r"$\alpha$ limit cycle p2p [deg]", "viridis"),
-        ("air_g", f"air drawn in {summary['duration_s']:g} s [g]", "magma"),
+        (
+            "alpha_p2p_deg",
+            r"$\alpha$ limit cycle p2p [deg] (log scale)",
+            "viridis",
+            LogNorm(vmin=p2p.min(), vmax=p2p.max()) if p2p.size else None,
+        ),
+        ("air_g", f"air drawn in {summary['duration_s']:g} s [g]", "magma", None),
     )
-    for ax, (key, label, cmap) in zip(axes, panels, strict=True):
+    for ax, (key, label, cmap, norm) in zip(axes, panels, strict=True):
         amps, flips, image = _grid(columns, key)
-        mesh = ax.pcolormesh(_edges(flips), _edges(amps), image, cmap=cmap, shading="flat")
-        fig.colorbar(mesh, ax=ax, label=label)
-        _, _, bal = _grid(columns, "balanced_rate")
-        for i, j in zip(*np.nonzero(bal < 1.0), strict=True):
-            ax.text(
-                flips[j],
-                amps[i],
-                f"{bal[i, j]:.0%}",
-                ha="center",
-                va="center",
-                fontsize=7,
-                color="red",
-            )
-        ax.plot([60.0], [0.04], "wx", ms=10, mew=2.5, label="paper: 0.04 bar, 60/s")
+        mesh = ax.pcolormesh(
+            _edges(flips), _edges(amps), image, cmap=cmap, norm=norm, shading="flat"
+        )
+        bar = fig.colorbar(mesh, ax=ax, label=label)
+        if norm is not None:
+            ticks = [t for t in LOG_TICKS if norm.vmin <= t <= norm.vmax]
+            bar.set_ticks(ticks, labels=[f"{t:g}" for t in ticks])
+            bar.ax.minorticks_off()
+        _mark_falls(ax, columns)
+        paper = summary["paper_jitter"]
+        text = f" ({paper[0][key]:.2g})" if paper else ""
+        ax.plot([60.0], [0.04], "wx", ms=10, mew=2.5, label=f"paper: 0.04 bar, 60/s{text}")
         ax.set_xlabel("jitter sign flips per second [1/s] (sampled at 200 Hz)")
         ax.set_ylabel("jitter amplitude [bar]")
         ax.legend(loc="upper right", fontsize=8, facecolor="0.8")
     axes[0].set_title(
         f"{summary['design']}, {summary['seeds']} seeds per cell, window "
-        f"{summary['steady_window_s'][0]:g}-{summary['steady_window_s'][1]:g} s "
-        "(red: balanced fraction < 1)"
+        f"{summary['steady_window_s'][0]:g}-{summary['steady_window_s'][1]:g} s; "
+        f"no jitter: {summary['no_jitter'][0]['alpha_p2p_deg']:.2g} deg",
+        fontsize=10,
     )
-    axes[1].set_title(f"plant: {summary['params']}")
+    axes[1].set_title(f"plant: {summary['params']}", fontsize=10)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -4,10 +4,12 @@ The states come from a closed loop: the paper's LTI model (eq. (7), zero-order h
 50 Hz) driven by the runtime MPC itself, warm-started as at runtime, with process noise
 and random pushes on the arm and the pendulum (as the manual disturbances of paper
 Sec. V-B, Fig. 9) large enough to activate the rate and alpha constraints; a run whose
-pendulum leaves +-90 deg, or whose arm reaches the end stops, restarts from rest. Each solve is timed around
-``MpcSolver.solve`` (Python overhead included). On an evenly spaced subset of the same
-states a parameterised cvxpy Problem is re-solved with CLARABEL (timed, default
-tolerances), and a tight CLARABEL solve gives the reference input for the error.
+pendulum leaves +-90 deg, or whose arm reaches its end stops, restarts from rest. Each
+solve is timed around ``MpcSolver.solve`` (Python overhead included), with the runtime's
+default settings (its 2 ms time limit included: a solve cut by it counts as a failure,
+the runtime's fallback to LQG). On an evenly spaced subset of the same states a
+parameterised cvxpy Problem is re-solved with CLARABEL (timed, default tolerances), and a
+tight CLARABEL solve gives the reference input for the error (over the ok solves).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 
 from runtime.cliutil import add_json_flag, print_json
 from runtime.control.mpc import MpcParams, MpcSolver, OsqpSettings
+from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
 from synthesis.linearize import PAPER_A, PAPER_B
 from synthesis.mpc import CvxpyMpc, design_mpc, input_bounds, mpc_model
@@ -142,6 +145,7 @@ def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
         "osqp_p50_us": float(np.percentile(micro, 50)),
         "osqp_p99_us": float(np.percentile(micro, 99)),
         "osqp_max_us": float(micro.max()),
+        "osqp_p99_quiet_us": float(np.percentile(micro[loop.ok & ~loop.active], 99)),
         "osqp_iterations_p50": float(np.percentile(loop.iterations, 50)),
         "osqp_iterations_p99": float(np.percentile(loop.iterations, 99)),
         "osqp_failures": int(np.sum(~loop.ok)),
@@ -166,6 +170,7 @@ def _table(summary: dict) -> str:
         ("OSQP p50 per solve", f"{summary['osqp_p50_us']:.1f} us", ""),
         ("OSQP p99 per solve", f"{summary['osqp_p99_us']:.1f} us", "<= 100 us", met["osqp_p99_us"]),
         ("OSQP max per solve", f"{summary['osqp_max_us']:.1f} us", ""),
+        ("OSQP p99, no active constraint", f"{summary['osqp_p99_quiet_us']:.1f} us", ""),
         (
             "OSQP iterations p50 / p99",
             f"{summary['osqp_iterations_p50']:.0f} / {summary['osqp_iterations_p99']:.0f}",
@@ -198,6 +203,12 @@ def _table(summary: dict) -> str:
 
 
 def run(args) -> int:
+    if args.solves < 1:
+        raise ConfigError("solves", f"must be >= 1, got {args.solves}")
+    if not 1 <= args.cvxpy_solves <= args.solves:
+        raise ConfigError(
+            "cvxpy-solves", f"must lie in [1, --solves = {args.solves}], got {args.cvxpy_solves}"
+        )
     summary = run_benchmark(solves=args.solves, cvxpy_solves=args.cvxpy_solves, seed=args.seed)
     if args.json:
         print_json(summary)
