@@ -25,12 +25,13 @@ from typing import Any
 import numpy as np
 
 from runtime.control.lqg import LqgParams, LqgState, lqg_init, lqg_update, validate_lqg_params
+from runtime.control.mpc import MpcParams, OsqpSettings
 from runtime.control.pressure import PressureLoopParams
 from runtime.errors import ArtifactError, ConfigError
 from runtime.physics.params import BladderParams, GasParams, ValveParams
 
 SCHEMA_VERSION = 1
-KINDS = ("lqg",)
+KINDS = ("lqg", "mpc")  # mpc: the MPC on the LQG estimate, LQG as its fallback
 LQG_FIELDS = ("A_d", "B_d", "C", "K", "L", "u_max", "y_scale", "u_scale")
 NESTED = {"gas": GasParams, "valve": ValveParams, "bladder": BladderParams}
 # admissible ranges of the scalar pressure-loop settings (SI units)
@@ -61,13 +62,15 @@ class Controller:
     """A validated controller, ready for the runtime loop.
 
     Attributes:
-        name: design name; kind: law family (``"lqg"``).
+        name: design name; kind: ``"lqg"``, or ``"mpc"`` (MPC on the LQG's estimate, with
+            the LQG's own input as the fallback when a solve fails or overruns).
         law: parameters of the outer law (normalised units, see runtime.control.lqg).
         pressure: the 200 Hz inner loop settings.
         inner_hz, outer_hz: loop rates [Hz]; compute_delay_ticks: inner ticks between an
             outer measurement and the application of its input.
         limits: supervisor limits in SI (e.g. ``p_trip`` [Pa], ``alpha_max`` [rad]).
         meta: provenance (plant digest, study, source commit) and evaluation metrics.
+        mpc, osqp: the MPC problem and OSQP settings (kind ``"mpc"`` only).
     """
 
     name: str
@@ -79,6 +82,8 @@ class Controller:
     compute_delay_ticks: int
     limits: dict[str, float]
     meta: dict[str, Any]
+    mpc: MpcParams | None = None
+    osqp: OsqpSettings | None = None
 
     @property
     def outer_every(self) -> int:
@@ -123,6 +128,8 @@ def save(
     compute_delay_ticks: int,
     meta: dict[str, Any],
     known_y: np.ndarray,
+    mpc: MpcParams | None = None,
+    osqp: OsqpSettings | None = None,
 ) -> Path:
     """Write an artifact atomically (a failure leaves no partial directory).
 
@@ -132,7 +139,7 @@ def save(
     directory = Path(directory)
     doc = {
         "schema_version": SCHEMA_VERSION,
-        "kind": "lqg",
+        "kind": "lqg" if mpc is None else "mpc",
         "name": name,
         "rates": {"inner_hz": float(pressure.rate), "outer_hz": float(1.0 / law.dt)},
         "timing": {"compute_delay_ticks": int(compute_delay_ticks)},
@@ -144,7 +151,11 @@ def save(
         "pressure_loop": _pressure_to_json(pressure),
         "meta": meta,
     }
+    if mpc is not None:
+        doc["osqp"] = (osqp or OsqpSettings()).to_dict()
     arrays = {f: np.asarray(getattr(law, f), dtype=float) for f in LQG_FIELDS}
+    if mpc is not None:
+        arrays.update({f"mpc_{k}": v for k, v in mpc.to_arrays().items()})
     arrays["known_y"] = np.asarray(known_y, dtype=float)
     arrays["known_u"] = known_answer(law, arrays["known_y"])
     directory.parent.mkdir(parents=True, exist_ok=True)
@@ -218,9 +229,24 @@ def _load_arrays(path: Path) -> dict[str, np.ndarray]:
     for key in (*LQG_FIELDS, "known_y", "known_u"):
         if key not in arrays:
             raise ArtifactError(f"controller.npz:{key}", "missing array")
-        if not np.all(np.isfinite(arrays[key])):
+    for key, value in arrays.items():
+        if not np.all(np.isfinite(value)):
             raise ArtifactError(f"controller.npz:{key}", "contains NaN or Inf")
     return arrays
+
+
+def _load_mpc(doc: dict, path: Path, law: LqgParams) -> tuple[MpcParams, OsqpSettings]:
+    """The MPC problem (from ``mpc_*`` arrays, integers kept) and its OSQP settings."""
+    with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
+        raw = {k[4:]: np.asarray(data[k]) for k in data.files if k.startswith("mpc_")}
+    try:
+        mpc = MpcParams.from_arrays(raw)
+        settings = OsqpSettings.from_dict(_get(doc, "osqp", dict))
+    except ConfigError as exc:
+        raise ArtifactError(exc.key, str(exc)) from None
+    if mpc.A_d.shape != law.A_d.shape or not np.allclose(mpc.A_d, law.A_d, rtol=1e-12, atol=0):
+        raise ArtifactError("controller.npz:mpc_A_d", "the MPC model differs from the estimator's")
+    return mpc, settings
 
 
 def load(directory: str | Path) -> Controller:
@@ -284,6 +310,7 @@ def load(directory: str | Path) -> Controller:
     meta = doc.get("meta", {})
     if not isinstance(meta, dict):
         raise ArtifactError("meta", "must be an object")
+    mpc, osqp_settings = _load_mpc(doc, npz_path, law) if kind == "mpc" else (None, None)
     return Controller(
         name=_get(doc, "name", str),
         kind=kind,
@@ -294,4 +321,6 @@ def load(directory: str | Path) -> Controller:
         compute_delay_ticks=delay,
         limits=limits,
         meta=meta,
+        mpc=mpc,
+        osqp=osqp_settings,
     )

@@ -1,10 +1,11 @@
-"""``deploy bench ARTIFACT``: a real-time run of the loop, its timing figures.
+"""``deploy bench ARTIFACT [ARTIFACT ...]``: real-time runs of the loop, their timing figures.
 
-A 10 s run at 200 Hz against the in-process simulated plant (2 sub-steps per tick), paced
-to absolute deadlines. Reported: tick lateness (start minus deadline) p50 / p99 / max, and
-the per-tick compute time of the supervisor and controllers (the simulated plant's own
-step excluded) p99 on outer-loop (LQG) ticks and on inner-only ticks. Targets: lateness
-p99 <= 50 us, compute p99 <= 200 us on LQG ticks.
+For each artifact a 10 s run at 200 Hz against the in-process simulated plant (2 sub-steps
+per tick), paced to absolute deadlines. Reported: tick lateness (start minus deadline)
+p50 / p99 / max, and the per-tick compute time of the supervisor and controllers (the
+simulated plant's own step excluded) p99 on outer-loop ticks (LQG or MPC, by the
+artifact's kind) and on inner-only ticks. Targets: lateness p99 <= 50 us, compute p99 <=
+200 us on LQG ticks and <= 1 ms on MPC ticks. Give an LQG and an MPC artifact to get both.
 """
 
 from __future__ import annotations
@@ -13,40 +14,50 @@ import argparse
 import math
 from pathlib import Path
 
+import numpy as np
+
 from runtime.cliutil import add_json_flag, print_json, run_main
 
 
-def _run(args) -> int:
+def _bench_one(path: Path, *, duration: float, seed: int) -> dict:
     from runtime import artifact
     from runtime.loop import SimPlant, noise_rows, realtime_priority, run
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
 
-    controller = artifact.load(args.artifact)
+    controller = artifact.load(path)
     plant = reference_params()
     step = StepConfig(substeps=2, history=6, pwm="averaged")
-    n = int(round(args.duration * controller.inner_hz))
-    sim = SimPlant(plant, step, noise_rows(args.seed, n), beta0=math.radians(5.0))
+    n = int(round(duration * controller.inner_hz))
+    sim = SimPlant(plant, step, noise_rows(seed, n), beta0=math.radians(5.0))
     with realtime_priority() as spin:
         _, s = run(controller, sim, n_ticks=n, realtime=True, p0=plant.gas.p0, spin=spin)
+    return {"kind": controller.kind, **s}
+
+
+def _run(args) -> int:
+    runs = [_bench_one(p, duration=args.duration, seed=args.seed) for p in args.artifacts]
+    by_kind = {r["kind"]: r for r in runs}
+    lateness = np.concatenate([[r["lateness_p99_us"]] for r in runs])
     summary = {
-        "ticks": s["ticks"],
-        "late_ticks_over_0_5ms": s["late_ticks"],
-        "lateness_p50_us": s["lateness_p50_us"],
-        "lateness_p99_us": s["lateness_p99_us"],
-        "lateness_max_us": s["lateness_max_us"],
-        "compute_p99_us_lqg": s["compute_p99_us_outer_ticks"],
-        "compute_p99_us_inner": s["compute_p99_us_inner_ticks"],
-        "compute_p99_us_mpc": None,  # no MPC artifact kind yet (see README)
-        "max_consecutive_outer_overruns": s["max_consecutive_outer_overruns"],
-        "balanced": s["balanced"],
+        "ticks": sum(r["ticks"] for r in runs),
+        "late_ticks_over_0_5ms": sum(r["late_ticks"] for r in runs),
+        "lateness_p50_us": max(r["lateness_p50_us"] for r in runs),
+        "lateness_p99_us": float(np.max(lateness)),
+        "lateness_max_us": max(r["lateness_max_us"] for r in runs),
+        "compute_p99_us_lqg": by_kind.get("lqg", {}).get("compute_p99_us_outer_ticks"),
+        "compute_p99_us_mpc": by_kind.get("mpc", {}).get("compute_p99_us_outer_ticks"),
+        "compute_p99_us_inner": max(r["compute_p99_us_inner_ticks"] for r in runs),
+        "mpc_fallbacks": by_kind.get("mpc", {}).get("mpc_fallbacks"),
+        "max_consecutive_outer_overruns": max(r["max_consecutive_outer_overruns"] for r in runs),
+        "balanced": all(r["balanced"] for r in runs),
     }
     if args.json:
         print_json(summary)
     else:
         for key, value in summary.items():
             print(f"{key:32s} {value}")
-        print("targets: lateness p99 <= 50 us, compute p99 <= 200 us (LQG ticks)")
+        print("targets: lateness p99 <= 50 us; compute p99 <= 200 us (LQG), <= 1 ms (MPC ticks)")
     return 0
 
 
@@ -56,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("artifact", type=Path, help="controller artifact directory")
+    p.add_argument("artifacts", type=Path, nargs="+", help="controller artifact directories")
     p.add_argument("--duration", type=float, default=10.0, help="run time [s]")
     p.add_argument("--seed", type=int, default=0)
     add_json_flag(p)

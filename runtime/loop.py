@@ -27,7 +27,8 @@ import numpy as np
 
 from runtime import supervisor as sv
 from runtime.artifact import Controller
-from runtime.control.lqg import lqg_init, lqg_update
+from runtime.control.lqg import LqgState, lqg_estimate, lqg_init, lqg_update
+from runtime.control.mpc import MpcSolver
 from runtime.control.pressure import pressure_init, pressure_update
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
@@ -226,6 +227,8 @@ def run(
         controller.pressure, np.array([first.p_src, first.p_a, first.p_b]), first.alpha, xp=np
     )
     ocs = lqg_init(law, xp=np)
+    solver = None if controller.mpc is None else MpcSolver(controller.mpc, settings=controller.osqp)
+    mpc_fallbacks = 0
     u_old = u_new = 0.0
     prev_duty = (0.0, 0.0, 0.0, 0.0)
     names = (
@@ -286,8 +289,14 @@ def run(
             else:
                 overrun_streak = 0
             y_phys = np.array([s.alpha, s.beta, pls.p_filt[0] - pls.p_filt[1]])
-            ocs, u_k = lqg_update(law, ocs, y_phys[: law.C.shape[0]] / law.y_scale, xp=np)
-            u_old, u_new = u_new, float(u_k[0])
+            y = y_phys[: law.C.shape[0]] / law.y_scale
+            if solver is None:
+                ocs, u_k = lqg_update(law, ocs, y, xp=np)
+                u_k = float(u_k[0])
+            else:
+                ocs, u_k, ok = _mpc_step(law, solver, ocs, y)
+                mpc_fallbacks += not ok
+            u_old, u_new = u_new, u_k
         u = u_old if k % every < delay else u_new
         pls, out = pressure_update(
             controller.pressure, pls, np.array([s.p_src, s.p_a, s.p_b]), s.alpha, u, xp=np
@@ -362,7 +371,20 @@ def run(
             "max_consecutive_outer_overruns": max_outer_miss_streak,
         }
     )
+    if solver is not None:
+        summary["mpc_solves"] = (n_ticks + every - 1) // every
+        summary["mpc_fallbacks"] = mpc_fallbacks
     return cols, summary
+
+
+def _mpc_step(law, solver: MpcSolver, state: LqgState, y):
+    """MPC on the LQG's current estimate; the LQG's own input when the solve fails or runs
+    out of its time budget. Returns (state, u, ok)."""
+    x_hat = lqg_estimate(law, state, y, xp=np)
+    u_mpc, ok, _ = solver.solve(x_hat, float(state.u_prev[0]))
+    u_lqg = float(np.clip(-(x_hat @ law.K.T)[0], -law.u_max[0], law.u_max[0]))
+    u = u_mpc if ok else u_lqg
+    return LqgState(x_hat=x_hat, u_prev=np.array([u])), u, ok
 
 
 def summarize(cols: dict[str, np.ndarray], *, late_ticks: int, n_ticks: int, every: int) -> dict:

@@ -21,7 +21,8 @@ from runtime.control.pressure import PressureLoopParams
 from runtime.loop import RunOptions, noise_rows, run_simulated
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import BETA, StepConfig, initial_state
-from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop
+from synthesis.closed_loop import LoopConfig, lqg_outer, mpc_outer, simulate_closed_loop
+from synthesis.mpc import jax_qp
 
 EQUIVALENCE_TOL = 1e-6  # rad, max |beta_jax - beta_numpy| over the replay
 
@@ -70,7 +71,12 @@ def replay(
             plant, controller.pressure, o, s0, jnp.asarray(noise), kicks, config
         )
     )
-    beta_jax = np.asarray(sim(lqg_outer(controller.law)).x)[:, BETA]
+    outer = (
+        lqg_outer(controller.law)
+        if controller.mpc is None
+        else mpc_outer(controller.law, jax_qp(controller.mpc))
+    )
+    beta_jax = np.asarray(sim(outer).x)[:, BETA]
     cols, summary = run_simulated(controller, plant, step, noise, options=options)
     beta_np = cols["beta_true"]
     return Replay(beta_jax, beta_np, float(np.max(np.abs(beta_jax - beta_np))), summary)
@@ -88,11 +94,17 @@ def emit(
     seed: int,
     options: RunOptions,
     metrics: dict,
+    mpc=None,
 ) -> tuple[artifact.Controller, Replay]:
     """Write ``out`` (artifact directory) and check the two-engine replay; returns both.
 
+    For an LQG law both engines do the same arithmetic and must agree within
+    EQUIVALENCE_TOL. With ``mpc`` (runtime.control.mpc.MpcParams) the runtime solves the QP
+    with OSQP (eps 1e-5, time limit) and jax with its interior-point solver, so their inputs
+    differ by up to ~1e-5 of u_max; the replay's difference is reported, not gated.
+
     Raises:
-        RuntimeError: the replay does not match within EQUIVALENCE_TOL (``out`` removed).
+        RuntimeError: an LQG replay does not match within EQUIVALENCE_TOL (``out`` removed).
     """
     rng = np.random.default_rng(seed)
     known_y = 0.01 * rng.standard_normal((20, law.C.shape[0]))
@@ -122,10 +134,11 @@ def emit(
         compute_delay_ticks=compute_delay_ticks,
         meta=meta,
         known_y=known_y,
+        mpc=mpc,
     )
     controller = artifact.load(out)
     result = replay(controller, plant, step, seed=seed, options=options)
-    if not result.max_abs_dbeta <= EQUIVALENCE_TOL:
+    if mpc is None and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
         import shutil
 
         shutil.rmtree(out, ignore_errors=True)

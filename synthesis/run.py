@@ -167,8 +167,11 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         f"{len(sets['heldout'].labels)} held-out runs each, {study.duration:g} s, {study.pwm} PWM, "
         f"{study.substeps} sub-steps per tick.",
         f"Chosen: {chosen or 'none (no candidate met the requirements)'}."
-        + (f" (Ranked first: {best}, an MPC; the runtime artifact holds LQG laws only.)"
-           if best is not None and best != chosen else ""),
+        + (
+            f" (Ranked first: {best}, an MPC; the runtime artifact holds LQG laws only.)"
+            if best is not None and best != chosen
+            else ""
+        ),
         f"Against the paper's controller ({bar['baseline']}): {bar['verdict']}.",
         f"Total time {timings['total_s']:.1f} s (evaluation {timings['evaluation_s']:.1f} s; "
         "first call per law shape, compilation included: "

@@ -185,3 +185,36 @@ def test_deploy_lockstep_json_summary(emitted, capsys):
 def test_deploy_refuses_a_missing_or_bad_artifact(tmp_path, capsys):
     assert deploy_main([str(tmp_path / "nothing"), "--lockstep"]) == 2
     assert "not an artifact" in capsys.readouterr().err
+
+
+def test_mpc_artifact_round_trip_and_deploy(tmp_path, capsys):
+    """An MPC artifact (MPC on the aware LQG's estimate, LQG fallback): emitted after the
+    two-engine replay, loaded, deployed in lockstep; a tampered terminal weight is refused."""
+    from synthesis.candidates import mpc_params, outer_design, pressure_loop
+    from synthesis.study import Candidate
+
+    cand = Candidate(name="mpc", design="mpc", jitter_amp=4000.0)
+    law = outer_design(cand).law
+    out = tmp_path / "mpc"
+    _, replay = emit(
+        out, name="mpc", law=law, pressure=pressure_loop(cand, PLANT), plant=PLANT, step=STEP,
+        compute_delay_ticks=1, seed=0, options=RunOptions(duration=1.0), metrics={},
+        mpc=mpc_params(cand, PLANT, law),
+    )  # fmt: skip
+    controller = artifact.load(out)
+    assert controller.kind == "mpc" and controller.mpc.horizon == 25
+    print(f"MPC replay max |dbeta| = {replay.max_abs_dbeta:.2e} rad")
+    capsys.readouterr()
+    assert (
+        deploy_main([str(out), "--lockstep", "--duration", "1", "--json", "--substeps", "5"]) == 0
+    )
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["mpc_solves"] == 50 and summary["balanced"]
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    with np.load(bad / "controller.npz") as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["mpc_P"] = arrays["mpc_P"] * 1.1
+    np.savez(bad / "controller.npz", **arrays)
+    with pytest.raises(ArtifactError, match="mpc"):
+        artifact.load(bad)

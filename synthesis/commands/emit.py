@@ -7,7 +7,7 @@ from pathlib import Path
 
 from runtime.cliutil import add_json_flag, print_json
 
-EMITTABLE = ("lqg-paper", "lqg-aware")
+EMITTABLE = ("lqg-paper", "lqg-aware", "mpc")
 
 
 def add_parser(sub) -> None:
@@ -31,13 +31,13 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from runtime.control.pressure import default_pressure_params
     from runtime.errors import ConfigError
     from runtime.loop import RunOptions
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
     from synthesis.emit import emit
-    from synthesis.lqg import design
+    from synthesis.candidates import mpc_params, outer_design, pressure_loop
+    from synthesis.study import Candidate
 
     if not (math.isfinite(args.duration) and 0 < args.duration <= 60):
         raise ConfigError("--duration", f"{args.duration!r} s is not in (0, 60]")
@@ -46,9 +46,12 @@ def run(args) -> int:
     if not 1 <= args.substeps <= 100:
         raise ConfigError("--substeps", f"{args.substeps!r} is not in [1, 100]")
     plant = reference_params()
-    options = {"delay": 0.016} if args.controller == "lqg-aware" else {}
-    law = design(args.controller, u_max=3.0, **options).law
-    pressure = default_pressure_params(plant, jitter_amp=args.jitter_bar * 1e5)
+    candidate = Candidate(
+        name=args.controller, design=args.controller, jitter_amp=args.jitter_bar * 1e5
+    )
+    law = outer_design(candidate).law
+    mpc = mpc_params(candidate, plant, law) if candidate.design == "mpc" else None
+    pressure = pressure_loop(candidate, plant)
     step = StepConfig(
         substeps=args.substeps, history=int(math.ceil(0.01 * 200 * args.substeps)) + 2
     )
@@ -63,6 +66,7 @@ def run(args) -> int:
         seed=args.seed,
         options=RunOptions(duration=args.duration),
         metrics={},
+        mpc=mpc,
     )
     summary = {
         "artifact": str(args.out),
