@@ -10,8 +10,8 @@ import pytest
 from runtime.control.pressure import default_pressure_params
 from runtime.physics.params import reference_params
 from runtime.physics.plant import ALPHA, BETA, StepConfig, initial_state
-from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, standard_noise
 from synthesis.candidates import outer_controller
+from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, standard_noise
 from synthesis.lqg import design
 from synthesis.study import Candidate
 

@@ -35,8 +35,8 @@ def run(args) -> int:
     from runtime.loop import RunOptions
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
-    from synthesis.emit import emit
     from synthesis.candidates import mpc_params, outer_design, pressure_loop
+    from synthesis.emit import emit
     from synthesis.study import Candidate
 
     if not (math.isfinite(args.duration) and 0 < args.duration <= 60):
