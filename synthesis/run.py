@@ -53,6 +53,8 @@ def _metrics_table(results: dict[str, dict[str, dict[str, np.ndarray]]], labels,
     cols: dict[str, list] = {"candidate": [], "group": [], "set": [], "seed": [], "plant": []}
     cols.update({m: [] for m in (*METRICS, "status")})
     for which, per_candidate in results.items():
+        if not per_candidate:
+            continue
         for name, metrics in per_candidate.items():
             for i, (seed, plant) in enumerate(labels[which]):
                 cols["candidate"].append(name)
@@ -116,11 +118,12 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
             timings["tuning_cost_first_last"] = [history[0], history[-1]]
         results: dict[str, dict[str, dict[str, np.ndarray]]] = {"train": {}, "heldout": {}}
         traces: dict[str, dict[str, np.ndarray]] = {}
-        task = progress.add_task("evaluating", total=2 * len(candidates))
+        task = progress.add_task("evaluating", total=(1 if study.quick else 2) * len(candidates))
         first_call: dict[str, float] = {}
         t0 = time.perf_counter()
+        which_sets = ("heldout",) if study.quick else ("train", "heldout")
         for c in candidates:
-            for which in ("train", "heldout"):
+            for which in which_sets:
                 t1 = time.perf_counter()
                 evaluation = evaluate_candidate(study, c, sets[which])
                 results[which][c.name] = evaluation.metrics
@@ -136,7 +139,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
     emittable = [x.name for x in ranked if x.qualified and designs[x.name] in EMITTABLE]
     chosen = emittable[0] if emittable else None
     best = next((x.name for x in ranked if x.qualified), None)
-    labels = {w: s.labels for w, s in sets.items()}
+    labels = {w: s.labels for w, s in sets.items() if results[w]}
     write_parquet(_metrics_table(results, labels, groups), out / "metrics.parquet")
     t0 = time.perf_counter()
     figures = _figures(study, candidates, ranked, chosen, out, traces)

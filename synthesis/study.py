@@ -121,6 +121,7 @@ class Study:
     tuning: Tuning
     selection: Selection
     source: Path = field(default=Path("."))
+    quick: bool = False  # --quick: held-out runs only, no tuning
 
 
 CANDIDATE_KEYS = {
@@ -379,8 +380,8 @@ def _bad_pwm(st: dict):
 
 
 def shrink(study: Study) -> Study:
-    """The ``--quick`` study: 2 + 2 seeds, no draws, every 3rd sweep point, no tuning (its
-    compilation alone takes most of a minute)."""
+    """The ``--quick`` study: 2 held-out seeds, no draws, every 3rd sweep point, no train
+    runs and no tuning (its compilation alone takes most of a minute)."""
     import dataclasses
 
     sc = dataclasses.replace(
@@ -388,7 +389,9 @@ def shrink(study: Study) -> Study:
     )
     keep = [c for i, c in enumerate(study.candidates) if c.group == "candidate" or i % 3 == 0]
     tuning = dataclasses.replace(study.tuning, enabled=False)
-    return dataclasses.replace(study, scenarios=sc, candidates=tuple(keep), tuning=tuning)
+    return dataclasses.replace(
+        study, scenarios=sc, candidates=tuple(keep), tuning=tuning, quick=True
+    )
 
 
 def read_toml(path: str | Path) -> dict:

@@ -73,7 +73,7 @@ def test_quick_study_runs_end_to_end(tmp_path, capsys):
         assert (out / name).is_file(), name
     assert "data:image/png;base64," in (out / "report.html").read_text()  # self-contained
     table = read_parquet(out / "metrics.parquet")
-    assert set(table["set"]) == {"train", "heldout"}
+    assert set(table["set"]) == {"heldout"}  # --quick ranks on held-out runs only
     if summary["chosen"]:
         controller = artifact.load(out / "controller")
         assert controller.name == summary["chosen"]
