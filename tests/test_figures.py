@@ -113,6 +113,12 @@ def test_calibration_paper_lqg_falls_at_20ms_and_a_best_set_exists(tmp_path):
     summary = run_quick("calibration", tmp_path / "cal")
     slow = [r for r in summary["paper_lqg"] if r["tau_p"] == pytest.approx(0.02)]
     assert slow and all(r["linear_radius"] > 1.0 and r["balanced_0"] == 0.0 for r in slow)
+    limits = {
+        round(1e3 * r["total_delay"]): r["max_stable_tau_p"]
+        for r in summary["paper_lqg_linear_stability"]
+    }
+    assert limits[0] == pytest.approx(0.0118, abs=2e-4)  # stable only below 11.8 ms without delay
+    assert limits[11] is None  # 11 ms of delay: unstable for any tau_p
     best = summary["aware_best"]
     assert best is not None and best["balanced_0"] == best["balanced_j"] == 1.0
     assert np.isfinite(best["refined_score"])

@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import brentq
 
 from runtime.control.pressure import default_pressure_params
 from runtime.errors import ConfigError
@@ -216,6 +217,25 @@ def linear_radius(tau_p: float, delay: float) -> float:
     return spectral_radius(closed_loop_matrix(plant, law))
 
 
+def max_stable_tau_p(delay: float) -> float | None:
+    """The tau_p [s] at which the linear loop with this total delay [s] turns unstable as
+    tau_p grows from 0.1 ms (100 ms if it stays stable; None if unstable already)."""
+    grid = np.geomspace(1e-4, 0.1, 40)
+    stable = [linear_radius(t, delay) < 1.0 for t in grid]
+    if not stable[0]:
+        return None
+    if all(stable):
+        return float(grid[-1])
+    k = stable.index(False)
+    return float(brentq(lambda t: linear_radius(t, delay) - 1.0, grid[k - 1], grid[k]))
+
+
+def linear_stability(rows: list[dict]) -> list[dict]:
+    """``max_stable_tau_p`` for no delay, 1 ms and every total delay of the part A rows."""
+    delays = sorted({0.0, 0.001, *(round(r["total_delay"], 9) for r in rows)})
+    return [{"total_delay": d, "max_stable_tau_p": max_stable_tau_p(d)} for d in delays]
+
+
 def _paper_cases(settings: dict) -> list[dict]:
     """Part A combinations: plant, tau_p, latency, arm delay, computation delay [s, ticks]."""
     cases = []
@@ -392,6 +412,7 @@ def compute(settings: dict, *, seed: int):
     columns, timing_b = run_aware(settings, seed)
     summary = {
         "paper_lqg": paper_rows,
+        "paper_lqg_linear_stability": linear_stability(paper_rows),
         "paper_lqg_balanced_cases": sum(r["balanced_0"] == 1.0 for r in paper_rows),
         "paper_lqg_balanced_with_jitter_cases": sum(r["balanced_j"] == 1.0 for r in paper_rows),
         "aware_best": _best(columns),
