@@ -76,10 +76,27 @@ def _status_line(k: int, rec: dict) -> None:
         sys.stderr.flush()
 
 
+def _artifact_plant(controller):
+    """The plant the artifact was evaluated on (its SI values are stored in the artifact),
+    checked against the stored digest; the reference plant for artifacts without one."""
+    from runtime.errors import ArtifactError
+    from runtime.physics.params import reference_params
+
+    values = controller.meta.get("plant")
+    if values is None:
+        return reference_params()
+    try:
+        plant = reference_params().replace(**{k: float(v) for k, v in values.items()})
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise ArtifactError("meta.plant", f"not a plant parameter set: {exc}") from None
+    if plant.digest() != controller.meta.get("plant_digest"):
+        raise ArtifactError("meta.plant", "does not match meta.plant_digest")
+    return plant
+
+
 def _plant(args, controller, n_ticks: int, realtime: bool):
     """Build the plant interface named by ``--plant`` (validated before anything starts)."""
     from runtime.loop import SimPlant, UdpPlant, noise_rows
-    from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
 
     if args.plant == "sim":
@@ -92,7 +109,7 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
             history=int(math.ceil(0.01 * 200 * substeps)) + 2,
             pwm=evaluation.get("pwm", "averaged"),
         )
-        plant = reference_params()
+        plant = _artifact_plant(controller)
         return SimPlant(
             plant, step, noise_rows(args.seed, n_ticks), beta0=math.radians(args.beta0)
         ), plant.gas.p0
@@ -107,7 +124,7 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
     bridge = UdpBridge(
         key=key, peer_port=args.peer_port, port=args.port, host=args.bind, peer_host=args.peer_host
     )
-    return UdpPlant(bridge), reference_params().gas.p0
+    return UdpPlant(bridge), _artifact_plant(controller).gas.p0
 
 
 def run(args) -> int:

@@ -1,6 +1,7 @@
 """Studies: validation before simulation, the differentiable Riccati solver, `synthesize run`."""
 
 import json
+import shutil
 from pathlib import Path
 
 import control
@@ -18,8 +19,10 @@ PAPER = Path(__file__).resolve().parents[1] / "studies" / "paper.toml"
 
 
 def edited_study(tmp_path, old, new):
+    """A copy of the paper study (and the plant file it names) with one edit."""
     text = PAPER.read_text()
     assert old in text, old
+    shutil.copy(PAPER.parent / "calibrated_plant.toml", tmp_path)
     path = tmp_path / "study.toml"
     path.write_text(text.replace(old, new, 1))
     return path
@@ -42,7 +45,7 @@ def test_bad_study_exits_2_before_any_simulation(tmp_path, capsys, old, new, key
     assert main(["run", str(edited_study(tmp_path, old, new)), "--out", str(out)]) == 2
     assert key in capsys.readouterr().err
     assert not out.exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["study.toml"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calibrated_plant.toml", "study.toml"]
 
 
 @pytest.mark.parametrize("name", ["lqg-paper", "lqg-aware"])
