@@ -92,3 +92,25 @@ def get_choice(table: dict, key: str, name: str, allowed, default=None) -> Any:
     if value not in allowed:
         raise ConfigError(f"{key}.{name}", f"{value!r} is not one of {list(allowed)}")
     return value
+
+
+def weight_matrix(key: str, value: Any, n: int, *, definite: bool) -> np.ndarray:
+    """A finite symmetric (n, n) matrix, positive definite or semidefinite (a scalar is 1x1)."""
+    kind = "positive definite" if definite else "positive semidefinite"
+    try:
+        mat = np.atleast_2d(np.asarray(value, dtype=float))
+    except (TypeError, ValueError):
+        raise ConfigError(key, f"expected a {n}x{n} {kind} matrix, got {value!r}") from None
+    if mat.shape != (n, n):
+        raise ConfigError(key, f"expected shape ({n}, {n}), got {mat.shape}")
+    if not np.all(np.isfinite(mat)):
+        raise ConfigError(key, f"contains non-finite entries {mat.tolist()}; give finite numbers")
+    if not np.allclose(mat, mat.T, rtol=1e-12, atol=0.0):
+        raise ConfigError(key, f"must be symmetric, got {mat.tolist()}")
+    eig_min = float(np.linalg.eigvalsh(mat).min())
+    tol = 1e-12 * max(1.0, float(np.abs(mat).max()))
+    if (definite and eig_min <= tol) or (not definite and eig_min < -tol):
+        raise ConfigError(
+            key, f"must be {kind}; smallest eigenvalue {eig_min:.3g} of {mat.tolist()}"
+        )
+    return mat

@@ -58,6 +58,7 @@ import scipy.linalg
 from runtime.control.lqg import LqgParams, StateSpaceControllerParams, lqg_as_state_space
 from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
+from synthesis.config import weight_matrix
 from synthesis.linearize import P_BAR, linearize, paper_model
 
 PRESSURE_LOOP_RATE = 200.0  # Hz, inner loop (paper Sec. IV-A); the outer rate must divide it
@@ -139,37 +140,15 @@ def check_rate(rate: Any) -> float:
     return 1.0 / r
 
 
-def _matrix(key: str, value: Any, n: int, *, definite: bool) -> np.ndarray:
-    """A finite symmetric (n, n) matrix, positive definite or semidefinite (a scalar is 1x1)."""
-    kind = "positive definite" if definite else "positive semidefinite"
-    try:
-        mat = np.atleast_2d(np.asarray(value, dtype=float))
-    except (TypeError, ValueError):
-        raise ConfigError(key, f"expected a {n}x{n} {kind} matrix, got {value!r}") from None
-    if mat.shape != (n, n):
-        raise ConfigError(key, f"expected shape ({n}, {n}), got {mat.shape}")
-    if not np.all(np.isfinite(mat)):
-        raise ConfigError(key, f"contains non-finite entries {mat.tolist()}; give finite numbers")
-    if not np.allclose(mat, mat.T, rtol=1e-12, atol=0.0):
-        raise ConfigError(key, f"must be symmetric, got {mat.tolist()}")
-    eig_min = float(np.linalg.eigvalsh(mat).min())
-    tol = 1e-12 * max(1.0, float(np.abs(mat).max()))
-    if (definite and eig_min <= tol) or (not definite and eig_min < -tol):
-        raise ConfigError(
-            key, f"must be {kind}; smallest eigenvalue {eig_min:.3g} of {mat.tolist()}"
-        )
-    return mat
-
-
 def _weights(Q: Any, R: Any, V: Any, W: Any) -> tuple[np.ndarray, ...]:
     """Validated 4-state weights: Q, V PSD (4x4), R PD (1x1), W PD (2x2); None -> paper."""
     pick = (PAPER_Q if Q is None else Q, PAPER_R if R is None else R)
     noise = (PAPER_V if V is None else V, PAPER_W if W is None else W)
     return (
-        _matrix("Q", pick[0], 4, definite=False),
-        _matrix("R", pick[1], 1, definite=True),
-        _matrix("V", noise[0], 4, definite=False),
-        _matrix("W", noise[1], 2, definite=True),
+        weight_matrix("Q", pick[0], 4, definite=False),
+        weight_matrix("R", pick[1], 1, definite=True),
+        weight_matrix("V", noise[0], 4, definite=False),
+        weight_matrix("W", noise[1], 2, definite=True),
     )
 
 

@@ -38,6 +38,7 @@ from runtime.control.mpc import (
     validate_mpc_params,
 )
 from runtime.errors import ConfigError
+from synthesis.config import weight_matrix
 from synthesis.linearize import P_BAR, STATE_SCALE
 
 DT = 0.02  # s, outer loop period (50 Hz, paper Sec. V-B)
@@ -173,24 +174,6 @@ def _model(a: Any, b: Any) -> tuple[np.ndarray, np.ndarray]:
     return _array("A", a, (n, n)), _array("B", b, (n, 1))
 
 
-def _weight(key: str, value: Any, n: int, *, definite: bool) -> np.ndarray:
-    kind = "positive definite" if definite else "positive semidefinite"
-    try:
-        mat = np.atleast_2d(np.asarray(value, dtype=float))
-    except (TypeError, ValueError):
-        raise ConfigError(key, f"expected a {n}x{n} {kind} matrix, got {value!r}") from None
-    mat = _array(key, mat, (n, n))
-    if not np.allclose(mat, mat.T, rtol=1e-12, atol=0.0):
-        raise ConfigError(key, f"must be symmetric, got {mat.tolist()}")
-    eig_min = float(np.linalg.eigvalsh(mat).min())
-    tol = 1e-12 * max(1.0, float(np.abs(mat).max()))
-    if (definite and eig_min <= tol) or (not definite and eig_min < -tol):
-        raise ConfigError(
-            key, f"must be {kind}; smallest eigenvalue {eig_min:.3g} of {mat.tolist()}"
-        )
-    return mat
-
-
 # -------------------------------------------------------------------------- design
 
 
@@ -228,7 +211,7 @@ def design_mpc(
     """
     a_d, b_d = _model(a_d, b_d)
     n = a_d.shape[0]
-    q, r = _weight("Q", Q, n, definite=False), _weight("R", R, 1, definite=True)
+    q, r = weight_matrix("Q", Q, n, definite=False), weight_matrix("R", R, 1, definite=True)
     alpha_max = _positive("alpha_max", alpha_max, "give the soft bound on |alpha| in rad")
     limits = {
         "horizon": horizon,

@@ -59,38 +59,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def start_emulator(key_path, *, duration: float, extra=()):
+    """The plant emulator in its own process on free loopback ports: (process, device, host)."""
+    device, host = free_port(), free_port()
+    args = [sys.executable, "-m", "runtime.io.emulator", "--port", str(device), "--peer-port",
+            str(host), "--key-file", str(key_path), "--duration", str(duration), "--json",
+            *extra]  # fmt: skip
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env=dict(os.environ, PYTHONPATH=str(ROOT)),
+    )  # fmt: skip
+    return proc, device, host
+
+
 def episode(controller_dir, key_path, *, seconds=2.0, drop=0.0, seed=1, telemetry=None):
     """One real-time run of the deploy loop against an emulator subprocess; its summary."""
-    device, host = free_port(), free_port()
-    args = [
-        sys.executable,
-        "-m",
-        "runtime.io.emulator",
-        "--port",
-        str(device),
-        "--peer-port",
-        str(host),
-        "--key-file",
-        str(key_path),
-        "--duration",
-        str(seconds + 3.0),
-        "--seed",
-        str(seed),
-        "--json",
-        "--drop-commands",
-        str(drop),
-        "--drop-sensors",
-        str(drop),
-        "--substeps",
-        "1",
-    ]
-    proc = subprocess.Popen(
-        args,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
-    )
+    extra = ("--seed", str(seed), "--drop-commands", str(drop), "--drop-sensors", str(drop),
+             "--substeps", "1")  # fmt: skip
+    proc, device, host = start_emulator(key_path, duration=seconds + 3.0, extra=extra)
     try:
         bridge = UdpBridge(key=load_key(key_file=str(key_path)), peer_port=device, port=host)
         controller = artifact.load(controller_dir)
@@ -111,27 +97,7 @@ def episode(controller_dir, key_path, *, seconds=2.0, drop=0.0, seed=1, telemetr
 
 
 def test_deploy_over_udp_balances_and_logs(controller_dir, key_path, tmp_path, capsys):
-    device, host = free_port(), free_port()
-    emu = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "runtime.io.emulator",
-            "--port",
-            str(device),
-            "--peer-port",
-            str(host),
-            "--key-file",
-            str(key_path),
-            "--duration",
-            "6",
-            "--json",
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)),
-    )
+    emu, device, host = start_emulator(key_path, duration=6.0)
     log = tmp_path / "run.mcap"
     try:
         code = deploy_main(
