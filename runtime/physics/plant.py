@@ -26,6 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from runtime.physics.chamber import bladder_volumes, pressure_rate
 from runtime.physics.integrate import rk4_step
 from runtime.physics.mechanics import (
@@ -41,6 +43,9 @@ NX = 10
 P_A, P_B, ALPHA, ALPHA_RATE, BETA, BETA_RATE, Z, M_A, M_B, M_SRC = range(NX)
 STATE_NAMES = ("p_a", "p_b", "alpha", "alpha_rate", "beta", "beta_rate", "z", "m_a", "m_b", "m_src")
 PWM_MODES = ("averaged", "resolved")
+# column masks of restriction_flows: four valves, then the two bypass throttles
+_BYPASS_COLUMNS = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+_VALVE_COLUMNS = 1.0 - _BYPASS_COLUMNS
 
 
 @dataclass(frozen=True)
@@ -99,10 +104,8 @@ def restriction_flows(params: PlantParams, p_a, p_b, *, xp: Any):
     amb = gas.p0 + 0.0 * p_a
     upstream = xp.stack([src, p_a, src, p_b, p_a, p_b], axis=-1)
     downstream = xp.stack([p_a, amb, p_b, amb, amb, amb], axis=-1)
-    one = xp.ones(6)
-    is_bypass = xp.asarray([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
-    conductance = v.C * one * (1.0 - is_bypass) + bp.enabled * bp.C * is_bypass
-    ratio = v.b * (1.0 - is_bypass) + bp.b * is_bypass
+    conductance = v.C * _VALVE_COLUMNS + bp.enabled * bp.C * _BYPASS_COLUMNS
+    ratio = v.b * _VALVE_COLUMNS + bp.b * _BYPASS_COLUMNS
     return iso6358_flow(upstream, downstream, conductance, ratio, v.r_lam, gas, xp=xp)
 
 
