@@ -22,6 +22,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from runtime.errors import ConfigError
+from runtime.xputil import clip
 
 
 @dataclass(frozen=True)
@@ -93,7 +94,7 @@ def lqg_update(params: LqgParams, state: LqgState, y, *, xp: Any) -> tuple[LqgSt
     """
     x_hat = lqg_estimate(params, state, y, xp=xp)
     u_max = xp.asarray(params.u_max)
-    u = xp.clip(-(x_hat @ xp.asarray(params.K).T), -u_max, u_max)
+    u = clip(-(x_hat @ xp.asarray(params.K).T), -u_max, u_max, xp=xp)
     return LqgState(x_hat=x_hat, u_prev=u), u
 
 
@@ -139,7 +140,7 @@ def ss_update(
     """One tick with measurement ``y`` (..., p); returns (new state, u (..., m))."""
     a, b = xp.asarray(params.A), xp.asarray(params.B)
     c, d, u_max = xp.asarray(params.C), xp.asarray(params.D), xp.asarray(params.u_max)
-    u = xp.clip(state.x_c @ c.T + y @ d.T, -u_max, u_max)
+    u = clip(state.x_c @ c.T + y @ d.T, -u_max, u_max, xp=xp)
     return StateSpaceControllerState(x_c=state.x_c @ a.T + y @ b.T), u
 
 

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 from runtime.physics.chamber import bladder_volumes
 from runtime.physics.params import BladderParams, GasParams, PlantParams, ValveParams
 from runtime.physics.valve import dead_band_duty, iso6358_flow
+from runtime.xputil import clip
 
 MAPPING_EQ15, MAPPING_BIAS = 0.0, 1.0
 P_BAR = 1e5  # Pa, normalisation of u (paper Sec. III-C)
@@ -140,7 +141,7 @@ def set_points(params: PressureLoopParams, u, *, xp: Any):
     half = 0.5 * P_BAR * u
     bias = xp.stack([params.p_bias + half, params.p_bias - half], axis=-1)
     p_des = xp.where(params.mapping == MAPPING_BIAS, bias, eq15)
-    return xp.clip(p_des, p0, params.p_max)
+    return clip(p_des, p0, params.p_max, xp=xp)
 
 
 def desired_mass_flow(params: PressureLoopParams, p, p_des, volume, volume_rate):

@@ -38,6 +38,7 @@ from runtime.physics.mechanics import (
 )
 from runtime.physics.params import PlantParams
 from runtime.physics.valve import averaged_open_fraction, iso6358_flow, resolved_open_fraction
+from runtime.xputil import clip
 
 NX = 10
 P_A, P_B, ALPHA, ALPHA_RATE, BETA, BETA_RATE, Z, M_A, M_B, M_SRC = range(NX)
@@ -153,7 +154,7 @@ def _history_value(dp_history, steps_back, *, xp: Any):
     delay is the slope of the interpolant (one-sided, from above, at whole sub-steps).
     """
     n = dp_history.shape[-1]
-    pos = xp.clip(steps_back, 0.0, n - 1.0 - 1e-9)
+    pos = clip(steps_back, 0.0, n - 1.0 - 1e-9, xp=xp)
     j = xp.floor(pos)
     w = pos - j
     taps = xp.arange(n, dtype=dp_history.dtype)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from runtime.xputil import clip
+
 
 def _iso6358_ratio_factor(r, b, r_lam, *, xp: Any):
     """phi(r) in [0, 1]: flow of a fully open valve relative to choked flow, r = p_down/p_up.
@@ -19,7 +21,7 @@ def _iso6358_ratio_factor(r, b, r_lam, *, xp: Any):
     quadratic in (1 - r) that matches value and slope at r_lam and reaches 0 at r = 1 with a
     finite slope (laminar band), so the flow is C1 through the flow reversal.
     """
-    x = xp.clip((r - b) / (1.0 - b), 0.0, 1.0)
+    x = clip((r - b) / (1.0 - b), 0.0, 1.0, xp=xp)
     subsonic_arg = xp.where(r > b, 1.0 - x * x, 1.0)
     subsonic = xp.sqrt(xp.where(subsonic_arg > 0.0, subsonic_arg, 1.0))
     # laminar band: phi = a*s + c*s**2 with s = 1 - r; matches phi and phi' at r_lam
@@ -29,7 +31,7 @@ def _iso6358_ratio_factor(r, b, r_lam, *, xp: Any):
     e = 1.0 - r_lam
     c = (slope_l - phi_l / e) / e
     a = phi_l / e - c * e
-    s = xp.clip(1.0 - r, 0.0, 1.0)
+    s = clip(1.0 - r, 0.0, 1.0, xp=xp)
     laminar = a * s + c * s * s
     return xp.where(r <= b, 1.0, xp.where(r <= r_lam, subsonic, laminar))
 
@@ -67,7 +69,7 @@ def dead_band_duty(mdot_f0, valve):
 
 def averaged_open_fraction(duty, mdot_f0, valve, *, xp: Any):
     """Eq. (3): mean open fraction of a PWM valve, dc outside the dead band, 0 inside it."""
-    dc = xp.clip(duty, 0.0, 1.0)
+    dc = clip(duty, 0.0, 1.0, xp=xp)
     return xp.where(dc >= dead_band_duty(mdot_f0, valve), dc, 0.0)
 
 
@@ -88,8 +90,8 @@ def resolved_open_fraction(duty, duty_prev, mdot_f0, t0, t1, valve, *, xp: Any):
     period = 1.0 / valve.f_pwm
     threshold = dead_band_duty(mdot_f0, valve)
     t_d = period * threshold
-    dc = xp.clip(duty, 0.0, 1.0)
-    dc_prev = xp.clip(duty_prev, 0.0, 1.0)
+    dc = clip(duty, 0.0, 1.0, xp=xp)
+    dc_prev = clip(duty_prev, 0.0, 1.0, xp=xp)
     opens = dc >= threshold
     opened_prev = dc_prev >= threshold
     cur_end = t_d + dc * period
