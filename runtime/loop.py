@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime import scalarxp
 from runtime import supervisor as sv
 from runtime.artifact import Controller
 from runtime.control.lqg import LqgState, lqg_estimate, lqg_init, lqg_update
@@ -224,7 +225,7 @@ def run(
     sup = sv.update(cfg, sup, sv.SupervisorInput(tick=0, sensors=first))
     sup = sv.rearm(cfg, sup, tick=0)
     pls = pressure_init(
-        controller.pressure, np.array([first.p_src, first.p_a, first.p_b]), first.alpha, xp=np
+        controller.pressure, (first.p_src, first.p_a, first.p_b), first.alpha, xp=scalarxp
     )
     ocs = lqg_init(law, xp=np)
     solver = None if controller.mpc is None else MpcSolver(controller.mpc, settings=controller.osqp)
@@ -299,7 +300,7 @@ def run(
             u_old, u_new = u_new, u_k
         u = u_old if k % every < delay else u_new
         pls, out = pressure_update(
-            controller.pressure, pls, np.array([s.p_src, s.p_a, s.p_b]), s.alpha, u, xp=np
+            controller.pressure, pls, (s.p_src, s.p_a, s.p_b), s.alpha, u, xp=scalarxp
         )
         duty = sv.select_duties(
             sup, controller=tuple(float(d) for d in out.duty), previous=prev_duty

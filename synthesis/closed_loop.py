@@ -158,8 +158,9 @@ def simulate_closed_loop(
         mocap, p_meas = measure(ps.x, x_prev, nz)
         pls, out = pressure_update(pressure, pls, p_meas, mocap[0], u, xp=jnp)
         kicked = PlantState(ps.x.at[BETA_RATE].add(kick), ps.dp_history, ps.duty_prev)
-        ps_next, status, failed = _advance_guarded(tick, plant, kicked, out.duty, status, failed, k)
-        record = (ps_next.x, out.duty, out.p_des, out.u_total)
+        duty = jnp.stack(out.duty)
+        ps_next, status, failed = _advance_guarded(tick, plant, kicked, duty, status, failed, k)
+        record = (ps_next.x, duty, jnp.stack(out.p_des), out.u_total)
         return (ps_next, ps.x, pls, status, failed, k + 1), record
 
     def outer_tick(carry, inputs):
@@ -211,7 +212,8 @@ def simulate_pressure_schedule(
         ps, x_prev, pls, status, failed, k = carry
         nz, target = inputs
         mocap, p_meas = _measure(plant, ps.x, x_prev, nz, latency)
-        pls, duty = pressure_track(pressure, pls, p_meas, mocap[0], target, xp=jnp)
+        pls, duty = pressure_track(pressure, pls, p_meas, mocap[0], (target[0], target[1]), xp=jnp)
+        duty = jnp.stack(duty)
         ps_next, status, failed = _advance_guarded(tick, plant, ps, duty, status, failed, k)
         return (ps_next, ps.x, pls, status, failed, k + 1), (ps_next.x, duty)
 

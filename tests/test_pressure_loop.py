@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from runtime import scalarxp
 from runtime.control.pressure import (
     MAPPING_BIAS,
     P_BAR,
@@ -82,12 +83,12 @@ def test_desired_flow_is_eq10_plus_eq14():
 def test_set_points_follow_eq15_and_the_bias_mapping():
     u = np.array([-1.0, 0.0, 0.5])
     p = set_points(PR, u, xp=np)
-    assert np.allclose(p[:, 0], [P0, P0, P0 + 0.5 * P_BAR])  # eq. (15): max(p0, p0 + p_bar u)
-    assert np.allclose(p[:, 1], [P0 + P_BAR, P0, P0])
+    assert np.allclose(p[0], [P0, P0, P0 + 0.5 * P_BAR])  # eq. (15): max(p0, p0 + p_bar u)
+    assert np.allclose(p[1], [P0 + P_BAR, P0, P0])
     bias = default_pressure_params(PLANT, mapping=MAPPING_BIAS, p_bias=P0 + 1e5)
     pb = set_points(bias, u, xp=np)
-    assert np.allclose(pb[:, 0] - pb[:, 1], P_BAR * u)
-    big = set_points(bias, np.array([10.0]), xp=np)
+    assert np.allclose(pb[0] - pb[1], P_BAR * u)
+    big = np.array(set_points(bias, np.array([10.0]), xp=np))
     assert np.all(big >= P0) and np.all(big <= bias.p_max)
 
 
@@ -99,21 +100,27 @@ def test_jitter_is_binary_with_60_flips_per_second():
     assert np.count_nonzero(np.diff(np.sign(j))) == 59  # flips within one second, sampled at 200 Hz
 
 
-def test_numpy_and_jax_pressure_loops_agree():
+def test_numpy_jax_and_scalar_pressure_loops_agree():
+    """One law, three namespaces: numpy arrays, jax arrays, and the runtime's floats."""
     rng = np.random.default_rng(3)
     pr = default_pressure_params(PLANT, jitter_amp=4000.0, bypass_on=1.0)
     p_meas = np.column_stack([np.full(50, SRC), rng.uniform(P0, 3e5, (50, 2))])
     alpha, u = rng.uniform(-0.5, 0.5, 50), rng.uniform(-2, 2, 50)
     outs = {}
-    for xp in (np, jnp):
-        s = pressure_init(pr, xp.asarray(p_meas[0]), alpha[0], xp=xp)
+    for xp, convert in ((np, np.asarray), (jnp, jnp.asarray), (scalarxp, _floats)):
+        s = pressure_init(pr, convert(p_meas[0]), float(alpha[0]), xp=xp)
         duties = []
         for k in range(50):
-            s, out = pressure_update(pr, s, xp.asarray(p_meas[k]), alpha[k], u[k], xp=xp)
+            s, out = pressure_update(pr, s, convert(p_meas[k]), float(alpha[k]), float(u[k]), xp=xp)
             duties.append(np.asarray(out.duty))
         outs[xp.__name__] = np.array(duties)
     assert np.max(np.abs(outs["numpy"] - outs["jax.numpy"])) <= 1e-12
+    assert np.max(np.abs(outs["numpy"] - outs["runtime.scalarxp"])) <= 1e-12
     assert np.count_nonzero(outs["numpy"]) > 20
+
+
+def _floats(row) -> tuple[float, ...]:
+    return tuple(float(v) for v in row)
 
 
 def pressure_steps(bypass: float):

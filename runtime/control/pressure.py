@@ -85,9 +85,9 @@ def default_pressure_params(plant: PlantParams, **overrides: float) -> PressureL
 class PressureLoopState(NamedTuple):
     """Filter memories and the tick counter.
 
-    p_in: (..., 2) last raw pressures (p_A, p_B) [Pa]; p_filt: (..., 2) filtered [Pa];
-    alpha_prev: (...) last measured angle [rad]; alpha_rate: (...) filtered rate [rad/s];
-    tick: (...) ticks since start (drives the jitter).
+    p_in: pair (p_A, p_B) of (...) last raw pressures [Pa]; p_filt: pair of (...) filtered
+    pressures [Pa]; alpha_prev: (...) last measured angle [rad]; alpha_rate: (...) filtered
+    rate [rad/s]; tick: (...) ticks since start (drives the jitter).
     """
 
     p_in: Any
@@ -98,8 +98,8 @@ class PressureLoopState(NamedTuple):
 
 
 class PressureLoopOutput(NamedTuple):
-    """duty: (..., 4) valve duties; p_des: (..., 2) set points [Pa]; u_total: (...) input
-    with jitter (normalised)."""
+    """duty: 4-tuple of (...) valve duties (inlet A, exhaust A, inlet B, exhaust B);
+    p_des: pair of (...) set points [Pa]; u_total: (...) input with jitter (normalised)."""
 
     duty: Any
     p_des: Any
@@ -116,9 +116,13 @@ def _lowpass_coefficients(params: PressureLoopParams, *, xp: Any):
 
 
 def pressure_init(params: PressureLoopParams, p_meas, alpha_meas, *, xp: Any) -> PressureLoopState:
-    """Start the filters at the first measurement (p_meas: (..., 3) p_src, p_A, p_B)."""
-    p = p_meas[..., 1:3]
-    alpha = alpha_meas + 0.0 * p[..., 0]
+    """Start the filters at the first measurement.
+
+    p_meas: the measured (p_src, p_A, p_B) [Pa absolute], a (3,) array or a 3-tuple of (...)
+    values; alpha_meas: (...) measured arm angle [rad].
+    """
+    p = (p_meas[1], p_meas[2])
+    alpha = alpha_meas + 0.0 * p[0]
     return PressureLoopState(p, p, alpha, 0.0 * alpha, 0.0 * alpha)
 
 
@@ -131,17 +135,18 @@ def jitter_value(params: PressureLoopParams, tick, *, xp: Any):
 
 
 def set_points(params: PressureLoopParams, u, *, xp: Any):
-    """(..., 2) bladder set points [Pa] for normalised input u, within [p0, p_max].
+    """Bladder set points (p_A, p_B), each (...) [Pa], for the normalised input u (...),
+    within [p0, p_max].
 
     eq. (15): p_A = max(p0, p0 + p_bar u), p_B = max(p0, p0 - p_bar u); bias mapping:
     p_A,B = p_m +- p_bar u / 2.
     """
     p0 = params.gas.p0
-    eq15 = xp.stack([p0 + xp.maximum(P_BAR * u, 0.0), p0 + xp.maximum(-P_BAR * u, 0.0)], axis=-1)
+    bias = params.mapping == MAPPING_BIAS
     half = 0.5 * P_BAR * u
-    bias = xp.stack([params.p_bias + half, params.p_bias - half], axis=-1)
-    p_des = xp.where(params.mapping == MAPPING_BIAS, bias, eq15)
-    return clip(p_des, p0, params.p_max, xp=xp)
+    p_a = xp.where(bias, params.p_bias + half, p0 + xp.maximum(P_BAR * u, 0.0))
+    p_b = xp.where(bias, params.p_bias - half, p0 + xp.maximum(-P_BAR * u, 0.0))
+    return clip(p_a, p0, params.p_max, xp=xp), clip(p_b, p0, params.p_max, xp=xp)
 
 
 def desired_mass_flow(params: PressureLoopParams, p, p_des, volume, volume_rate):
@@ -152,52 +157,55 @@ def desired_mass_flow(params: PressureLoopParams, p, p_des, volume, volume_rate)
     return tracking / (gas.R * gas.T) + bypass
 
 
-def flow_duties(params: PressureLoopParams, mdot, p, p_src, *, xp: Any):
-    """Eq. (11)-(13): (inlet duties, exhaust duties) for desired flows ``mdot`` [kg/s].
-
-    Args:
-        mdot, p: desired flows and (filtered) pressures [Pa] of the bladders, (..., B) with
-            B bladders (2 in the loop); p_src: source pressure [Pa], broadcastable.
-    Each valve is inverted with its own full-open flow (inlet: p_src -> p, exhaust:
-    p -> p0), all in one ISO 6358 evaluation; a duty inside the dead band, or for a valve
-    through which no flow is possible, is set to zero.
-    """
-    v, gas = params.valve, params.gas
-    up = xp.concatenate([p_src + 0.0 * p, p], axis=-1)
-    down = xp.concatenate([p, gas.p0 + 0.0 * p], axis=-1)
-    full = xp.maximum(iso6358_flow(up, down, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
-    wanted = xp.concatenate([mdot, -mdot], axis=-1)
+def _valve_duty(valve: ValveParams, wanted, full, *, xp: Any):
+    """Eq. (11)-(13) for one valve: wanted / full [kg/s / kg/s] bounded to [0, 1]; zero for
+    no wanted flow, inside the dead band, or when no flow is possible (full <= NO_FLOW)."""
     possible = full > NO_FLOW
     dc = xp.where(
         (wanted > 0.0) & possible, xp.minimum(wanted / xp.where(possible, full, 1.0), 1.0), 0.0
     )
-    dc = xp.where(dc >= dead_band_duty(full, v), dc, 0.0)
-    n = p.shape[-1]
-    return dc[..., :n], dc[..., n:]
+    return xp.where(dc >= dead_band_duty(full, valve), dc, 0.0)
+
+
+def flow_duties(params: PressureLoopParams, mdot, p, p_src, *, xp: Any):
+    """Eq. (11)-(13): (inlet duty, exhaust duty) for desired flows ``mdot`` [kg/s].
+
+    Args:
+        mdot, p: desired flows and (filtered) pressures [Pa] of bladders, broadcastable
+            (...); p_src: source pressure [Pa], broadcastable.
+    Each valve is inverted with its own full-open flow (inlet: p_src -> p, exhaust:
+    p -> p0); only the valve whose direction matches the sign of ``mdot`` opens.
+    """
+    v, gas = params.valve, params.gas
+    full_in = xp.maximum(iso6358_flow(p_src, p, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
+    full_out = xp.maximum(iso6358_flow(p, gas.p0, v.C, v.b, v.r_lam, gas, xp=xp), 0.0)
+    return _valve_duty(v, mdot, full_in, xp=xp), _valve_duty(v, -mdot, full_out, xp=xp)
 
 
 def pressure_track(
     params: PressureLoopParams, state: PressureLoopState, p_meas, alpha_meas, p_des, *, xp: Any
-) -> tuple[PressureLoopState, Any]:
-    """One 200 Hz tick tracking given set points ``p_des`` (..., 2) [Pa]; returns the duties.
+) -> tuple[PressureLoopState, tuple]:
+    """One 200 Hz tick tracking given set points ``p_des`` (pair of (...) values [Pa]).
 
     Args:
-        p_meas: (..., 3) measured (p_src, p_A, p_B) [Pa absolute].
+        p_meas: measured (p_src, p_A, p_B) [Pa absolute], a (3,) array or a 3-tuple.
         alpha_meas: (...) measured arm angle [rad] (for V(alpha) and dV/dt).
     Returns:
-        (new state, duty (..., 4)).
+        (new state, duty: 4-tuple (inlet A, exhaust A, inlet B, exhaust B)).
     """
     k, a1 = _lowpass_coefficients(params, xp=xp)
-    p_raw = p_meas[..., 1:3]
-    p_filt = k * (p_raw + state.p_in) - a1 * state.p_filt
+    p_raw = (p_meas[1], p_meas[2])
+    p_filt = tuple(
+        k * (raw + old) - a1 * filt
+        for raw, old, filt in zip(p_raw, state.p_in, state.p_filt, strict=True)
+    )
     rate_raw = (alpha_meas - state.alpha_prev) * params.rate
     alpha_rate = k * rate_raw + (1.0 - k) * state.alpha_rate  # exponential smoothing
     v_a, v_b, dv_a, dv_b = bladder_volumes(alpha_meas, params.bladder, xp=xp)
-    volume = xp.stack([v_a, v_b], axis=-1)
-    volume_rate = xp.stack([dv_a, dv_b], axis=-1) * alpha_rate[..., None]
-    mdot = desired_mass_flow(params, p_filt, p_des, volume, volume_rate)
-    dc_in, dc_out = flow_duties(params, mdot, p_filt, p_meas[..., 0:1], xp=xp)
-    duty = xp.stack([dc_in[..., 0], dc_out[..., 0], dc_in[..., 1], dc_out[..., 1]], axis=-1)
+    duty = ()
+    for p, target, volume, dv_dalpha in zip(p_filt, p_des, (v_a, v_b), (dv_a, dv_b), strict=True):
+        mdot = desired_mass_flow(params, p, target, volume, dv_dalpha * alpha_rate)
+        duty += flow_duties(params, mdot, p, p_meas[0], xp=xp)
     alpha = alpha_meas + 0.0 * alpha_rate
     return PressureLoopState(p_raw, p_filt, alpha, alpha_rate, state.tick + 1.0), duty
 
@@ -206,7 +214,10 @@ def pressure_update(
     params: PressureLoopParams, state: PressureLoopState, p_meas, alpha_meas, u, *, xp: Any
 ) -> tuple[PressureLoopState, PressureLoopOutput]:
     """One 200 Hz tick from the outer input ``u`` (...) (normalised Delta p_des / p_bar,
-    held between outer ticks): add the jitter, map to set points, track them."""
+    held between outer ticks): add the jitter, map to set points, track them.
+
+    ``xp`` is numpy, jax.numpy, or :mod:`runtime.scalarxp` when every input is a float
+    (the runtime: a 3-tuple ``p_meas``), which is an order of magnitude faster."""
     u_total = u + jitter_value(params, state.tick, xp=xp)
     p_des = set_points(params, u_total, xp=xp)
     state, duty = pressure_track(params, state, p_meas, alpha_meas, p_des, xp=xp)
