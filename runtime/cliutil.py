@@ -11,6 +11,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import shutil
 import sys
 import tempfile
@@ -33,6 +34,9 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     except SafetyError as exc:
         print(f"refused: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BrokenPipeError:  # the reader of stdout left (``| head``): no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_ERROR
 
 
 def _jsonable(value: Any) -> Any:
