@@ -1,9 +1,11 @@
 """Identification of the valve (paper Sec. III-A, Fig. 4) and the arm (Sec. III-B, eq. (4)).
 
 On experiments simulated on the reference plant (truth known): the valve fit recovers C
-and b within 5 % and the dead band line within 0.01 duty; the arm fit recovers k, omega0,
-delta within 3 % and T within 1 ms when joint friction is negligible, while the reference
-LuGre friction biases delta (and T) upwards. Bad input exits 2 naming what is wrong.
+and b within 5 % and the dead band line within 0.01 duty; the linear arm fit (eq. (4) on
+the frequency response) recovers k, omega0, delta within 3 % and T within 1 ms when joint
+friction is negligible, while the reference LuGre friction biases delta (and T) upwards;
+the friction-aware time-domain refinement (eq. (5) plus friction) meets that target with
+the reference friction too (issue #6). Bad input exits 2 naming what is wrong.
 """
 
 import argparse
@@ -98,10 +100,10 @@ def test_arm_without_friction_is_recovered_within_3_percent_and_1_ms(arm_frictio
     assert est.alpha_peak < 0.8 * P.arm.alpha_stop  # the end stops are not excited
 
 
-def test_reference_friction_biases_damping_and_delay_up(arm_reference_run):
+def test_reference_friction_biases_the_linear_fit_damping_and_delay_up(arm_reference_run):
     summary, out = arm_reference_run
-    err = summary["errors"]
-    print("arm errors, reference friction, noisy:", err)
+    err = summary["errors_linear"]
+    print("linear arm fit errors, reference friction, noisy:", err)
     assert summary["friction"] == "reference"
     # static gain and natural frequency survive the LuGre friction ...
     assert abs(err["k_rel"]) < 0.03
@@ -111,7 +113,51 @@ def test_reference_friction_biases_damping_and_delay_up(arm_reference_run):
     assert err["T"] > 1e-3
     # unlike the paper's Fig. 6, the fit does not underestimate the low-frequency magnitude
     frf = read_parquet(out / "arm_frf.parquet")
-    assert np.mean(frf["G_abs"][:5] / frf["fit_abs"][:5]) < 1.0
+    assert np.mean(frf["G_abs"][:5] / frf["linear_abs"][:5]) < 1.0
+
+
+def _assert_within_target(err: dict) -> None:
+    """Issue #6 target (paper Sec. III-B, eq. (4)): k, omega0, delta within 3 %, T 1 ms."""
+    assert abs(err["k_rel"]) < 0.03
+    assert abs(err["omega0_rel"]) < 0.03
+    assert abs(err["delta_rel"]) < 0.03
+    assert abs(err["T"]) < 1e-3
+
+
+def test_friction_aware_fit_meets_the_target_with_reference_friction(arm_reference_run):
+    """Issue #6 target on the reference plant with its LuGre friction (paper Sec. III-B):
+    the time-domain refinement recovers k, omega0, delta within 3 % and T within 1 ms,
+    where the linear fit it starts from misses delta by > 5 % (the friction it absorbs)."""
+    summary, _ = arm_reference_run
+    err, friction = summary["errors"], summary["friction_fit"]
+    print("friction-aware arm fit errors, reference friction, noisy:", err, friction)
+    assert summary["model"] == "friction" and friction["converged"]
+    _assert_within_target(err)
+    assert summary["errors_linear"]["delta_rel"] > 0.05
+    assert abs(summary["errors_linear"]["delta_rel"]) > 3 * abs(err["delta_rel"])
+    assert friction["Fc"] == pytest.approx(summary["truth"]["Fc"], rel=0.05)  # bar
+    assert friction["rms"] < 0.1 * friction["rms_linear"]  # the friction explains the data
+    assert friction["fit_s"] < 20.0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_friction_aware_fit_meets_the_target_for_other_noise_seeds(seed):
+    excitation = ident.newman_multisine()
+    data = ident.simulate_arm_experiment(P, excitation, n_periods=13, noise=True, seed=seed)
+    result = ident.identify_arm(data)
+    print(f"seed {seed}: linear", ident.arm_errors(result.linear, P))
+    print(f"seed {seed}: friction", ident.arm_errors(result.fit, P))
+    _assert_within_target(ident.arm_errors(result.fit, P))
+    assert ident.arm_errors(result.linear, P)["delta_rel"] > 0.05
+
+
+def test_both_fits_meet_the_target_with_negligible_friction(arm_frictionless):
+    result = ident.identify_arm(arm_frictionless, model="friction")
+    for fit in (result.linear, result.friction):
+        err = ident.arm_errors(fit, P)
+        print(f"{type(fit).__name__} errors, negligible friction, noisy:", err)
+        _assert_within_target(err)
+    assert result.friction.Fc < 0.01 * P.friction.Fc  # none found (noise level)
 
 
 def test_arm_cli_outputs_and_csv_round_trip(arm_reference_run, capsys):
@@ -128,6 +174,12 @@ def test_arm_cli_outputs_and_csv_round_trip(arm_reference_run, capsys):
     again = json.loads(capsys.readouterr().out)
     for key in ("k", "omega0", "delta", "T", "crest_factor"):
         assert again[key] == pytest.approx(summary[key], rel=1e-9)
+    assert again["friction_fit"]["Fc"] == pytest.approx(summary["friction_fit"]["Fc"], rel=1e-9)
+    assert cli(["identify", "arm", str(out / "arm_data.csv"), "--model", "linear", "--json"]) == 0
+    linear = json.loads(capsys.readouterr().out)
+    assert linear["model"] == "linear" and "friction_fit" not in linear
+    for key in ("k", "omega0", "delta", "T"):
+        assert linear[key] == pytest.approx(summary["linear"][key], rel=1e-9)
 
 
 def _write_tick_log(path, data, fields=("t", "p_a", "p_b", "alpha")):
@@ -144,11 +196,11 @@ def test_arm_from_a_telemetry_log_matches_the_direct_fit(arm_frictionless, tmp_p
     _write_tick_log(path, arm_frictionless)
     assert cli(["identify", "arm", str(path), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    est = ident.estimate_frf(arm_frictionless)
-    fit = ident.fit_second_order_delay(est.freqs, est.G)
-    assert summary["k"] == pytest.approx(fit.k * 1e5, rel=1e-6)
-    assert summary["omega0"] == pytest.approx(fit.omega0, rel=1e-6)
-    assert summary["T"] == pytest.approx(fit.T, rel=1e-6)
+    result = ident.identify_arm(arm_frictionless)
+    for values, fit in ((summary, result.fit), (summary["linear"], result.linear)):
+        assert values["k"] == pytest.approx(fit.k * 1e5, rel=1e-6)
+        assert values["omega0"] == pytest.approx(fit.omega0, rel=1e-6)
+        assert values["T"] == pytest.approx(fit.T, rel=1e-6)
 
 
 # ----------------------------------------------------------------------------- valve
@@ -289,6 +341,7 @@ def test_mcap_without_alpha_exits_2(tmp_path, capsys):
         (["identify", "valve", "missing.csv"], "missing.csv: file not found"),
         (["identify", "arm", "--simulate", "--average", "0"], "average: must be >= 1"),
         (["identify", "arm", "--simulate", "--dp-peak", "-1"], "--dp-peak: must be > 0"),
+        (["identify", "arm", "--simulate", "--model", "cubic"], "--model: 'cubic' is not"),
     ],
 )
 def test_bad_command_lines_exit_2(argv, needle, tmp_path, capsys, monkeypatch):

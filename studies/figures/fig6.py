@@ -4,25 +4,25 @@ The multisine experiment of ``synthesis.identify`` on the simulated plant (Sec. 
 Delta p imposed (ideal actuator, pendulum detached) as a Newman-phase multisine over
 ``f_min`` ... ``f_max`` on lines 1/period apart, ``n_discard`` periods dropped as the
 transient and ``n_average`` averaged, with sensor noise; the response at the excited lines
-is fitted with eq. (4) (k, omega0, delta, T). The picture is
-``synthesis.commands.identify.plot_bode`` with the true plant's eq. (4) dashed.
+is fitted with eq. (4) (k, omega0, delta, T) and, with ``model = "friction"`` (default), that
+fit refined in the time domain with eq. (5) plus joint friction (``identify_arm``). The
+picture is ``synthesis.commands.identify.plot_bode`` with the true plant's eq. (4) dashed.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from runtime.errors import ConfigError
 from runtime.units import BAR
 from studies.figures.fig8 import flag, load_plant
 from synthesis import identify as ident
-from synthesis.commands.identify import arm_summary, frf_columns, plot_bode
+from synthesis.commands.identify import arm_summary, arm_truth_and_errors, frf_columns, plot_bode
 from synthesis.config import get_choice, get_integer, get_number, get_table
 
 KEYS = {
     "params",
+    "model",
     "friction",
     "period_s",
     "n_average",
@@ -39,10 +39,12 @@ def validate(settings: dict) -> dict:
     """Experiment settings (period [s], band [Hz], peak [bar], periods) and the plant."""
     t = get_table({"figure": settings}, "figure", KEYS)
     friction = get_choice(t, "figure", "friction", FRICTION, default="reference")
+    model = get_choice(t, "figure", "model", ident.ARM_MODELS, default="friction")
     noise = flag(t, "noise", True)
     out = {
         "params": t.get("params", "reference"),
         "friction": friction,
+        "model": model,
         "noise": noise,
         "period": get_number(t, "figure", "period_s", lo=1.0, hi=100.0, default=10.0),
         "n_average": get_integer(t, "figure", "n_average", lo=1, hi=100, default=12),
@@ -64,7 +66,8 @@ def quick(settings: dict) -> dict:
 
 
 def compute(settings: dict, *, seed: int):
-    """FRF at the excited lines (columns) and the fit of eq. (4) with truth and errors."""
+    """FRF at the excited lines (columns), the reported and the linear fit of eq. (4), with
+    truth and errors."""
     plant = load_plant(settings["params"])
     if settings["friction"] == "negligible":
         plant = ident.negligible_friction(plant)
@@ -74,36 +77,30 @@ def compute(settings: dict, *, seed: int):
     data = ident.simulate_arm_experiment(
         plant, excitation, n_periods=sum(periods.values()), noise=settings["noise"], seed=seed
     )
-    est = ident.estimate_frf(data, period=settings["period"], **periods, **band)
-    fit = ident.fit_second_order_delay(est.freqs, est.G)
-    a = plant.arm
-    summary = arm_summary(fit, est) | {
-        "truth": {"k": a.k * BAR, "omega0": a.omega0, "delta": a.delta, "T": a.delay},
-        "errors": ident.arm_errors(fit, plant),
-        "paper": {"k": 1.86, "omega0": 22.36, "delta": 0.40, "T": 0.006},
-        "alpha_peak_over_stop": est.alpha_peak / a.alpha_stop,
-        "excitation_crest_factor": excitation.crest_factor,
-        "friction": settings["friction"],
-        "params": settings["params"],
-        "seed": seed,
-    }
-    return frf_columns(est, fit), summary
+    result = ident.identify_arm(
+        data, model=settings["model"], period=settings["period"], **periods, **band
+    )
+    summary = (
+        arm_summary(result)
+        | arm_truth_and_errors(result, plant)
+        | {
+            "paper": {"k": 1.86, "omega0": 22.36, "delta": 0.40, "T": 0.006},
+            "alpha_peak_over_stop": result.est.alpha_peak / plant.arm.alpha_stop,
+            "excitation_crest_factor": excitation.crest_factor,
+            "friction": settings["friction"],
+            "params": settings["params"],
+            "seed": seed,
+        }
+    )
+    return frf_columns(result.est, summary), summary
 
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
-    """Fig. 6 through ``plot_bode`` from the stored lines and fit."""
+    """Fig. 6 through ``plot_bode`` from the stored lines and fits."""
     est = ident.FrfEstimate(
         freqs=columns["f_hz"],
         G=(columns["G_re"] + 1j * columns["G_im"]) / BAR,
         crest_factor=summary["crest_factor"],
         alpha_peak=summary["alpha_peak"],
     )
-    fit = ident.ArmFit(
-        k=summary["k"] / BAR,
-        omega0=summary["omega0"],
-        delta=summary["delta"],
-        T=summary["T"],
-        rms_log_mag=summary["rms_log_mag"],
-        rms_phase=np.radians(summary["rms_phase_deg"]),
-    )
-    plot_bode(est, fit, path, truth=summary["truth"])
+    plot_bode(est, summary, path)

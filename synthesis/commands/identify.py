@@ -42,6 +42,13 @@ ARM_HELP = """\
 Arm transfer function of Sec. III-B, eq. (4): k, omega0, delta, T fitted to the frequency
 response estimated from a periodic Newman-phase multisine in Delta p.
 
+--model friction (default): the frequency-domain fit of eq. (4) ("linear" in the output)
+is the start of a time-domain grey-box refinement: eq. (5) with LuGre joint friction
+(Coulomb level Fc, bristle stiffness sigma0 and damping sigma1; no Stribeck term), driven
+by the averaged Delta p period delayed by T, fitted to the averaged alpha period in its
+periodic steady state. The linear fit absorbs the friction as extra damping (delta and T
+come out high); the refinement separates them. --model linear: eq. (4) alone.
+
 SOURCE: CSV with a header and columns t [s], dp = p_A - p_B [Pa], alpha [rad]; or a
 runtime telemetry log (.mcap) whose /tick channel holds t, p_a, p_b [Pa], alpha [rad].
 The data must start with the first period of the excitation; --discard periods are
@@ -50,7 +57,10 @@ dropped as transient and the next --average periods averaged; the lines k/--peri
 --simulate: the plant's arm with Delta p imposed (ideal actuator), the pendulum detached,
 a multisine over --fmin ... --fmax on lines 1/--period apart with --dp-peak amplitude,
 --discard + --average periods, with sensor noise unless --noise-free.
---out DIR: arm_data.csv, arm_frf.parquet, arm_fit.json, arm_bode.png (replaced).
+--out DIR: arm_data.csv, arm_frf.parquet, arm_fit.json, arm_bode.png (replaced); the
+JSON's k, omega0, delta, T are the --model's, "linear" holds the linear fit, and
+"friction_fit" the friction estimates [bar, bar/rad, bar*s/rad] with the time-domain
+residual rms of both fits [rad].
 Give SOURCE or --simulate, not both: simulated data are written to --out DIR and can be
 read back from there as SOURCE."""
 
@@ -78,6 +88,12 @@ def add_parser(sub) -> None:
     )
     arm.add_argument(
         "--dp-peak", type=float, default=None, help="--simulate: multisine peak [bar] (0.3)"
+    )
+    arm.add_argument(
+        "--model",
+        default=None,
+        metavar="linear|friction",
+        help="model reported as k, omega0, delta, T (default friction; see above)",
     )
     arm.add_argument(
         "--friction",
@@ -293,12 +309,14 @@ def run_arm(args: argparse.Namespace) -> int:
     from synthesis import identify as ident
 
     _check_mode(args, ("seed", "noise_free", "dp_peak", "friction"))
+    model = args.model or "friction"
+    if model not in ident.ARM_MODELS:
+        raise ConfigError("--model", f"{model!r} is not one of {', '.join(ident.ARM_MODELS)}")
     params = load_params(args.params)
     start = time.perf_counter()
     band = {"f_min": args.fmin, "f_max": args.fmax}
-    ident.check_experiment(
-        period=args.period, n_average=args.average, n_discard=args.discard, **band
-    )
+    periods = {"period": args.period, "n_average": args.average, "n_discard": args.discard}
+    ident.check_experiment(**periods, **band)
     simulated = {}
     if args.simulate:
         data, simulated = _simulate_arm(args, params, band)
@@ -306,11 +324,9 @@ def run_arm(args: argparse.Namespace) -> int:
         data = ident.read_arm_mcap(args.source)
     else:
         data = ident.read_arm_csv(args.source)
-    est = ident.estimate_frf(
-        data, period=args.period, n_average=args.average, n_discard=args.discard, **band
-    )
-    fit = ident.fit_second_order_delay(est.freqs, est.G)
-    summary = arm_summary(fit, est) | {
+    result = ident.identify_arm(data, model=model, **periods, **band)
+    est = result.est
+    summary = arm_summary(result) | {
         "source": "simulate" if args.simulate else str(args.source),
         "period": args.period,
         "averaged": args.average,
@@ -320,22 +336,21 @@ def run_arm(args: argparse.Namespace) -> int:
     if args.simulate:
         summary |= simulated
         summary["alpha_peak_over_stop"] = est.alpha_peak / params.arm.alpha_stop
-        summary["truth"] = _arm_truth(params)
-        summary["errors"] = ident.arm_errors(fit, params)
+        summary |= arm_truth_and_errors(result, params)
     summary["run_s"] = time.perf_counter() - start
     text = (
-        f"arm: k = {summary['k']:.4g} rad/bar, omega0 = {fit.omega0:.4g} rad/s, delta = "
-        f"{fit.delta:.4g}, T = {1e3 * fit.T:.3g} ms ({est.freqs.size} lines, crest factor "
-        f"{est.crest_factor:.3f})"
+        f"arm ({model}): k = {summary['k']:.4g} rad/bar, omega0 = {summary['omega0']:.4g} "
+        f"rad/s, delta = {summary['delta']:.4g}, T = {1e3 * summary['T']:.3g} ms "
+        f"({est.freqs.size} lines, crest factor {est.crest_factor:.3f})"
     )
 
     def write(stage: Path) -> None:
         from runtime.tables import write_parquet
 
         ident.write_csv(stage / "arm_data.csv", data.columns())
-        write_parquet(frf_columns(est, fit), stage / "arm_frf.parquet")
+        write_parquet(frf_columns(est, summary), stage / "arm_frf.parquet")
         _write_json(stage / "arm_fit.json", summary)
-        plot_bode(est, fit, stage / "arm_bode.png", truth=summary.get("truth"))
+        plot_bode(est, summary, stage / "arm_bode.png")
 
     return _report(args, summary, text, write)
 
@@ -360,42 +375,101 @@ def _simulate_arm(args: argparse.Namespace, params, band: dict):
     return data, {"friction": friction, "dp_peak": peak}
 
 
-def arm_summary(fit, est) -> dict:
-    """JSON-ready numbers of an arm fit: k [rad/bar], omega0 [rad/s], delta, T [s], ..."""
-    return {
-        "k": fit.k * BAR,
-        "omega0": fit.omega0,
-        "delta": fit.delta,
-        "T": fit.T,
+def _eq4(fit) -> dict:
+    """k [rad/bar], omega0 [rad/s], delta [-], T [s] of a fit of eq. (4) or (5)."""
+    return {"k": fit.k * BAR, "omega0": fit.omega0, "delta": fit.delta, "T": fit.T}
+
+
+def arm_summary(result) -> dict:
+    """JSON-ready numbers of an ``identify_arm`` result: the reported model's k [rad/bar],
+    omega0 [rad/s], delta, T [s]; ``linear``: the frequency-domain eq. (4) fit with its
+    residuals; ``friction_fit`` (model friction): the friction estimates [bar units]."""
+    est = result.est
+    linear = result.linear
+    summary = _eq4(result.fit) | {
+        "model": result.model,
         "crest_factor": est.crest_factor,
         "lines": int(est.freqs.size),
         "alpha_peak": est.alpha_peak,
-        "rms_log_mag": fit.rms_log_mag,
-        "rms_phase_deg": fit.rms_phase * DEG,
+        "linear": _eq4(linear)
+        | {"rms_log_mag": linear.rms_log_mag, "rms_phase_deg": linear.rms_phase * DEG},
         "units": {"k": "rad/bar", "omega0": "rad/s", "T": "s", "alpha_peak": "rad"},
+    }
+    if result.friction is not None:
+        summary["friction_fit"] = _friction_summary(result.friction)
+    return summary
+
+
+def _friction_summary(fit) -> dict:
+    """The friction estimates and residuals of a FrictionFit in bar units."""
+    return {
+        "Fc": fit.Fc / BAR,
+        "sigma0": fit.sigma0 / BAR,
+        "sigma1": fit.sigma1 / BAR,
+        "offset": fit.offset,
+        "rms": fit.rms,
+        "rms_linear": fit.rms_linear,
+        "nfev": fit.nfev,
+        "converged": fit.converged,
+        "fit_s": fit.fit_s,
+        "units": {
+            "Fc": "bar",
+            "sigma0": "bar/rad",
+            "sigma1": "bar*s/rad",
+            "offset": "rad",
+            "rms": "rad",
+            "rms_linear": "rad",
+            "fit_s": "s",
+        },
     }
 
 
-def _arm_truth(params) -> dict:
-    a = params.arm
-    return {"k": a.k * BAR, "omega0": a.omega0, "delta": a.delta, "T": a.delay}
+def arm_truth_and_errors(result, params) -> dict:
+    """``truth``: the plant's eq. (4) and LuGre friction [bar units]; ``errors``: the
+    reported fit minus truth (relative for k, omega0, delta; T [s]); ``errors_linear``:
+    the same for the linear fit."""
+    from synthesis.identify import arm_errors
+
+    a, f = params.arm, params.friction
+    truth = {"k": a.k * BAR, "omega0": a.omega0, "delta": a.delta, "T": a.delay}
+    truth |= {
+        "Fc": f.Fc / BAR,
+        "Fs": f.Fs / BAR,
+        "sigma0": f.sigma0 / BAR,
+        "sigma1": f.sigma1 / BAR,
+    }
+    return {
+        "truth": truth,
+        "errors": arm_errors(result.fit, params),
+        "errors_linear": arm_errors(result.linear, params),
+    }
 
 
-def frf_columns(est, fit) -> dict[str, np.ndarray]:
-    """The estimated and fitted response at the lines: f [Hz], G [rad/bar] re/im/abs/phase."""
+def _eq4_response(freqs, values: dict):
+    """Eq. (4) at freqs [Hz] from summary-style values (k in rad/bar): (L,) [rad/bar]."""
     from synthesis.identify import second_order_delay
 
-    model = second_order_delay(est.freqs, fit.k, fit.omega0, fit.delta, fit.T) * BAR
+    eq4 = (values["k"], values["omega0"], values["delta"], values["T"])
+    return second_order_delay(freqs, *eq4)
+
+
+def frf_columns(est, summary: dict) -> dict[str, np.ndarray]:
+    """The estimated response at the lines and the fits: f [Hz], G [rad/bar] re/im/abs/
+    phase; fit_*: the reported model's eq. (4) (its linear part for model friction);
+    linear_*: the frequency-domain eq. (4) fit."""
     measured = est.G * BAR
-    return {
+    columns = {
         "f_hz": est.freqs,
         "G_re": measured.real,
         "G_im": measured.imag,
         "G_abs": np.abs(measured),
         "G_phase_deg": np.unwrap(np.angle(measured)) * DEG,
-        "fit_abs": np.abs(model),
-        "fit_phase_deg": np.unwrap(np.angle(model)) * DEG,
     }
+    for name, values in (("fit", summary), ("linear", summary["linear"])):
+        model = _eq4_response(est.freqs, values)
+        columns[f"{name}_abs"] = np.abs(model)
+        columns[f"{name}_phase_deg"] = np.unwrap(np.angle(model)) * DEG
+    return columns
 
 
 def _db(G) -> np.ndarray:
@@ -403,30 +477,35 @@ def _db(G) -> np.ndarray:
     return 20.0 * np.log10(np.abs(G) * BAR)
 
 
-def plot_bode(est, fit, path: Path, *, truth: dict | None = None) -> None:
-    """Fig. 6: Bode plot Delta p [bar] -> alpha [rad], estimated lines vs the fitted eq. (4)
-    (and the true plant's eq. (4) when known)."""
+def plot_bode(est, summary: dict, path: Path) -> None:
+    """Fig. 6: Bode plot Delta p [bar] -> alpha [rad], estimated lines against eq. (4) with
+    the reported fit (``summary`` of ``arm_summary``), the linear fit when the reported one
+    is friction-aware, and the true plant's eq. (4) when ``summary`` has a ``truth``."""
     import matplotlib.pyplot as plt
 
     import synthesis.plots  # noqa: F401  (selects the Agg backend)
-    from synthesis.identify import second_order_delay
 
     f = np.geomspace(0.8 * est.freqs[0], 1.25 * est.freqs[-1], 400)
-    curves = [(second_order_delay(f, fit.k, fit.omega0, fit.delta, fit.T), "C0-", "fitted")]
-    if truth is not None:
-        true = second_order_delay(f, truth["k"] / BAR, truth["omega0"], truth["delta"], truth["T"])
-        curves.append((true, "k--", "true plant (eq. 4)"))
+    curves = [(summary, "C0-", "fitted")]
+    if summary["model"] == "friction":
+        curves = [
+            (summary, "C0-", "friction-aware fit, its eq. 4"),
+            (summary["linear"], "C2-.", "linear fit of eq. 4"),
+        ]
+    if "truth" in summary:
+        curves.append((summary["truth"], "k--", "true plant (eq. 4)"))
     fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 7), sharex=True, constrained_layout=True)
     ax_m.semilogx(est.freqs, _db(est.G), "o", color="C3", ms=4, label="estimated")
     ax_p.semilogx(est.freqs, np.unwrap(np.angle(est.G)) * DEG, "o", color="C3", ms=4)
-    for G, style, label in curves:
+    for values, style, label in curves:
+        G = _eq4_response(f, values) / BAR
         ax_m.semilogx(f, _db(G), style, lw=1.3, label=label)
         ax_p.semilogx(f, np.unwrap(np.angle(G)) * DEG, style, lw=1.3)
     ax_m.set_ylabel(r"$|G|$ [dB re 1 rad/bar]")
     ax_m.set_title(
-        f"k = {fit.k * BAR:.3f} rad/bar, $\\omega_0$ = {fit.omega0:.2f} rad/s, "
-        f"$\\delta$ = {fit.delta:.3f}, T = {1e3 * fit.T:.2f} ms "
-        f"(crest factor {est.crest_factor:.2f})"
+        f"{summary['model']}: k = {summary['k']:.3f} rad/bar, "
+        f"$\\omega_0$ = {summary['omega0']:.2f} rad/s, $\\delta$ = {summary['delta']:.3f}, "
+        f"T = {1e3 * summary['T']:.2f} ms (crest factor {est.crest_factor:.2f})"
     )
     ax_m.legend(loc="lower left")
     ax_p.set_ylabel("phase [deg]")
