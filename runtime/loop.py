@@ -19,6 +19,7 @@ counted and its missed deadlines are skipped, never caught up in a burst.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import time
 from dataclasses import dataclass
@@ -275,7 +276,7 @@ def run(
                 sensors=sample,
                 duties=prev_duty,
                 overrun=overrun,
-                estimator_norm=float(np.linalg.norm(ocs.x_hat)),
+                estimator_norm=math.hypot(*ocs.x_hat.tolist()),
                 sensor_invalid=getattr(plant, "invalid", 0) > 0,
                 device_latched=getattr(plant, "latched", False),
             ),

@@ -37,7 +37,7 @@ import enum
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 from runtime.errors import ConfigError, SafetyError
 from runtime.io.protocol import CommandFlags
@@ -200,9 +200,9 @@ class SensorValues:
     beta: float
 
 
-@dataclass(frozen=True, slots=True)
-class SupervisorInput:
-    """What the loop knows at the start of a tick.
+class SupervisorInput(NamedTuple):
+    """What the loop knows at the start of a tick (a NamedTuple: built every 5 ms, and a
+    tuple costs a fifth of a frozen dataclass to make).
 
     Attributes:
         tick: tick counter of the 200 Hz loop.
@@ -224,9 +224,9 @@ class SupervisorInput:
     device_latched: bool = False
 
 
-@dataclass(frozen=True, slots=True)
-class SupervisorState:
-    """Everything the supervisor carries between ticks.
+class SupervisorState(NamedTuple):
+    """Everything the supervisor carries between ticks (immutable; a NamedTuple, as
+    :class:`SupervisorInput`).
 
     Attributes:
         mode, reason: current mode and, when TRIPPED, the first fault; detail says what
@@ -470,7 +470,7 @@ def disarm(state: SupervisorState) -> SupervisorState:
     """Operator stop: VENT (a TRIPPED state stays TRIPPED, keeping its reason)."""
     if state.mode is Mode.TRIPPED:
         return state
-    return dataclasses.replace(state, mode=Mode.VENT, duties=(0.0, 0.0, 0.0, 0.0))
+    return state._replace(mode=Mode.VENT, duties=(0.0, 0.0, 0.0, 0.0))
 
 
 def select_duties(state: SupervisorState, *, controller, previous):
