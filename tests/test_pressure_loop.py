@@ -149,3 +149,19 @@ def test_pressure_steps_fig8_bypass_reduces_the_dead_band_error():
     assert np.all(without < -0.02e5)  # dead band: small corrections impossible (Sec. IV-A)
     assert np.all(np.abs(with_bp) < np.abs(without))
     assert np.mean(np.abs(with_bp[:3])) < 0.5 * np.mean(np.abs(without[:3]))
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_scalar_loop_survives_non_finite_sensors_with_closed_valves(bad):
+    """The runtime's float path never raises on a NaN or infinite reading and every duty
+    stays a number in [0, 1]; keeping them from the valves is the supervisor's job (it
+    trips on the reading the same tick, tests/test_supervisor.py)."""
+    pr = default_pressure_params(PLANT, jitter_amp=4000.0, bypass_on=1.0)
+    s = pressure_init(pr, (SRC, 1.5e5, 1.5e5), 0.0, xp=scalarxp)
+    for p_meas, alpha in (
+        ((SRC, bad, 1.5e5), 0.0),
+        ((bad, 1.5e5, 1.5e5), 0.0),
+        ((SRC, 1.5e5, 1.5e5), bad),
+    ):
+        _, out = pressure_update(pr, s, p_meas, alpha, 0.5, xp=scalarxp)
+        assert all(math.isfinite(d) and 0.0 <= d <= 1.0 for d in out.duty)
