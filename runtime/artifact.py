@@ -28,7 +28,13 @@ from runtime.control.lqg import LqgParams, LqgState, lqg_init, lqg_update, valid
 from runtime.control.mpc import MpcParams, OsqpSettings
 from runtime.control.pressure import PressureLoopParams
 from runtime.errors import ArtifactError, ConfigError
-from runtime.physics.params import BladderParams, GasParams, ValveParams
+from runtime.physics.params import (
+    BladderParams,
+    GasParams,
+    ValveParams,
+    check_field,
+    check_laminar_band,
+)
 
 SCHEMA_VERSION = 1
 KINDS = ("lqg", "mpc")  # mpc: the MPC on the LQG estimate, LQG as its fallback
@@ -195,11 +201,21 @@ def _finite_number(doc: dict, path: str, *, lo: float = -math.inf, hi: float = m
 
 
 def _nested_params(doc: dict, key: str, cls: type) -> Any:
+    """A controller model (gas, valve, bladder): exactly its fields, each finite and inside
+    the interval the plant parameter files allow (``runtime.physics.params``)."""
     table = _get(doc, f"pressure_loop.{key}", dict)
     names = [f.name for f in dataclasses.fields(cls)]
     if set(table) != set(names):
         raise ArtifactError(f"pressure_loop.{key}", f"expected exactly the fields {names}")
-    return cls(**{n: _finite_number(doc, f"pressure_loop.{key}.{n}") for n in names})
+    values = {}
+    for name in names:
+        path = f"pressure_loop.{key}.{name}"
+        values[name] = _finite_number(doc, path)
+        try:
+            check_field(path, cls, name, values[name])
+        except ConfigError as exc:
+            raise ArtifactError(exc.key, exc.message) from None
+    return cls(**values)
 
 
 def _pressure_from_json(doc: dict) -> PressureLoopParams:
@@ -217,6 +233,10 @@ def _pressure_from_json(doc: dict) -> PressureLoopParams:
     if values["filter_hz"] >= values["rate"] / 2:
         raise ArtifactError("pressure_loop.filter_hz", "must lie below the Nyquist frequency")
     values.update({n: _nested_params(doc, n, cls) for n, cls in NESTED.items()})
+    try:
+        check_laminar_band("pressure_loop.valve", values["valve"])
+    except ConfigError as exc:
+        raise ArtifactError(exc.key, exc.message) from None
     return PressureLoopParams(**values)
 
 

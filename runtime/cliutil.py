@@ -27,7 +27,9 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse ``argv``, run ``args.func(args)`` and map known errors to exit codes."""
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # inside the try: a reader that left shows here, not at exit
+        return code
     except ConfigError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -16,10 +16,11 @@ class ConfigError(WorkbenchError, ValueError):
 
     Attributes:
         key: dotted path of the offending entry, e.g. ``"valve.b"``.
+        message: what is wrong with it (the text after ``key: ``).
     """
 
     def __init__(self, key: str, message: str):
-        self.key = key
+        self.key, self.message = key, message
         super().__init__(f"{key}: {message}")
 
 

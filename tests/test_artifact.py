@@ -77,6 +77,11 @@ def edit_json(path, fn):
         (lambda d: d["timing"].update(compute_delay_ticks=9), "timing.compute_delay_ticks"),
         (lambda d: d["pressure_loop"].update(tau_p=-0.02), "pressure_loop.tau_p"),
         (lambda d: d["pressure_loop"]["valve"].pop("b"), "pressure_loop.valve"),
+        # finite but outside what a plant file admits: the 200 Hz law would divide by zero
+        (lambda d: d["pressure_loop"]["valve"].update(r_lam=1.0), "pressure_loop.valve.r_lam"),
+        (lambda d: d["pressure_loop"]["valve"].update(r_lam=0.2), "pressure_loop.valve.r_lam"),
+        (lambda d: d["pressure_loop"]["gas"].update(T0=-273.0), "pressure_loop.gas.T0"),
+        (lambda d: d["pressure_loop"]["bladder"].update(V_min=0.0), "pressure_loop.bladder.V_min"),
         (lambda d: d["limits"].update(p_trip="high"), "limits.p_trip"),
     ],
 )

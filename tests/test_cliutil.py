@@ -1,6 +1,7 @@
 """Shared CLI plumbing: exit codes and a reader that leaves early."""
 
 import argparse
+import os
 import subprocess
 import sys
 import textwrap
@@ -28,19 +29,23 @@ def test_closed_stdout_exits_1_without_a_traceback():
     code = textwrap.dedent(
         """
         import argparse
+        import time
         from runtime.cliutil import run_main
 
         def chatty(args):
-            for i in range(200_000):
-                print(i)
+            print("0")
+            print("x" * 40_000)  # over the 8 kB buffer: written to the pipe now
+            time.sleep(0.5)  # the reader reads one line and leaves meanwhile
+            print("tail")  # buffered: reaches the closed pipe only at the final flush
 
         p = argparse.ArgumentParser()
         p.set_defaults(func=chatty)
         raise SystemExit(run_main(p, []))
         """
     )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}
     proc = subprocess.Popen(
-        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
     )
     assert proc.stdout.readline() == b"0\n"
     proc.stdout.close()

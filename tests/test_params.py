@@ -56,6 +56,7 @@ def mutate(group, key, entry):
         ("bladder", "V0", {"value": -0.1, "unit": "l"}, "outside the allowed"),
         ("valve", "b", {"value": 1.0, "unit": "1"}, "outside the allowed (0, 1)"),
         ("valve", "b", {"value": 0.0, "unit": "1"}, "outside the allowed (0, 1)"),
+        ("valve", "r_lam", {"value": 0.2, "unit": "1"}, "must exceed the critical pressure ratio"),
         ("arm", "k", {"value": math.nan, "unit": "rad/bar"}, "finite"),
         ("arm", "k", {"value": "fast", "unit": "rad/bar"}, "must be a number"),
         ("arm", "k", 1.86, "expected"),

@@ -180,6 +180,28 @@ def _field_names(cls: type) -> list[str]:
     return [f.name for f in dataclasses.fields(cls)]
 
 
+def check_field(key: str, cls: type, name: str, value: float) -> None:
+    """Raise ConfigError naming ``key`` when ``value`` lies outside the admissible interval
+    of field ``name`` of the parameter class ``cls`` (its metadata, SI units)."""
+    meta = next(f.metadata for f in dataclasses.fields(cls) if f.name == name)
+    _check_range(key, value, meta)
+
+
+def check_laminar_band(prefix: str, valve: ValveParams, *ratios: float) -> None:
+    """The laminar band must start above every critical pressure ratio it is used with
+    (the valve's b and, in the plant, the bypass's), else ISO 6358 is not C1 there.
+
+    Raises:
+        ConfigError: naming ``<prefix>.r_lam``.
+    """
+    for b in (valve.b, *ratios):
+        if not valve.r_lam > b:
+            raise ConfigError(
+                f"{prefix}.r_lam",
+                f"{valve.r_lam:g} must exceed the critical pressure ratio {b:g}",
+            )
+
+
 def _check_range(key: str, value: float, meta: dict[str, Any]) -> None:
     lo, hi = meta["lo"], meta["hi"]
     too_low = value <= lo if meta["open_lo"] else value < lo
@@ -241,6 +263,7 @@ def params_from_mapping(data: dict[str, Any]) -> PlantParams:
             values[f.name], source = _parse_entry(key, table[f.name], f.metadata)
             provenance.append((key, source))
         groups[gname] = cls(**values)
+    check_laminar_band("valve", groups["valve"], groups["bypass"].b)
     friction = groups["friction"]
     if friction.Fs < friction.Fc:
         raise ConfigError("friction.Fs", "stiction level Fs must be >= Coulomb level Fc")
