@@ -5,22 +5,22 @@ jax.numpy inside the synthesis simulation). On the runtime's scalars numpy spend
 1-2 us of dispatch per call, which makes up most of a tick; the same law evaluated with
 this module on floats does the arithmetic in tens of nanoseconds per operation.
 
-Semantics follow numpy's on 0-d inputs wherever the laws can see a difference: NaN
-propagates through ``maximum``/``minimum``/``sign``/``floor``; ``where`` evaluates both
-branches (its arguments are already computed) and picks one; a comparison with NaN is
-false. Unlike numpy, ``sqrt`` of a negative number raises ValueError: the laws guard
-every square root with a ``where`` first, so this never happens on valid code paths.
+Only what the pressure loop calls is here (``runtime.control.pressure`` and the valve,
+chamber and clip helpers it uses). Semantics follow numpy's on 0-d inputs wherever the
+laws can see a difference: NaN propagates through ``maximum``/``minimum``/``floor``;
+``where`` picks between two already evaluated branches; a comparison with NaN is false.
+Two differences remain, which valid parameters never reach (the artifact loader checks
+their ranges, e.g. r_lam > b): ``sqrt`` of a negative number and a float division by zero
+raise (ValueError, ZeroDivisionError) where numpy returns NaN or inf. The laws guard the
+square roots and divisions that sensor values reach with a ``where``.
 """
 
 from __future__ import annotations
 
 import math
 
-exp = math.exp
-expm1 = math.expm1
 sqrt = math.sqrt
 tan = math.tan
-abs = abs  # noqa: A001 - the namespace mirrors numpy's name
 
 
 def where(condition, x, y):
@@ -36,15 +36,6 @@ def maximum(x, y):
 def minimum(x, y):
     """The smaller of x and y; NaN if either is NaN (``numpy.minimum``)."""
     return x if (x <= y or x != x) else y
-
-
-def sign(x):
-    """-1.0, 0.0 or 1.0; NaN for NaN (``numpy.sign``)."""
-    if x > 0.0:
-        return 1.0
-    if x < 0.0:
-        return -1.0
-    return x * 0.0  # 0.0, or NaN for NaN
 
 
 def floor(x):

@@ -678,7 +678,7 @@ def fit_second_order_delay(freqs, G) -> ArmFit:
     return ArmFit(k, omega0, delta, T, float(rms[0]), float(rms[1]))
 
 
-def arm_errors(fit: ArmFit, params: PlantParams) -> dict[str, float]:
+def arm_errors(fit: ArmFit | FrictionFit, params: PlantParams) -> dict[str, float]:
     """Fit minus truth: relative for k, omega0, delta; absolute for T [s]."""
     a = params.arm
     return {
@@ -862,8 +862,17 @@ def _warmup_samples(start: ArmFit, avg: PeriodAverage) -> int:
 def _bristle_limits(start: ArmFit, h: float) -> tuple[float, float]:
     """Largest sigma0 [bar/rad] and sigma1 [bar s/rad] that the RK4 step h [s] resolves:
     presliding frequency omega0 sqrt(1 + k sigma0) <= 1/h, damping rate omega0^2 k sigma1
-    <= 1/h, for the start's k and omega0."""
+    <= 1/h, for the start's k and omega0.
+
+    Raises ConfigError when h omega0 >= 0.5: the step would not resolve the arm itself.
+    """
     k_bar, omega0 = start.k * BAR, start.omega0
+    if not h * omega0 < 0.5:
+        raise ConfigError(
+            "omega0",
+            f"the linear fit's {omega0:.4g} rad/s is beyond what the grey-box model's "
+            f"{1e3 * h:g} ms step resolves; use the linear model (--model linear)",
+        )
     sigma0 = (1.0 / (h * omega0) ** 2 - 1.0) / k_bar
     return sigma0, 1.0 / (h * omega0**2 * k_bar)
 
@@ -955,6 +964,12 @@ class ArmIdentification:
         return self.linear if self.friction is None else self.friction
 
 
+def check_arm_model(model: str, *, key: str = "model") -> None:
+    """Raise ConfigError naming ``key`` unless ``model`` is one of ARM_MODELS."""
+    if model not in ARM_MODELS:
+        raise ConfigError(key, f"{model!r} is not one of {', '.join(ARM_MODELS)}")
+
+
 def identify_arm(
     data: ArmData,
     *,
@@ -972,8 +987,7 @@ def identify_arm(
         ConfigError: ``model`` not in ARM_MODELS, or the data or experiment settings (see
             estimate_frf).
     """
-    if model not in ARM_MODELS:
-        raise ConfigError("model", f"{model!r} is not one of {', '.join(ARM_MODELS)}")
+    check_arm_model(model)
     periods = {"period": period, "n_average": n_average, "n_discard": n_discard}
     est = estimate_frf(data, **periods, f_min=f_min, f_max=f_max)
     linear = fit_second_order_delay(est.freqs, est.G)

@@ -152,16 +152,23 @@ def test_pressure_steps_fig8_bypass_reduces_the_dead_band_error():
 
 
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
-def test_scalar_loop_survives_non_finite_sensors_with_closed_valves(bad):
-    """The runtime's float path never raises on a NaN or infinite reading and every duty
-    stays a number in [0, 1]; keeping them from the valves is the supervisor's job (it
-    trips on the reading the same tick, tests/test_supervisor.py)."""
+def test_scalar_loop_never_raises_on_non_finite_sensors(bad):
+    """The runtime's float path never raises on a NaN or infinite reading, also while the
+    reading sits in the filter state over the following ticks, and every duty stays a
+    number in [0, 1]; keeping them from the valves is the supervisor's job (it trips on
+    the reading the same tick, tests/test_supervisor.py)."""
     pr = default_pressure_params(PLANT, jitter_amp=4000.0, bypass_on=1.0)
-    s = pressure_init(pr, (SRC, 1.5e5, 1.5e5), 0.0, xp=scalarxp)
-    for p_meas, alpha in (
-        ((SRC, bad, 1.5e5), 0.0),
-        ((bad, 1.5e5, 1.5e5), 0.0),
-        ((SRC, 1.5e5, 1.5e5), bad),
-    ):
-        _, out = pressure_update(pr, s, p_meas, alpha, 0.5, xp=scalarxp)
-        assert all(math.isfinite(d) and 0.0 <= d <= 1.0 for d in out.duty)
+    good = (SRC, 1.5e5, 1.5e5)
+    for bad_tick in ((SRC, bad, 1.5e5), (bad, 1.5e5, 1.5e5), (SRC, 1.5e5, bad)):
+        for alpha_bad in (False, True):
+            s = pressure_init(pr, good, 0.0, xp=scalarxp)
+            for k in range(6):
+                p_meas, alpha = (bad_tick, bad if alpha_bad else 0.0) if k == 1 else (good, 0.0)
+                s, out = pressure_update(pr, s, p_meas, alpha, 0.5, xp=scalarxp)
+                assert all(math.isfinite(d) and 0.0 <= d <= 1.0 for d in out.duty)
+
+
+def test_measurement_must_be_one_sample():
+    """A batched (N, 3) array without vmap is refused instead of read as three samples."""
+    with pytest.raises(ValueError, match="p_meas"):
+        pressure_init(PR, np.full((4, 3), P0), 0.0, xp=np)

@@ -115,13 +115,25 @@ def _lowpass_coefficients(params: PressureLoopParams, *, xp: Any):
     return w / (1.0 + w), (w - 1.0) / (w + 1.0)
 
 
+def _split_measurement(p_meas):
+    """(p_src, p_A, p_B) from a 3-tuple or a (3,) array (one sample; batch with vmap).
+
+    Raises ValueError for an array of another shape, e.g. a batch (N, 3) outside vmap.
+    """
+    shape = getattr(p_meas, "shape", (3,))
+    if tuple(shape) != (3,):
+        raise ValueError(f"p_meas: expected (p_src, p_A, p_B) of shape (3,), got {shape}")
+    return p_meas[0], p_meas[1], p_meas[2]
+
+
 def pressure_init(params: PressureLoopParams, p_meas, alpha_meas, *, xp: Any) -> PressureLoopState:
     """Start the filters at the first measurement.
 
     p_meas: the measured (p_src, p_A, p_B) [Pa absolute], a (3,) array or a 3-tuple of (...)
     values; alpha_meas: (...) measured arm angle [rad].
     """
-    p = (p_meas[1], p_meas[2])
+    _, p_a, p_b = _split_measurement(p_meas)
+    p = (p_a, p_b)
     alpha = alpha_meas + 0.0 * p[0]
     return PressureLoopState(p, p, alpha, 0.0 * alpha, 0.0 * alpha)
 
@@ -194,7 +206,8 @@ def pressure_track(
         (new state, duty: 4-tuple (inlet A, exhaust A, inlet B, exhaust B)).
     """
     k, a1 = _lowpass_coefficients(params, xp=xp)
-    p_raw = (p_meas[1], p_meas[2])
+    p_src, p_a, p_b = _split_measurement(p_meas)
+    p_raw = (p_a, p_b)
     p_filt = tuple(
         k * (raw + old) - a1 * filt
         for raw, old, filt in zip(p_raw, state.p_in, state.p_filt, strict=True)
@@ -205,7 +218,7 @@ def pressure_track(
     duty = ()
     for p, target, volume, dv_dalpha in zip(p_filt, p_des, (v_a, v_b), (dv_a, dv_b), strict=True):
         mdot = desired_mass_flow(params, p, target, volume, dv_dalpha * alpha_rate)
-        duty += flow_duties(params, mdot, p, p_meas[0], xp=xp)
+        duty += flow_duties(params, mdot, p, p_src, xp=xp)
     alpha = alpha_meas + 0.0 * alpha_rate
     return PressureLoopState(p_raw, p_filt, alpha, alpha_rate, state.tick + 1.0), duty
 

@@ -310,8 +310,7 @@ def run_arm(args: argparse.Namespace) -> int:
 
     _check_mode(args, ("seed", "noise_free", "dp_peak", "friction"))
     model = args.model or "friction"
-    if model not in ident.ARM_MODELS:
-        raise ConfigError("--model", f"{model!r} is not one of {', '.join(ident.ARM_MODELS)}")
+    ident.check_arm_model(model, key="--model")
     params = load_params(args.params)
     start = time.perf_counter()
     band = {"f_min": args.fmin, "f_max": args.fmax}
