@@ -165,7 +165,11 @@ def test_arm_cli_outputs_and_csv_round_trip(arm_reference_run, capsys):
     for key in ("k", "omega0", "delta", "T", "crest_factor"):
         assert np.isfinite(summary[key])
     assert summary["k"] == pytest.approx(1.86, rel=0.03)  # rad/bar
-    assert 1.5 < summary["crest_factor"] < 1.8
+    # crest factor of the measured (noisy, averaged) input = that of the ideal Newman
+    # multisine, max |x| / rms(x) computed here from its samples
+    ideal = ident.newman_multisine().signal
+    crest = np.max(np.abs(ideal)) / np.sqrt(np.mean(ideal**2))
+    assert summary["crest_factor"] == pytest.approx(crest, rel=0.01)
     names = sorted(p.name for p in out.iterdir())
     assert names == ["arm_bode.png", "arm_data.csv", "arm_fit.json", "arm_frf.parquet"]
     assert (out / "arm_bode.png").stat().st_size > 20_000
