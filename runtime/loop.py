@@ -306,9 +306,7 @@ def run(
         pls, out = pressure_update(
             controller.pressure, pls, (s.p_src, s.p_a, s.p_b), s.alpha, u, xp=scalarxp
         )
-        duty = sv.select_duties(
-            sup, controller=tuple(float(d) for d in out.duty), previous=prev_duty
-        )
+        duty = sv.select_duties(sup, controller=out.duty, previous=prev_duty)
         cols["compute_s"][k] = time.perf_counter() - t0  # supervisor + controllers, not the plant
         plant.apply(k, duty, sup.mode)
         prev_duty = duty

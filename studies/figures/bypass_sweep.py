@@ -26,12 +26,9 @@ from studies.figures.fig8 import (
     L_PER_S_BAR,
     LOW_BAND,
     band_mean,
-    load_plant,
     number_list,
     simulate_steps,
-    staircase,
-    step_config,
-    step_errors,
+    step_experiment,
 )
 from studies.figures.fig8 import validate as validate_steps
 from synthesis.config import get_number
@@ -74,18 +71,17 @@ def quick(settings: dict) -> dict:
 
 def compute(settings: dict, *, seed: int):
     """One row per throttle: mean |steady error| [bar] at low and high pressure, air [g]."""
-    plant = load_plant(settings["params"])
-    step = step_config(settings["substeps"], settings["pwm"])
-    hold = int(round(settings["hold_s"] * step.tick_rate))
-    settle = int(round(settings["settle_s"] * step.tick_rate))
-    levels, gauge = staircase(settings["step"], settings["top"], hold)
+    ex = step_experiment(settings)
+    plant, levels = ex.plant, ex.levels
     c = np.asarray(settings["c_bypass"])
     tuned = settings["tuned_at"]
     factor = tuning_factor(plant, tuned) if tuned is not None else None
     throttles = np.concatenate([c, c]) if tuned is not None else c
     comp = np.concatenate([c, c * factor]) if tuned is not None else c
-    p_a, air = simulate_steps(plant, throttles, gauge, step=step, seed=seed, compensation=comp)
-    err = step_errors(p_a, plant.gas.p0, levels, hold, settle) / BAR
+    p_a, air = simulate_steps(
+        plant, throttles, ex.gauge, step=ex.step, seed=seed, compensation=comp
+    )
+    err = ex.errors_bar(p_a)
     low, high = band_mean(err, levels, LOW_BAND), band_mean(err, levels, HIGH_BAND)
     n = c.size
     columns = {
@@ -107,7 +103,7 @@ def compute(settings: dict, *, seed: int):
         "best_c_bypass_lsbar": float(c[best] / L_PER_S_BAR),
         "improvement_low": float(1.0 - low[best] / low[0]) if c[0] == 0.0 else None,
         "improvement_high": float(1.0 - high[best] / high[0]) if c[0] == 0.0 else None,
-        "duration_s": gauge.size / step.tick_rate,
+        "duration_s": ex.gauge.size / ex.step.tick_rate,
         "params": settings["params"],
         "seed": seed,
     }

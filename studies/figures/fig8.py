@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -113,6 +114,35 @@ def staircase(step: float, top: float, hold_ticks: int) -> tuple[np.ndarray, np.
     return levels, np.repeat(levels, hold_ticks)
 
 
+class StepExperiment(NamedTuple):
+    """The staircase experiment a study's settings describe.
+
+    plant; step: its StepConfig; hold: ticks per level; settle: ticks of the steady-state
+    window at the end of each level; levels: (L,) set-point levels [Pa gauge]; gauge:
+    (n,) per-tick set point [Pa gauge].
+    """
+
+    plant: PlantParams
+    step: StepConfig
+    hold: int
+    settle: int
+    levels: np.ndarray
+    gauge: np.ndarray
+
+    def errors_bar(self, p_a) -> np.ndarray:
+        """Steady error per step [bar] of the bladder pressures p_a (runs, n) [Pa]."""
+        return step_errors(p_a, self.plant.gas.p0, self.levels, self.hold, self.settle) / BAR
+
+
+def step_experiment(settings: dict) -> StepExperiment:
+    """Plant, integration settings and staircase from validated settings."""
+    step = step_config(settings["substeps"], settings["pwm"])
+    hold = int(round(settings["hold_s"] * step.tick_rate))
+    levels, gauge = staircase(settings["step"], settings["top"], hold)
+    settle = int(round(settings["settle_s"] * step.tick_rate))
+    return StepExperiment(load_plant(settings["params"]), step, hold, settle, levels, gauge)
+
+
 @partial(jax.jit, static_argnames=("step",))
 def _batch(plants, pressures, s0, p_des, noise, step):
     def one(plant, pressure):
@@ -170,13 +200,10 @@ def _off_on(pair) -> dict[str, float]:
 
 def compute(settings: dict, *, seed: int):
     """Two runs (bypass off, on); columns per tick, steady errors per step in the summary."""
-    plant = load_plant(settings["params"])
-    step = step_config(settings["substeps"], settings["pwm"])
-    hold = int(round(settings["hold_s"] * step.tick_rate))
-    settle = int(round(settings["settle_s"] * step.tick_rate))
-    levels, gauge = staircase(settings["step"], settings["top"], hold)
+    ex = step_experiment(settings)
+    plant, step, levels, gauge = ex.plant, ex.step, ex.levels, ex.gauge
     p_a, air = simulate_steps(plant, [0.0, settings["c_bypass"]], gauge, step=step, seed=seed)
-    err = step_errors(p_a, plant.gas.p0, levels, hold, settle) / BAR
+    err = ex.errors_bar(p_a)
     columns = {
         "t": np.arange(1, gauge.size + 1) / step.tick_rate,
         "p_des_bar": gauge / BAR,
