@@ -1,0 +1,78 @@
+"""Reading the workbench's text files strictly: UTF-8 only, no duplicate keys, no NaN.
+
+Every file kind (plant, scenario, study, artifact, telemetry metadata) is read through
+these functions, so a malformed file is one :class:`~runtime.errors.ConfigError` naming
+the file (and the key), never a traceback. TOML forbids duplicate keys itself (tomllib
+refuses them); JSON does not, and Python's ``json`` keeps the last one silently, which
+would let an appended ``"alpha_max": 1.6`` relax a safety limit. Here it is refused.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from runtime.errors import ConfigError
+
+
+def read_text(path: str | Path, *, what: str = "file") -> str:
+    """The contents of ``path`` as UTF-8 text; a missing, unreadable or binary file is a
+    ConfigError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(str(path), f"{what} not found")
+    try:
+        return path.read_bytes().decode("utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), f"{what} unreadable: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            str(path), f"{what} is not UTF-8 text (byte {exc.start}): give the text file"
+        ) from None
+
+
+def parse_toml(text: str, origin: str) -> dict:
+    """Parse TOML text (duplicate keys are refused by the TOML grammar)."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(origin, f"not valid TOML: {exc}") from None
+
+
+def read_toml(path: str | Path, *, what: str = "file") -> dict:
+    """Read and parse a UTF-8 TOML file; every failure is a ConfigError naming it."""
+    return parse_toml(read_text(path, what=what), str(path))
+
+
+def _no_duplicates(origin: str):
+    def hook(pairs: list[tuple[str, Any]]) -> dict:
+        out: dict = {}
+        for key, value in pairs:
+            if key in out:
+                raise ConfigError(origin, f"duplicate key {key!r}: each key may appear once")
+            out[key] = value
+        return out
+
+    return hook
+
+
+def _no_constant(origin: str):
+    def hook(token: str):
+        raise ConfigError(origin, f"non-finite number {token} is not allowed")
+
+    return hook
+
+
+def parse_json(text: str, origin: str) -> Any:
+    """Parse JSON refusing duplicate object keys and NaN/Infinity; ConfigError naming
+    ``origin`` on any failure."""
+    try:
+        return json.loads(
+            text, object_pairs_hook=_no_duplicates(origin), parse_constant=_no_constant(origin)
+        )
+    except json.JSONDecodeError as exc:
+        raise ConfigError(origin, f"not valid JSON: {exc}") from None
+    except RecursionError:
+        raise ConfigError(origin, "not valid JSON: nested too deeply") from None
