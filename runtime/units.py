@@ -53,13 +53,25 @@ def to_si(key: str, value: float, unit: str, si_unit: str) -> float:
     """Convert ``value`` given in ``unit`` to ``si_unit``.
 
     Raises:
-        ConfigError: naming ``key`` when the unit is not one accepted for that quantity.
+        ConfigError: naming ``key`` when the unit is not a string accepted for that quantity,
+            or when the value is not finite in SI (e.g. 1e308 bar overflows to inf Pa).
     """
     accepted = _CONVERSIONS[si_unit]
-    if unit not in accepted:
-        raise ConfigError(key, f"unit {unit!r} is not allowed here; use one of {sorted(accepted)}")
+    if not isinstance(unit, str) or unit not in accepted:
+        shown = repr(unit) if isinstance(unit, str) else f"{type(unit).__name__} {unit!r:.40}"
+        raise ConfigError(key, f"unit {shown} is not allowed here; use one of {sorted(accepted)}")
     factor, offset = accepted[unit]
-    return float(value) * factor + offset
+    try:
+        si = float(value) * factor + offset
+    except OverflowError:
+        raise ConfigError(
+            key, f"an integer too large for a float ({unit}); give a finite value"
+        ) from None
+    if not math.isfinite(si):
+        raise ConfigError(
+            key, f"{value!r:.40} {unit} is not a finite quantity in {si_unit}; give a finite value"
+        )
+    return si
 
 
 def accepted_units(si_unit: str) -> list[str]:

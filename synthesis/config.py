@@ -8,12 +8,25 @@ and what is allowed.
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from runtime.errors import ConfigError
-from runtime.units import to_si
+from runtime.fileio import read_toml
+from runtime.units import accepted_units, to_si
+
+
+def read_config(path: str | Path, *, what: str) -> dict:
+    """Read a UTF-8 TOML configuration file (runtime.fileio); every failure, an integer
+    beyond Python's digit limit included, is a ConfigError naming the file."""
+    try:
+        return read_toml(path, what=what)
+    except ConfigError:
+        raise
+    except ValueError as exc:  # tomllib's int() past sys.get_int_max_str_digits, a NUL in a path
+        raise ConfigError(str(path), f"{what} unreadable: {exc}") from None
 
 
 def get_table(data: dict, key: str, allowed: set[str], *, required=True) -> dict:
@@ -23,51 +36,136 @@ def get_table(data: dict, key: str, allowed: set[str], *, required=True) -> dict
         node = node.get(part) if isinstance(node, dict) else None
     if node is None and not required:
         return {}
+    if node is None:
+        raise ConfigError(key, f"missing table [{key}]")
     if not isinstance(node, dict):
-        raise ConfigError(key, "missing table")
+        raise ConfigError(key, f"expected a table [{key}], got {show(node)}")
     extra = set(node) - allowed
     if extra:
         raise ConfigError(f"{key}.{sorted(extra)[0]}", f"unknown key; allowed: {sorted(allowed)}")
     return node
 
 
+def show(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, for messages about hostile input."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer beyond Python's digit limit for str()
+        return "an integer with too many digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _finite(value: Any) -> float | None:
+    """``value`` as a finite float, or None for a bool, a non-number, NaN/inf or an
+    integer too large for a float."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) else None
+
+
 def get_number(
     table: dict, key: str, name: str, *, lo=-math.inf, hi=math.inf, default=None
 ) -> float:
-    """A finite number in [lo, hi] (``default`` if absent and given)."""
+    """A finite number in [lo, hi] (``default`` if absent and given). Only for
+    dimensionless numbers: a quantity with a unit is read with :func:`get_quantity`."""
     full = f"{key}.{name}"
     value = table.get(name, default)
     if value is None:
         raise ConfigError(full, "missing")
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(full, f"{value!r} is not a finite number")
-    if not lo <= value <= hi:
-        raise ConfigError(full, f"{value!r} is outside [{lo:g}, {hi:g}]")
-    return float(value)
+    number = _finite(value)
+    if number is None:
+        raise ConfigError(full, f"{show(value)} is not a finite number")
+    if not lo <= number <= hi:
+        raise ConfigError(full, f"{show(value)} is outside [{lo:g}, {hi:g}]")
+    return number
 
 
 def get_integer(table: dict, key: str, name: str, *, lo: int, hi: int, default=None) -> int:
     """An integer in [lo, hi] (``default`` if absent and given)."""
     value = table.get(name, default)
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise ConfigError(f"{key}.{name}", f"{value!r} is not an integer in [{lo}, {hi}]")
+        raise ConfigError(f"{key}.{name}", f"{show(value)} is not an integer in [{lo}, {hi}]")
     return value
+
+
+def _unit_entry(table: dict, full: str, name: str, si_unit: str) -> tuple[Any, str]:
+    entry = table.get(name)
+    example = f'{{ value = ..., unit = "{si_unit}" }}'
+    if not isinstance(entry, dict):
+        raise ConfigError(
+            full, f"expected {example} (units: {accepted_units(si_unit)}), got {show(entry)}"
+        )
+    extra = set(entry) - {"value", "unit"}
+    if extra:
+        raise ConfigError(f"{full}.{sorted(extra)[0]}", "unknown key; allowed: value, unit")
+    if "value" not in entry:
+        raise ConfigError(full, f"missing 'value'; expected {example}")
+    if "unit" not in entry:  # never SI by default: 0.04 (bar) must not become 0.04 Pa
+        raise ConfigError(
+            full,
+            f"missing 'unit' for {show(entry['value'])}; a quantity needs its unit, one of "
+            f"{accepted_units(si_unit)}",
+        )
+    return entry["value"], entry["unit"]
 
 
 def get_quantity(
     table: dict, key: str, name: str, si_unit: str, *, lo=-math.inf, hi=math.inf, default=None
 ):
-    """``{ value, unit }`` converted to ``si_unit`` and checked against [lo, hi] (SI)."""
+    """``{ value, unit }`` converted to ``si_unit`` and checked against [lo, hi] (SI).
+
+    The unit is required: a bare number, or a table without ``unit``, is refused, so no
+    value silently means SI. ``default`` (SI) applies only when the entry is absent.
+    """
     full = f"{key}.{name}"
-    entry = table.get(name)
-    if entry is None:
+    if table.get(name) is None:
         if default is None:
             raise ConfigError(full, f'missing (give {{ value = ..., unit = "{si_unit}" }})')
         return default
-    if not isinstance(entry, dict) or set(entry) - {"value", "unit"} or "value" not in entry:
-        raise ConfigError(full, f"expected {{ value = ..., unit = ... }}, got {entry!r}")
-    value = get_number(entry, full, "value")
-    si = to_si(full, value, str(entry.get("unit", si_unit)), si_unit)
+    value, unit = _unit_entry(table, full, name, si_unit)
+    return _in_range(full, _to_si(full, value, unit, si_unit), si_unit, lo, hi)
+
+
+def get_quantity_list(
+    table: dict,
+    key: str,
+    name: str,
+    si_unit: str,
+    *,
+    lo=-math.inf,
+    hi=math.inf,
+    length: int | None = None,
+    default=None,
+) -> tuple[float, ...]:
+    """``{ value = [...], unit }``: a list of quantities (``length`` of them when given)
+    converted to ``si_unit``, each in [lo, hi] (SI). ``default`` applies when absent."""
+    full = f"{key}.{name}"
+    if table.get(name) is None:
+        if default is None:
+            raise ConfigError(full, f'missing (give {{ value = [...], unit = "{si_unit}" }})')
+        return tuple(default)
+    values, unit = _unit_entry(table, full, name, si_unit)
+    if not isinstance(values, list) or (length is not None and len(values) != length):
+        size = "a list" if length is None else f"a list of {length} numbers"
+        raise ConfigError(f"{full}.value", f"expected {size}, got {show(values)}")
+    return tuple(
+        _in_range(f"{full}[{i}]", _to_si(f"{full}[{i}]", v, unit, si_unit), si_unit, lo, hi)
+        for i, v in enumerate(values)
+    )
+
+
+def _to_si(full: str, value: Any, unit: Any, si_unit: str) -> float:
+    number = _finite(value)
+    if number is None:
+        raise ConfigError(full, f"{show(value)} is not a finite number")
+    return to_si(full, number, unit, si_unit)
+
+
+def _in_range(full: str, si: float, si_unit: str, lo: float, hi: float) -> float:
     if not lo <= si <= hi:
         raise ConfigError(full, f"{si:g} {si_unit} is outside [{lo:g}, {hi:g}] {si_unit}")
     return si
@@ -78,19 +176,17 @@ def get_vector(table: dict, key: str, name: str, n: int) -> np.ndarray:
     full = f"{key}.{name}"
     value = table.get(name)
     if not isinstance(value, list) or len(value) != n:
-        raise ConfigError(full, f"expected a list of {n} numbers, got {value!r}")
-    if not all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in value
-    ):
-        raise ConfigError(full, f"entries must be finite numbers, got {value!r}")
+        raise ConfigError(full, f"expected a list of {n} numbers, got {show(value)}")
+    if any(_finite(v) is None for v in value):
+        raise ConfigError(full, f"entries must be finite numbers, got {show(value)}")
     return np.asarray(value, dtype=float)
 
 
 def get_choice(table: dict, key: str, name: str, allowed, default=None) -> Any:
     """One of ``allowed`` (``default`` if absent)."""
     value = table.get(name, default)
-    if value not in allowed:
-        raise ConfigError(f"{key}.{name}", f"{value!r} is not one of {list(allowed)}")
+    if not isinstance(value, str | type(default)) or value not in allowed:
+        raise ConfigError(f"{key}.{name}", f"{show(value)} is not one of {list(allowed)}")
     return value
 
 

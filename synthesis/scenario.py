@@ -3,12 +3,15 @@
 A scenario names the plant parameter file, the integration settings, the initial state
 and an open-loop input: four valve duty waveforms at 200 Hz, or an imposed Delta p
 ("ideal actuator"). Everything is validated before any simulation; errors name the key.
+Every quantity carries its unit (``{ value = ..., unit = "..." }``; the Delta p offset and
+amplitude ``{ value = [x], unit = "bar" }``); duties are plain numbers in [0, 1]. Values a
+plant cannot hold are refused: a bladder pressure at or below 0 Pa absolute or above the
+supply, an arm angle beyond its end stops, a Delta p beyond what the supply can make.
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +20,15 @@ import numpy as np
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
 from runtime.physics.plant import PWM_MODES, StepConfig
-from synthesis.config import get_choice, get_quantity, get_table, get_vector
+from synthesis.config import (
+    get_choice,
+    get_integer,
+    get_quantity,
+    get_quantity_list,
+    get_table,
+    get_vector,
+    read_config,
+)
 
 WAVEFORMS = ("constant", "sine", "square")
 INPUT_KINDS = ("duty", "dp")
@@ -68,45 +79,64 @@ def scenario_from_mapping(data: dict, *, base_dir: Path) -> Scenario:
         raise ConfigError(sorted(extra)[0], "unknown table; allowed: scenario, initial, input")
     sc = get_table(data, "scenario", {"params", "duration", "pwm", "substeps", "seed"})
     params_ref = sc.get("params", "reference")
-    if not isinstance(params_ref, str):
+    if not isinstance(params_ref, str) or not params_ref:
         raise ConfigError("scenario.params", "expected 'reference' or a path to a parameter file")
     params = load_params(None if params_ref == "reference" else base_dir / params_ref)
     duration = get_quantity(sc, "scenario", "duration", "s")
     if not 0.0 < duration <= 600.0:
         raise ConfigError("scenario.duration", f"{duration:g} s is outside (0, 600] s")
-    substeps = sc.get("substeps", StepConfig.substeps)
-    if isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 1000:
-        raise ConfigError("scenario.substeps", f"{substeps!r} is not an integer in [1, 1000]")
-    seed = sc.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ConfigError("scenario.seed", f"{seed!r} is not a non-negative integer")
+    substeps = get_integer(sc, "scenario", "substeps", lo=1, hi=1000, default=StepConfig.substeps)
+    seed = get_integer(sc, "scenario", "seed", lo=0, hi=2**31 - 1, default=0)
     pwm = get_choice(sc, "scenario", "pwm", PWM_MODES, "averaged")
     history = int(math.ceil(max(params.arm.delay, 0.010) * 200.0 * substeps)) + 2
     config = StepConfig(substeps=substeps, history=max(history, 2), pwm=pwm)
     init = get_table(data, "initial", {"alpha", "beta", "p_a", "p_b"})
-    p0 = params.gas.p0
+    p0, p_src, stop = params.gas.p0, params.supply.p_src, params.arm.alpha_stop
+    pressures = {}
+    for name in ("p_a", "p_b"):
+        pressures[name] = get_quantity(init, "initial", name, "Pa", hi=p_src, default=p0)
+        if not pressures[name] > 0.0:  # absolute: the bladder holds no negative amount of air
+            raise ConfigError(
+                f"initial.{name}",
+                f"{pressures[name]:g} Pa absolute is impossible; give a pressure > 0 Pa "
+                f'absolute (> {-p0 / 1e5:g} bar_g), e.g. {{ value = 0.0, unit = "bar_g" }}',
+            )
     inp = get_table(data, "input", {"kind", "waveform", "offset", "amplitude", "frequency"})
     kind = get_choice(inp, "input", "kind", INPUT_KINDS)
     waveform = get_choice(inp, "input", "waveform", WAVEFORMS)
-    n = 4 if kind == "duty" else 1
-    offset, amplitude = (
-        get_vector(inp, "input", "offset", n),
-        get_vector(inp, "input", "amplitude", n),
-    )
-    if kind == "duty" and (np.any(offset < 0) or np.any(offset > 1)):
-        raise ConfigError("input.offset", f"duties must lie in [0, 1], got {offset.tolist()}")
-    if kind == "dp":  # Delta p waveforms are given in bar
-        offset, amplitude = offset * 1e5, amplitude * 1e5
-    frequency = get_quantity(inp, "input", "frequency", "Hz", default=1.0)
+    if kind == "duty":  # duties are fractions of a PWM period: plain numbers
+        offset, amplitude = (
+            get_vector(inp, "input", "offset", 4),
+            get_vector(inp, "input", "amplitude", 4),
+        )
+        if np.any(offset < 0) or np.any(offset > 1):
+            raise ConfigError("input.offset", f"duties must lie in [0, 1], got {offset.tolist()}")
+        if np.any(np.abs(amplitude) > 1):
+            raise ConfigError(
+                "input.amplitude", f"duty amplitudes must lie in [-1, 1], got {amplitude.tolist()}"
+            )
+    else:  # an imposed Delta p: what the supply can make against the ambient, at most
+        dp_max = p_src - p0
+        offset, amplitude = (
+            np.asarray(get_quantity_list(inp, "input", name, "Pa", lo=-dp_max, hi=dp_max, length=1))
+            for name in ("offset", "amplitude")
+        )
+        if abs(offset[0]) + abs(amplitude[0]) > dp_max:
+            raise ConfigError(
+                "input.amplitude",
+                f"|offset| + |amplitude| = {abs(offset[0]) + abs(amplitude[0]):g} Pa exceeds "
+                f"p_src - p0 = {dp_max:g} Pa, the largest Delta p the supply can make",
+            )
+    frequency = get_quantity(inp, "input", "frequency", "Hz", lo=0.0, hi=100.0, default=1.0)
     return Scenario(
         params=params,
         config=config,
         duration=duration,
         seed=seed,
-        alpha0=get_quantity(init, "initial", "alpha", "rad", default=0.0),
-        beta0=get_quantity(init, "initial", "beta", "rad", default=0.0),
-        p_a0=get_quantity(init, "initial", "p_a", "Pa", default=p0),
-        p_b0=get_quantity(init, "initial", "p_b", "Pa", default=p0),
+        alpha0=get_quantity(init, "initial", "alpha", "rad", lo=-stop, hi=stop, default=0.0),
+        beta0=get_quantity(init, "initial", "beta", "rad", lo=-math.pi, hi=math.pi, default=0.0),
+        p_a0=pressures["p_a"],
+        p_b0=pressures["p_b"],
         kind=kind,
         waveform=waveform,
         offset=offset,
@@ -116,11 +146,7 @@ def scenario_from_mapping(data: dict, *, base_dir: Path) -> Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(str(path), "scenario file not found")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
-    return scenario_from_mapping(data, base_dir=path.parent)
+    """Read (strict UTF-8 TOML) and validate a scenario file; ConfigError on any fault."""
+    return scenario_from_mapping(
+        read_config(path, what="scenario file"), base_dir=Path(path).parent
+    )

@@ -1,21 +1,33 @@
 """Study files (TOML): plant, scenarios, candidates, sweeps, tuning and the selection rule.
 
 Everything is validated before any simulation: an unknown candidate design, metric or
-parameter, a sweep with an empty range, or a selection rule over a metric that is not
-computed raises :class:`~runtime.errors.ConfigError` naming the key (exit code 2).
+parameter, a sweep with an empty range or a point outside the candidate setting's range,
+duplicate names, a quantity without its unit, or a selection rule over a metric that is
+not computed raises :class:`~runtime.errors.ConfigError` naming the key (exit code 2).
+Quantities are ``{ value = ..., unit = "..." }`` (``disturbance_times`` a list in
+``value``); sweep axes carry their unit in their name (``jitter_bar``, ``tau_p_ms``).
+``[selection] then`` (the tie-break) defaults to ``minimize``.
 See ``studies/paper.toml`` for the annotated default.
 """
 
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
-from synthesis.config import get_integer, get_number, get_quantity, get_table
+from synthesis.config import (
+    get_choice,
+    get_integer,
+    get_number,
+    get_quantity,
+    get_quantity_list,
+    get_table,
+    read_config,
+    show,
+)
 
 DESIGNS = ("lqg-paper", "lqg-aware", "mpc")
 EMITTABLE = ("lqg-paper", "lqg-aware")  # artifact kinds the runtime loads
@@ -33,17 +45,18 @@ METRICS = (
     "p_peak_bar",
     "violation_rate",
 )
-# candidate settings a sweep may vary, with their SI unit (values in the file use the
-# file unit named in SWEEP_UNITS)
+# candidate settings a sweep may vary: axis (its file unit in its name) -> (Candidate
+# attribute, factor to SI, SI range: the range the candidate key itself admits)
 SWEEPABLE = {
-    "jitter_bar": ("jitter_amp", 1e5),
-    "jitter_flips": ("jitter_flips", 1.0),
-    "c_bypass_lsbar": ("c_bypass", 1e-8),
-    "p_bias_bar": ("p_bias_offset", 1e5),
-    "q_scale": ("q_scale", 1.0),
-    "r_scale": ("r_scale", 1.0),
-    "tau_p_ms": ("tau_p", 1e-3),
+    "jitter_bar": ("jitter_amp", 1e5, 0.0, 0.5e5),
+    "jitter_flips": ("jitter_flips", 1.0, 0.0, 200.0),  # sign flips per second
+    "c_bypass_lsbar": ("c_bypass", 1e-8, 0.0, 2e-8),
+    "p_bias_bar": ("p_bias_offset", 1e5, 0.0, None),  # gauge; up to P_BIAS_MAX absolute
+    "q_scale": ("q_scale", 1.0, 1e-3, 1e3),
+    "r_scale": ("r_scale", 1.0, 1e-3, 1e3),
+    "tau_p_ms": ("tau_p", 1e-3, 1e-3, 0.2),
 }
+P_BIAS_MAX = 6e5  # Pa absolute, bias pressure of the co-contraction mapping
 TUNABLE = ("log_q", "log_r", "jitter_amp", "tau_p")
 
 
@@ -141,7 +154,7 @@ CANDIDATE_KEYS = {
 
 def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     if not isinstance(entry, dict):
-        raise ConfigError(key, "expected a table")
+        raise ConfigError(key, f"expected a [[candidate]] table, got {show(entry)}")
     extra = set(entry) - CANDIDATE_KEYS
     if extra:
         raise ConfigError(
@@ -151,20 +164,20 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{key}.name", "missing or empty")
     design = entry.get("design")
-    if design not in DESIGNS:
-        raise ConfigError(f"{key}.design", f"{design!r} is not one of {DESIGNS}")
+    if not isinstance(design, str) or design not in DESIGNS:
+        raise ConfigError(f"{key}.design", f"{show(design)} is not one of {DESIGNS}")
     mapping = entry.get("mapping", "eq15")
-    if mapping not in MAPPINGS:
-        raise ConfigError(f"{key}.mapping", f"{mapping!r} is not one of {sorted(MAPPINGS)}")
+    if not isinstance(mapping, str) or mapping not in MAPPINGS:
+        raise ConfigError(f"{key}.mapping", f"{show(mapping)} is not one of {sorted(MAPPINGS)}")
     bypass = entry.get("bypass", False)
     if not isinstance(bypass, bool):
-        raise ConfigError(f"{key}.bypass", f"{bypass!r} is not true or false")
-    p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=6e5, default=p0 + 1e5)
+        raise ConfigError(f"{key}.bypass", f"{show(bypass)} is not true or false")
+    p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=P_BIAS_MAX, default=p0 + 1e5)
     return Candidate(
         name=name,
         design=design,
         jitter_amp=get_quantity(entry, key, "jitter", "Pa", lo=0.0, hi=0.5e5, default=0.0),
-        jitter_flips=get_number(entry, key, "jitter_flips", lo=0.0, hi=200.0, default=60.0),
+        jitter_flips=get_quantity(entry, key, "jitter_flips", "Hz", lo=0.0, hi=200.0, default=60.0),
         bypass=bypass,
         c_bypass=get_quantity(entry, key, "c_bypass", "m3/(s*Pa)", lo=0.0, hi=2e-8, default=3e-9),
         mapping=mapping,
@@ -175,12 +188,14 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     )
 
 
-def _sweep_candidates(entry: dict, key: str, by_name: dict[str, Candidate]) -> list[Candidate]:
+def _sweep_candidates(
+    entry: dict, key: str, by_name: dict[str, Candidate], p0: float
+) -> list[Candidate]:
     import dataclasses
     import itertools
 
     if not isinstance(entry, dict):
-        raise ConfigError(key, "expected a table")
+        raise ConfigError(key, f"expected a [[sweep]] table, got {show(entry)}")
     allowed = {"name", "base", *SWEEPABLE}
     extra = set(entry) - allowed
     if extra:
@@ -188,23 +203,27 @@ def _sweep_candidates(entry: dict, key: str, by_name: dict[str, Candidate]) -> l
     name, base = entry.get("name"), entry.get("base")
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{key}.name", "missing or empty")
-    if base not in by_name:
+    if not isinstance(base, str) or base not in by_name:
         raise ConfigError(
-            f"{key}.base", f"{base!r} is not a candidate; candidates: {sorted(by_name)}"
+            f"{key}.base", f"{show(base)} is not a candidate; candidates: {sorted(by_name)}"
         )
     axes = []
     for axis in (k for k in entry if k in SWEEPABLE):
+        attr, factor, lo, hi = SWEEPABLE[axis]
+        hi = (P_BIAS_MAX - p0) if hi is None else hi
         values = entry[axis]
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{key}.{axis}", "a sweep range must be a non-empty list of numbers")
-        for v in values:
-            if (
-                isinstance(v, bool)
-                or not isinstance(v, int | float)
-                or not math.isfinite(v)
-                or v < 0
-            ):
-                raise ConfigError(f"{key}.{axis}", f"{v!r} is not a finite number >= 0")
+        for i, v in enumerate(values):
+            number = get_number({"v": v}, f"{key}.{axis}[{i}]", "v")
+            if not lo <= number * factor <= hi:
+                raise ConfigError(
+                    f"{key}.{axis}",
+                    f"{show(v)} is outside [{lo / factor:g}, {hi / factor:g}], the range of the "
+                    f"candidate setting {attr}",
+                )
+        if len(set(values)) != len(values):
+            raise ConfigError(f"{key}.{axis}", f"{show(values)} repeats a value")
         axes.append((axis, values))
     if not axes:
         raise ConfigError(key, f"a sweep needs at least one axis of {sorted(SWEEPABLE)}")
@@ -212,7 +231,7 @@ def _sweep_candidates(entry: dict, key: str, by_name: dict[str, Candidate]) -> l
     for combo in itertools.product(*(values for _, values in axes)):
         changes, label = {}, []
         for (axis, _), v in zip(axes, combo, strict=True):
-            attr, factor = SWEEPABLE[axis]
+            attr, factor = SWEEPABLE[axis][:2]
             changes[attr] = float(v) * factor
             label.append(f"{axis}={v:g}")
         if "c_bypass" in changes:
@@ -230,28 +249,39 @@ def _selection(data: dict, names: set[str]) -> Selection:
         data, "selection", {"require", "minimize", "then", "baseline", "air_budget_factor"}
     )
     require = {}
-    for metric, rule in table.get("require", {}).items():
+    rules = table.get("require", {})
+    if not isinstance(rules, dict):
+        raise ConfigError(
+            "selection.require",
+            f'expected a table {{ metric = [">=" or "<=", number], ... }}, got {show(rules)}',
+        )
+    for metric, rule in rules.items():
+        full = f"selection.require.{metric}"
         if metric not in METRICS:
+            raise ConfigError(full, f"not a computed metric; metrics: {METRICS}")
+        if not (
+            isinstance(rule, list)
+            and len(rule) == 2
+            and isinstance(rule[0], str)
+            and rule[0] in (">=", "<=")
+        ):
+            raise ConfigError(full, f'expected [">=" or "<=", number], got {show(rule)}')
+        require[metric] = (rule[0], get_number({"v": rule[1]}, full, "v"))
+    if "minimize" not in table:
+        raise ConfigError("selection.minimize", f"missing; give one of {METRICS}")
+    chosen = {"minimize": table["minimize"], "then": table.get("then", table["minimize"])}
+    for key, metric in chosen.items():
+        if not isinstance(metric, str) or metric not in METRICS:
             raise ConfigError(
-                f"selection.require.{metric}", f"not a computed metric; metrics: {METRICS}"
+                f"selection.{key}", f"{show(metric)} is not a computed metric; metrics: {METRICS}"
             )
-        if not (isinstance(rule, list) and len(rule) == 2 and rule[0] in (">=", "<=")):
-            raise ConfigError(
-                f"selection.require.{metric}", f'expected [">=" or "<=", number], got {rule!r}'
-            )
-        require[metric] = (rule[0], get_number({"v": rule[1]}, f"selection.require.{metric}", "v"))
-    for key in ("minimize", "then"):
-        if table.get(key) not in METRICS:
-            raise ConfigError(
-                f"selection.{key}",
-                f"{table.get(key)!r} is not a computed metric; metrics: {METRICS}",
-            )
-    if table.get("baseline") not in names:
-        raise ConfigError("selection.baseline", f"{table.get('baseline')!r} is not a candidate")
+    baseline = table.get("baseline")
+    if not isinstance(baseline, str) or baseline not in names:
+        raise ConfigError("selection.baseline", f"{show(baseline)} is not a candidate")
     return Selection(
         require=require,
-        minimize=table["minimize"],
-        then=table["then"],
+        minimize=chosen["minimize"],
+        then=chosen["then"],
         baseline=table["baseline"],
         air_budget_factor=get_number(
             table, "selection", "air_budget_factor", lo=0.1, hi=100.0, default=1.0
@@ -268,15 +298,21 @@ def _tuning(data: dict, names: set[str]) -> Tuning:
     )
     enabled = table.get("enabled", False)
     if not isinstance(enabled, bool):
-        raise ConfigError("tuning.enabled", f"{enabled!r} is not true or false")
+        raise ConfigError("tuning.enabled", f"{show(enabled)} is not true or false")
     if not enabled:
         return Tuning(False, "", (), 0, 0.0, 0.0, 0)
-    if table.get("base") not in names:
-        raise ConfigError("tuning.base", f"{table.get('base')!r} is not a candidate")
+    base = table.get("base")
+    if not isinstance(base, str) or base not in names:
+        raise ConfigError("tuning.base", f"{show(base)} is not a candidate")
     params = table.get("parameters", list(TUNABLE))
-    if not isinstance(params, list) or not params or any(p not in TUNABLE for p in params):
+    if (
+        not isinstance(params, list)
+        or not params
+        or any(not isinstance(p, str) or p not in TUNABLE for p in params)
+        or len(set(params)) != len(params)
+    ):
         raise ConfigError(
-            "tuning.parameters", f"{params!r}: choose a non-empty subset of {TUNABLE}"
+            "tuning.parameters", f"{show(params)}: choose a non-empty subset of {TUNABLE}"
         )
     return Tuning(
         enabled=True,
@@ -296,7 +332,10 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         raise ConfigError(sorted(extra)[0], "unknown table")
     st = get_table(data, "study", {"kind", "name", "params", "duration", "substeps", "pwm", "seed"})
     if st.get("kind", "compare") != "compare":
-        raise ConfigError("study.kind", f"{st.get('kind')!r}: expected 'compare' or 'figure'")
+        raise ConfigError("study.kind", f"{show(st.get('kind'))}: expected 'compare' or 'figure'")
+    name = st.get("name", "study")
+    if not isinstance(name, str) or not name:
+        raise ConfigError("study.name", f"{show(name)} is not a non-empty string")
     params_ref = st.get("params", "reference")
     if not isinstance(params_ref, str):
         raise ConfigError("study.params", "expected 'reference' or a parameter file path")
@@ -316,27 +355,26 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
             "uncertainty",
         },
     )
-    times = sc.get("disturbance_times", [])
-    if not isinstance(times, list) or any(not isinstance(t, int | float) or t < 0 for t in times):
-        raise ConfigError(
-            "scenarios.disturbance_times", f"{times!r} is not a list of times [s] >= 0"
-        )
+    duration = get_quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
+    times = get_quantity_list(
+        sc, "scenarios", "disturbance_times", "s", lo=0.0, hi=duration - 1.0, default=()
+    )
     uncertainty = sc.get("uncertainty", {})
+    if not isinstance(uncertainty, dict):
+        raise ConfigError(
+            "scenarios.uncertainty",
+            f'expected a table {{ "group.key" = 0.2 }}, got {show(uncertainty)}',
+        )
     known = plant.as_dict()
     for k in uncertainty:
         if k not in known:
             raise ConfigError(f"scenarios.uncertainty.{k}", "unknown plant parameter")
         get_number(uncertainty, "scenarios.uncertainty", k, lo=0.0, hi=0.9)
-    duration = get_quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
-    if times and max(times) >= duration - 1.0:
-        raise ConfigError(
-            "scenarios.disturbance_times", "every disturbance must come >= 1 s before the end"
-        )
     scenarios = Scenarios(
         beta0=get_quantity(
             sc, "scenarios", "beta0", "rad", lo=-0.5, hi=0.5, default=math.radians(5.0)
         ),
-        disturbance_times=tuple(float(t) for t in times),
+        disturbance_times=times,
         kick=get_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
         train_seeds=get_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
         heldout_seeds=get_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
@@ -348,23 +386,39 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
     if not isinstance(entries, list) or not entries:
         raise ConfigError("candidate", "a study needs at least one [[candidate]]")
     candidates = [_candidate(e, f"candidate[{i}]", p0) for i, e in enumerate(entries)]
-    by_name = {c.name: c for c in candidates}
-    if len(by_name) != len(candidates):
-        raise ConfigError("candidate", "candidate names must be unique")
+    by_name: dict[str, Candidate] = {}
+    for i, c in enumerate(candidates):
+        if c.name in by_name:
+            raise ConfigError(
+                f"candidate[{i}].name", f"{c.name!r} is used twice; names must be unique"
+            )
+        by_name[c.name] = c
     sweeps = data.get("sweep", [])
     if not isinstance(sweeps, list):
         raise ConfigError("sweep", "expected [[sweep]] tables")
-    for i, s in enumerate(sweeps):
-        candidates += _sweep_candidates(s, f"sweep[{i}]", by_name)
+    groups: set[str] = set()
+    for i, entry in enumerate(sweeps):
+        points = _sweep_candidates(entry, f"sweep[{i}]", by_name, p0)
+        group = points[0].group
+        if group in groups or group in by_name:
+            raise ConfigError(
+                f"sweep[{i}].name",
+                f"{group!r} is already a sweep or candidate name; sweep names must be unique",
+            )
+        groups.add(group)
+        candidates += points
     names = {c.name for c in candidates}
+    if len(names) != len(candidates):  # e.g. two points that print alike (0.1, 0.1000001)
+        twice = sorted(
+            {c.name for c in candidates if [d.name for d in candidates].count(c.name) > 1}
+        )
+        raise ConfigError("sweep", f"candidate names {twice} occur twice; give distinct values")
     study = Study(
-        name=str(st.get("name", "study")),
+        name=name,
         plant=plant,
         duration=duration,
         substeps=get_integer(st, "study", "substeps", lo=1, hi=100, default=10),
-        pwm=st.get("pwm", "resolved")
-        if st.get("pwm", "resolved") in ("averaged", "resolved")
-        else _bad_pwm(st),
+        pwm=get_choice(st, "study", "pwm", ("averaged", "resolved"), default="resolved"),
         seed=get_integer(st, "study", "seed", lo=0, hi=2**31 - 1, default=0),
         scenarios=scenarios,
         candidates=tuple(candidates),
@@ -373,10 +427,6 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         source=base_dir,
     )
     return shrink(study) if quick else study
-
-
-def _bad_pwm(st: dict):
-    raise ConfigError("study.pwm", f"{st.get('pwm')!r} is not one of ['averaged', 'resolved']")
 
 
 def shrink(study: Study) -> Study:
@@ -395,14 +445,9 @@ def shrink(study: Study) -> Study:
 
 
 def read_toml(path: str | Path) -> dict:
-    """Parse a study file; a missing or malformed file is a ConfigError naming it."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(str(path), "study file not found")
-    try:
-        return tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), f"not valid TOML: {exc}") from None
+    """Parse a study file (strict UTF-8 TOML); a missing or malformed file is a
+    ConfigError naming it."""
+    return read_config(path, what="study file")
 
 
 def load_study(path: str | Path, *, quick: bool = False) -> Study:

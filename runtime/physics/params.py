@@ -13,13 +13,14 @@ import dataclasses
 import hashlib
 import json
 import math
-import tomllib
+import sys
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from runtime.errors import ConfigError
+from runtime.fileio import parse_toml, read_toml
 from runtime.units import to_si
 
 
@@ -34,39 +35,41 @@ def _p(unit: str, lo: float = -math.inf, hi: float = math.inf, *, open_lo=False,
 class GasParams:
     """Air and the ambient, ISO 6358 reference state."""
 
-    R: float = _p("J/(kg*K)", 0, open_lo=True)  # specific gas constant
-    T: float = _p("K", 0, open_lo=True)  # gas temperature (supply and bladders)
-    p0: float = _p("Pa", 0, open_lo=True)  # ambient pressure (absolute)
+    R: float = _p("J/(kg*K)", 0, 1e4, open_lo=True)  # specific gas constant
+    T: float = _p("K", 0, 1000.0, open_lo=True)  # gas temperature (supply and bladders)
+    p0: float = _p("Pa", 0, 2e5, open_lo=True)  # ambient pressure (absolute)
     kappa: float = _p("1", 1.0, 1.4)  # polytropic coefficient of the bladders, eq. (1)
-    rho0: float = _p("kg/m3", 0, open_lo=True)  # ISO 6358 reference density
-    T0: float = _p("K", 0, open_lo=True)  # ISO 6358 reference temperature
+    rho0: float = _p("kg/m3", 0, 100.0, open_lo=True)  # ISO 6358 reference density
+    T0: float = _p("K", 0, 1000.0, open_lo=True)  # ISO 6358 reference temperature
 
 
 @dataclass(frozen=True)
 class ValveParams:
     """One 2/2 switching valve (all four are identical), ISO 6358 flow with a PWM dead band."""
 
-    C: float = _p("m3/(s*Pa)", 0, open_lo=True)  # sonic conductance
+    C: float = _p("m3/(s*Pa)", 0, 1e-6, open_lo=True)  # sonic conductance
     b: float = _p("1", 0, 1, open_lo=True, open_hi=True)  # critical pressure ratio
     r_lam: float = _p("1", 0, 1, open_lo=True, open_hi=True)  # start of laminar band near r = 1
     a0: float = _p("1", 0, 1)  # dead band line dc < a0 + a1*mdot_f0, eq. (3) / Fig. 4
-    a1: float = _p("s/kg", 0)
-    f_pwm: float = _p("Hz", 0, open_lo=True)  # PWM frequency
+    a1: float = _p("s/kg", 0, 1e4)
+    f_pwm: float = _p("Hz", 0, 1e5, open_lo=True)  # PWM frequency
 
 
 @dataclass(frozen=True)
 class SupplyParams:
-    p_src: float = _p("Pa", 0, open_lo=True)  # source pressure (absolute)
+    p_src: float = _p("Pa", 0, 2e6, open_lo=True)  # source pressure (absolute)
 
 
 @dataclass(frozen=True)
 class BladderParams:
     """V_A(alpha) = V0 + V1*alpha + V2*alpha**2 and V_B(alpha) = V_A(-alpha)."""
 
-    V0: float = _p("m3", 0, open_lo=True)
-    V1: float = _p("m3/rad")
-    V2: float = _p("m3/rad2")
-    V_min: float = _p("m3", 0, open_lo=True)  # floor of V(alpha) (dead volume of tube + bladder)
+    V0: float = _p("m3", 0, 0.01, open_lo=True)
+    V1: float = _p("m3/rad", -0.01, 0.01)
+    V2: float = _p("m3/rad2", -0.01, 0.01)
+    V_min: float = _p(
+        "m3", 0, 0.01, open_lo=True
+    )  # floor of V(alpha) (dead volume of tube + bladder)
 
 
 @dataclass(frozen=True)
@@ -74,7 +77,7 @@ class BypassParams:
     """Bypass throttle from each bladder to ambient, eq. (14); ``enabled`` is 0 or 1."""
 
     enabled: float = _p("1", 0, 1)
-    C: float = _p("m3/(s*Pa)", 0)
+    C: float = _p("m3/(s*Pa)", 0, 1e-6)
     b: float = _p("1", 0, 1, open_lo=True, open_hi=True)
 
 
@@ -82,46 +85,46 @@ class BypassParams:
 class ArmParams:
     """Arm eq. (4)-(5): gain, natural frequency, damping, transport delay; end stops."""
 
-    k: float = _p("rad/Pa", 0, open_lo=True)
-    omega0: float = _p("1/s", 0, open_lo=True)
-    delta: float = _p("1", 0)
+    k: float = _p("rad/Pa", 0, 1e-3, open_lo=True)
+    omega0: float = _p("1/s", 0, 1e4, open_lo=True)
+    delta: float = _p("1", 0, 100.0)
     delay: float = _p("s", 0, 0.05)
-    alpha_stop: float = _p("rad", 0, open_lo=True)
-    stop_omega: float = _p("1/s", 0, open_lo=True)  # natural frequency of the stop contact
-    stop_zeta: float = _p("1", 0)  # damping ratio of the stop contact
+    alpha_stop: float = _p("rad", 0, math.pi, open_lo=True)
+    stop_omega: float = _p("1/s", 0, 1e5, open_lo=True)  # natural frequency of the stop contact
+    stop_zeta: float = _p("1", 0, 100.0)  # damping ratio of the stop contact
 
 
 @dataclass(frozen=True)
 class FrictionParams:
     """LuGre joint friction, expressed as an equivalent pressure difference acting on eq. (5)."""
 
-    Fs: float = _p("Pa", 0)  # stiction level
-    Fc: float = _p("Pa", 0, open_lo=True)  # Coulomb level
-    sigma0: float = _p("Pa/rad", 0, open_lo=True)  # bristle stiffness
-    sigma1: float = _p("Pa*s/rad", 0)  # bristle damping
-    vs: float = _p("rad/s", 0, open_lo=True)  # Stribeck velocity
+    Fs: float = _p("Pa", 0, 1e6)  # stiction level
+    Fc: float = _p("Pa", 0, 1e6, open_lo=True)  # Coulomb level
+    sigma0: float = _p("Pa/rad", 0, 1e10, open_lo=True)  # bristle stiffness
+    sigma1: float = _p("Pa*s/rad", 0, 1e8)  # bristle damping
+    vs: float = _p("rad/s", 0, 100.0, open_lo=True)  # Stribeck velocity
 
 
 @dataclass(frozen=True)
 class PendulumParams:
     """Furuta pendulum eq. (6), Table I."""
 
-    J2: float = _p("kg*m2", 0, open_lo=True)
-    L1: float = _p("m", 0, open_lo=True)
-    L2: float = _p("m", 0, open_lo=True)
-    l2: float = _p("m", 0, open_lo=True)
-    m2: float = _p("kg", 0, open_lo=True)
-    d2: float = _p("N*m*s/rad", 0)
-    g: float = _p("m/s2", 0, open_lo=True)
+    J2: float = _p("kg*m2", 0, 10.0, open_lo=True)
+    L1: float = _p("m", 0, 10.0, open_lo=True)
+    L2: float = _p("m", 0, 10.0, open_lo=True)
+    l2: float = _p("m", 0, 10.0, open_lo=True)
+    m2: float = _p("kg", 0, 100.0, open_lo=True)
+    d2: float = _p("N*m*s/rad", 0, 100.0)
+    g: float = _p("m/s2", 0, 100.0, open_lo=True)
 
 
 @dataclass(frozen=True)
 class SensorParams:
     """Motion capture (200 Hz) and pressure sensors."""
 
-    mocap_sigma: float = _p("rad", 0)
+    mocap_sigma: float = _p("rad", 0, 0.5)
     mocap_latency: float = _p("s", 0, 0.005)
-    pressure_sigma: float = _p("Pa", 0)
+    pressure_sigma: float = _p("Pa", 0, 1e5)
 
 
 _GROUPS: dict[str, type] = {
@@ -203,22 +206,45 @@ def check_laminar_band(prefix: str, valve: ValveParams, *ratios: float) -> None:
 
 
 def _check_range(key: str, value: float, meta: dict[str, Any]) -> None:
-    lo, hi = meta["lo"], meta["hi"]
+    lo, hi, unit = meta["lo"], meta["hi"], meta["unit"]
+    interval = f"{'(' if meta['open_lo'] else '['}{lo:g}, {hi:g}{')' if meta['open_hi'] else ']'}"
+    if not math.isfinite(value):  # e.g. 1e308 bar overflowing to inf when converted to Pa
+        raise ConfigError(key, f"value {value!r} {unit} is not finite; allowed {interval} {unit}")
     too_low = value <= lo if meta["open_lo"] else value < lo
     too_high = value >= hi if meta["open_hi"] else value > hi
     if too_low or too_high:
-        left = "(" if meta["open_lo"] else "["
-        right = ")" if meta["open_hi"] else "]"
+        raise ConfigError(key, f"value {value:g} {unit} is outside the allowed {interval}")
+
+
+def _finite_float(key: str, value: Any) -> float:
+    """``value`` as a finite float; a bool, a non-number, NaN/inf or an integer too large
+    for a float is a ConfigError naming ``key``."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(key, f"value must be a number, got {_short(value)}")
+    try:
+        number = float(value)
+    except OverflowError:
         raise ConfigError(
-            key,
-            f"value {value:g} {meta['unit']} is outside the allowed {left}{lo:g}, {hi:g}{right}",
-        )
+            key, f"value must be finite, got {_short(value)} (too large for a float)"
+        ) from None
+    if not math.isfinite(number):
+        raise ConfigError(key, f"value must be finite, got {value!r}")
+    return number
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a hostile file may hold megabytes)."""
+    try:
+        text = repr(value)
+    except ValueError:  # an integer beyond Python's digit limit for str()
+        return f"an integer of more than {sys.get_int_max_str_digits()} digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _parse_entry(key: str, entry: Any, meta: dict[str, Any]) -> tuple[float, str]:
     if not isinstance(entry, dict):
         raise ConfigError(
-            key, f'expected {{ value = ..., unit = "{meta["unit"]}" }}, got {entry!r}'
+            key, f'expected {{ value = ..., unit = "{meta["unit"]}" }}, got {_short(entry)}'
         )
     unknown = set(entry) - {"value", "unit", "source"}
     if unknown:
@@ -226,14 +252,17 @@ def _parse_entry(key: str, entry: Any, meta: dict[str, Any]) -> tuple[float, str
     for required in ("value", "unit"):
         if required not in entry:
             raise ConfigError(key, f"missing '{required}'")
-    value = entry["value"]
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ConfigError(key, f"value must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(key, f"value must be finite, got {value!r}")
-    si = to_si(key, value, str(entry["unit"]), meta["unit"])
+    value = _finite_float(key, entry["value"])
+    unit, source = entry["unit"], entry.get("source", "unspecified")
+    if not isinstance(unit, str):
+        raise ConfigError(
+            key, f'unit must be a string such as "{meta["unit"]}", got {_short(unit)}'
+        )
+    if not isinstance(source, str):
+        raise ConfigError(key, f"source must be a string, got {_short(source)}")
+    si = to_si(key, value, unit, meta["unit"])
     _check_range(key, si, meta)
-    return si, str(entry.get("source", "unspecified"))
+    return si, source
 
 
 def params_from_mapping(data: dict[str, Any]) -> PlantParams:
@@ -252,6 +281,10 @@ def params_from_mapping(data: dict[str, Any]) -> PlantParams:
             raise ConfigError(gname, "missing group")
         table = data[gname]
         names = _field_names(cls)
+        if not isinstance(table, dict):
+            raise ConfigError(
+                gname, f"expected a table [{gname}] with the keys {names}, got {_short(table)}"
+            )
         extra = set(table) - set(names)
         if extra:
             raise ConfigError(f"{gname}.{sorted(extra)[0]}", f"unknown key; allowed: {names}")
@@ -263,27 +296,73 @@ def params_from_mapping(data: dict[str, Any]) -> PlantParams:
             values[f.name], source = _parse_entry(key, table[f.name], f.metadata)
             provenance.append((key, source))
         groups[gname] = cls(**values)
-    check_laminar_band("valve", groups["valve"], groups["bypass"].b)
-    friction = groups["friction"]
-    if friction.Fs < friction.Fc:
-        raise ConfigError("friction.Fs", "stiction level Fs must be >= Coulomb level Fc")
-    return PlantParams(**groups, provenance=tuple(provenance))
+    plant = PlantParams(**groups, provenance=tuple(provenance))
+    check_consistency(plant)
+    return plant
+
+
+def check_consistency(plant: PlantParams, prefix: str = "") -> None:
+    """The checks across fields: the laminar band above every critical ratio, stiction at
+    least Coulomb friction, a source above ambient (else no valve could fill a bladder).
+
+    Raises:
+        ConfigError: naming ``<prefix><group>.<key>``.
+    """
+    check_laminar_band(f"{prefix}valve", plant.valve, plant.bypass.b)
+    if plant.friction.Fs < plant.friction.Fc:
+        raise ConfigError(f"{prefix}friction.Fs", "stiction level Fs must be >= Coulomb level Fc")
+    if not plant.supply.p_src > plant.gas.p0:
+        raise ConfigError(
+            f"{prefix}supply.p_src",
+            f"source pressure {plant.supply.p_src:g} Pa (absolute) must exceed the ambient "
+            f"gas.p0 = {plant.gas.p0:g} Pa: give a gauge pressure > 0 (unit bar_g)",
+        )
+
+
+def params_from_si(values: Any, prefix: str) -> PlantParams:
+    """Build and validate :class:`PlantParams` from flat SI values ``{"group.key": x}``
+    (the output of :meth:`PlantParams.as_dict`), every key present exactly once.
+
+    Raises:
+        ConfigError: naming ``<prefix>.<group>.<key>`` (or ``prefix``) for a missing or
+            unknown key, a value that is not a finite number or outside its interval.
+    """
+    if not isinstance(values, dict):
+        raise ConfigError(prefix, f"expected an object of SI plant values, got {_short(values)}")
+    expected = [f"{g}.{f.name}" for g, cls in _GROUPS.items() for f in dataclasses.fields(cls)]
+    missing, unknown = set(expected) - set(values), set(values) - set(expected)
+    if missing or unknown:
+        first = sorted(unknown or missing)[0]
+        what = "unknown plant parameter" if unknown else "missing plant parameter"
+        raise ConfigError(f"{prefix}.{first}", f"{what}; expected exactly {len(expected)} keys")
+    groups: dict[str, dict[str, float]] = {g: {} for g in _GROUPS}
+    for g, cls in _GROUPS.items():
+        for f in dataclasses.fields(cls):
+            key = f"{prefix}.{g}.{f.name}"
+            groups[g][f.name] = _finite_float(key, values[f"{g}.{f.name}"])
+            _check_range(key, groups[g][f.name], f.metadata)
+    plant = PlantParams(**{g: cls(**groups[g]) for g, cls in _GROUPS.items()})
+    check_consistency(plant, f"{prefix}.")
+    return plant
 
 
 def load_params(path: str | Path | None = None) -> PlantParams:
-    """Load plant parameters from a TOML file; ``None`` gives the shipped reference set."""
+    """Load plant parameters from a TOML file; ``None`` gives the shipped reference set.
+
+    Raises:
+        ConfigError: naming the file for a missing, unreadable, binary or malformed file,
+            else naming the ``group.key`` (see :func:`params_from_mapping`).
+    """
     if path is None:
         text = resources.files("runtime").joinpath("data/reference_plant.toml").read_text()
-        origin = "reference_plant.toml"
+        data = parse_toml(text, "reference_plant.toml")
     else:
-        path = Path(path)
-        if not path.is_file():
-            raise ConfigError(str(path), "parameter file not found")
-        text, origin = path.read_text(), str(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(origin, f"not valid TOML: {exc}") from None
+        try:
+            data = read_toml(path, what="parameter file")
+        except ConfigError:
+            raise
+        except ValueError as exc:  # tomllib: an integer beyond Python's digit limit
+            raise ConfigError(str(path), f"not valid TOML: {exc}") from None
     return params_from_mapping(data)
 
 
