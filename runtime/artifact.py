@@ -14,9 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import shutil
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,7 +134,10 @@ def save(
     mpc: MpcParams | None = None,
     osqp: OsqpSettings | None = None,
 ) -> Path:
-    """Write an artifact atomically (a failure leaves no partial directory).
+    """Write ``controller.json`` and ``controller.npz`` into ``directory`` (created if
+    absent). It never overwrites: an existing artifact there is refused. Commands write
+    into a stage (:func:`runtime.outdir.staged_output`), which is what makes the whole
+    output appear at once or not at all.
 
     The known-answer inputs are computed here from ``known_y`` (n, p) with the law itself
     and stored, so :func:`load` can check that whoever loads it reproduces them.
@@ -164,17 +164,12 @@ def save(
         arrays.update({f"mpc_{k}": v for k, v in mpc.to_arrays().items()})
     arrays["known_y"] = np.asarray(known_y, dtype=float)
     arrays["known_u"] = known_answer(law, arrays["known_y"])
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-    try:
-        (stage / "controller.json").write_text(json.dumps(doc, indent=2, allow_nan=False))
-        np.savez(stage / "controller.npz", **arrays)
-        if directory.exists():
-            shutil.rmtree(directory)
-        os.replace(stage, directory)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
+    json_path, npz_path = directory / "controller.json", directory / "controller.npz"
+    if json_path.exists() or npz_path.exists():
+        raise ArtifactError(str(directory), "already holds an artifact: save into a new directory")
+    directory.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(doc, indent=2, allow_nan=False))
+    np.savez(npz_path, **arrays)
     return directory
 
 

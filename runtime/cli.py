@@ -197,25 +197,33 @@ def _vent_and_close(plant) -> None:
 def _inspect(argv: list[str]) -> int:
     p = argparse.ArgumentParser(
         prog="deploy inspect",
-        description="Summarise an MCAP telemetry "
-        "log and export OUT/ticks.parquet and OUT/ticks.png.",
+        description="Summarise an MCAP telemetry log and export OUT/ticks.parquet, "
+        "OUT/events.parquet and OUT/telemetry.png. OUT is created, or replaced if an earlier "
+        "workbench command wrote it; a directory holding other files, or the log itself, is "
+        "refused (exit 2). A truncated log (a crash) is read up to its last complete record "
+        "(exit 0); a corrupted one up to the damage, which the summary names (exit 5).",
     )
     p.add_argument("log", type=Path, help="MCAP file written by deploy --log")
-    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--out", type=Path, required=True, help="output directory (see above)")
     add_json_flag(p)
 
     def func(args) -> int:
-        from runtime.cliutil import staged_output
-        from runtime.telemetry import inspect
+        from runtime.cliutil import EXIT_PARTIAL, output_stage
+        from runtime.telemetry import inspect, summary_text
 
         if not args.log.is_file():
             raise ConfigError(str(args.log), "log file not found")
-        with staged_output(args.out) as stage:
+        with output_stage(args) as stage:
             summary = inspect(args.log, stage)
+        summary["files"] = {k: str(args.out / v) for k, v in summary["files"].items()}
         if args.json:
             print_json(summary)
         else:
-            print("\n".join(f"{k}: {v}" for k, v in summary.items()))
+            print(summary_text(args.log, summary))
+        damage = summary["damage"]
+        if damage is not None and damage != "truncated":
+            print(f"warning: {args.log}: {damage}; records after it not read", file=sys.stderr)
+            return EXIT_PARTIAL
         return 0
 
     p.set_defaults(func=func)

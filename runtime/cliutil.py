@@ -1,8 +1,13 @@
 """Shared command-line plumbing for ``synthesize`` and ``deploy``.
 
-Bad input (:class:`~runtime.errors.ConfigError`) prints one line naming the key and
-exits with code 2; an output directory is only created once the inputs are validated,
-and a command that fails part-way removes what it started (see :func:`staged_output`).
+Exit codes (every command): 0 done; 1 internal error, or stdout closed early; 2 bad input
+(one line naming the key, the value and the fix; nothing written under ``--out``); 3 a
+study finished but no candidate met its requirements; 4 a run ended in a safe state
+(supervisor trip, device lost, refused to arm); 5 partial: the input was damaged (a
+corrupted log) and the outputs cover only its readable part; 130 interrupted by SIGINT (Ctrl-C), 143
+by SIGTERM: one line on stderr, the previous ``--out`` intact, the stage removed.
+``--out`` is checked before any work starts (:func:`runtime.outdir.check_output_dir`)
+and written through :func:`runtime.outdir.staged_output`.
 """
 
 from __future__ import annotations
@@ -12,21 +17,69 @@ import contextlib
 import json
 import math
 import os
-import shutil
+import signal
 import sys
-import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 from runtime.errors import ConfigError, SafetyError
+from runtime.outdir import check_output_dir, staged_output
 
-EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NO_CANDIDATE = 0, 1, 2, 3
+EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NO_CANDIDATE, EXIT_SAFE_STOP = 0, 1, 2, 3, 4
+EXIT_PARTIAL = 5
+EXIT_SIGINT, EXIT_SIGTERM = 128 + signal.SIGINT, 128 + signal.SIGTERM
+SEED_MAX = 2**32 - 1
+
+
+class Terminated(BaseException):
+    """SIGTERM, raised in the main thread so that ``finally`` blocks (venting the valves,
+    removing a stage) run as they do for Ctrl-C."""
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def input_paths(args: argparse.Namespace) -> list[Path]:
+    """Every path argument of a command other than ``--out`` (its inputs)."""
+    found = []
+    for name, value in vars(args).items():
+        values = value if isinstance(value, list) else [value]
+        found += [v for v in values if isinstance(v, Path) and name != "out"]
+    return found
+
+
+@contextlib.contextmanager
+def output_stage(args: argparse.Namespace) -> Iterator[Path]:
+    """:func:`runtime.outdir.staged_output` for ``args.out``, guarding the command's inputs."""
+    command = " ".join(str(getattr(args, k, "")) for k in ("command", "experiment")).strip()
+    with staged_output(args.out, inputs=input_paths(args), command=command) as stage:
+        yield stage
+
+
+def seed(text: str) -> int:
+    """argparse type of ``--seed``: an integer in [0, 2**32 - 1]."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{value} is not in [0, {SEED_MAX}]")
+    return value
 
 
 def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
-    """Parse ``argv``, run ``args.func(args)`` and map known errors to exit codes."""
+    """Parse ``argv``, check ``--out`` (if the command has one), run ``args.func(args)``
+    and map known errors and interrupts to the exit codes of this module."""
     args = parser.parse_args(argv)
     try:
+        previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    except ValueError:  # not the main thread (a test calling main() from a thread)
+        previous = None
+    try:
+        if getattr(args, "out", None) is not None:
+            check_output_dir(args.out, input_paths(args))
         code = int(args.func(args) or 0)
         sys.stdout.flush()  # inside the try: a reader that left shows here, not at exit
         return code
@@ -39,6 +92,18 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     except BrokenPipeError:  # the reader of stdout left (``| head``): no traceback
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return EXIT_ERROR
+    except KeyboardInterrupt:
+        return _interrupted("SIGINT", EXIT_SIGINT)
+    except Terminated:
+        return _interrupted("SIGTERM", EXIT_SIGTERM)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupted(name: str, code: int) -> int:
+    print(f"interrupted ({name}): stopped; previous outputs left as they were", file=sys.stderr)
+    return code
 
 
 def _jsonable(value: Any) -> Any:
@@ -56,25 +121,6 @@ def _jsonable(value: Any) -> Any:
 def print_json(summary: dict) -> None:
     """Print a machine-readable summary on stdout (non-finite floats become null)."""
     print(json.dumps(_jsonable(summary), indent=2, allow_nan=False))
-
-
-@contextlib.contextmanager
-def staged_output(out: str | Path):
-    """Yield a temporary directory that replaces ``out`` only if the block succeeds.
-
-    A failure part-way leaves ``out`` as it was (absent, or with its previous contents).
-    """
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
-        yield stage
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    stage.rename(out)
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:

@@ -31,12 +31,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import McapError
+from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from runtime.errors import ConfigError
+from runtime.fileio import parse_json
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file (MCAP spec)
 
 TICK_TOPIC = "/tick"
 EVENT_TOPIC = "/event"
@@ -181,7 +184,9 @@ class TelemetryWriter:
         self.path = Path(path)
         self._fields = dict(tick_fields)
         schema = tick_schema(self._fields)
+        _check_replaceable(self.path)
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._stream = open(self.path, "wb")  # noqa: SIM115 (closed by the thread)
         except OSError as exc:
             raise ConfigError(
@@ -302,14 +307,35 @@ class TelemetryWriter:
 
 @dataclass
 class TelemetryLog:
-    """A log read back: tick columns, events, the declared fields, and whether it is complete
-    (False: the file ends mid-way, e.g. after a crash; everything before the cut is here)."""
+    """A log read back: tick columns, events, the declared fields, and its state.
+
+    ``complete``: the footer was read. ``damage``: None for a complete log; "truncated"
+    when the file ends mid-record (a crash; everything before the cut is here); or
+    "corrupted at byte N: ..." when a record cannot be decoded with data after it (the
+    records before it are here, nothing after it).
+    """
 
     ticks: dict[str, np.ndarray]
     events: list[dict]
     fields: dict[str, str]
     complete: bool
     metadata: dict[str, str] = field(default_factory=dict)
+    damage: str | None = None
+
+
+def _check_replaceable(path: Path) -> None:
+    """Refuse to overwrite a file that is not a telemetry log this workbench wrote."""
+    if not (path.exists() or path.is_symlink()):
+        return
+    try:
+        if path.is_file() and not path.is_symlink():
+            read_log(path)
+            return
+    except ConfigError:
+        pass
+    raise ConfigError(
+        str(path), "exists and is not a telemetry log written by deploy: give a new file name"
+    )
 
 
 def _column(kind: str, values: list) -> np.ndarray:
@@ -329,7 +355,8 @@ def _column(kind: str, values: list) -> np.ndarray:
 
 
 def read_log(path: str | Path) -> TelemetryLog:
-    """Read a telemetry MCAP file sequentially, tolerating a truncated tail.
+    """Read a telemetry MCAP file sequentially, up to its end, a truncated tail or the
+    first corrupted record (see :attr:`TelemetryLog.damage`).
 
     Raises:
         ConfigError: the file is missing or is not an MCAP telemetry log.
@@ -339,17 +366,18 @@ def read_log(path: str | Path) -> TelemetryLog:
         raise ConfigError(str(path), "telemetry log not found")
     schemas, topics, rows, events, metadata = {}, {}, [], [], {}
     times: list[int] = []
-    complete = False
+    complete, damage, good = False, None, 0
+    size = path.stat().st_size
     with open(path, "rb") as f:
         reader = StreamReader(f, record_size_limit=64 * 2**20)
         try:
             for record in reader.records:
                 if isinstance(record, Schema):
-                    schemas[record.id] = json.loads(record.data)
+                    schemas[record.id] = parse_json(record.data.decode(), "schema")
                 elif isinstance(record, Channel):
                     topics[record.id] = (record.topic, record.schema_id)
                 elif isinstance(record, Message):
-                    msg = json.loads(record.data)
+                    msg = parse_json(record.data.decode(), "message")
                     topic = topics[record.channel_id][0]
                     if topic == TICK_TOPIC:
                         rows.append(msg)
@@ -360,16 +388,23 @@ def read_log(path: str | Path) -> TelemetryLog:
                     complete = True
                 elif isinstance(record, Metadata):
                     metadata.update(record.metadata)
-        except (McapError, struct.error, ValueError, KeyError, UnicodeDecodeError):
+                good = f.tell()
+        except (McapError, struct.error, ValueError, KeyError, TypeError) as exc:
             if not schemas:
                 raise ConfigError(str(path), "not a telemetry MCAP log") from None
+            if isinstance(exc, EndOfFile | struct.error) and f.tell() >= size:
+                damage = "truncated"
+            else:
+                damage = f"corrupted after byte {good}: {type(exc).__name__}"
+        if not complete and damage is None:
+            damage = "truncated"
     tick_schema_ = next((s for s in schemas.values() if s.get("title") == "softarm.Tick"), None)
     if tick_schema_ is None:
         raise ConfigError(str(path), "no /tick channel in this log")
     fields = {k: _kind_from_schema(p) for k, p in tick_schema_["properties"].items()}
     ticks = {name: _column(kind, [r.get(name) for r in rows]) for name, kind in fields.items()}
     ticks["log_time_ns"] = np.array(times, dtype=np.int64)
-    return TelemetryLog(ticks, events, fields, complete, metadata)
+    return TelemetryLog(ticks, events, fields, complete, metadata, damage)
 
 
 def read_ticks(path: str | Path) -> dict[str, np.ndarray]:
@@ -401,7 +436,12 @@ def summarize(log: TelemetryLog) -> dict[str, Any]:
     """Numbers describing a log: tick count and gaps, duration, events, field ranges."""
     ticks = log.ticks
     n = len(ticks["log_time_ns"])
-    summary: dict[str, Any] = {"ticks": n, "complete": log.complete, "events": len(log.events)}
+    summary: dict[str, Any] = {
+        "ticks": n,
+        "complete": log.complete,
+        "damage": log.damage,
+        "events": len(log.events),
+    }
     if n:
         summary["duration_s"] = float(ticks["log_time_ns"][-1] - ticks["log_time_ns"][0]) / 1e9
     if "tick" in ticks and n:
@@ -463,11 +503,12 @@ def _plot(log: TelemetryLog, path: Path) -> None:
 
 
 def inspect(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
-    """Print a summary of a log and export ``ticks.parquet``, ``events.parquet`` and
-    ``telemetry.png`` (pressures, angles, duties, timing) into ``out_dir``.
+    """Export ``ticks.parquet``, ``events.parquet`` and ``telemetry.png`` (pressures,
+    angles, duties, timing) of a log into ``out_dir``.
 
     Returns:
-        The summary (see :func:`summarize`) with the written file paths under ``files``.
+        The summary (see :func:`summarize`) with the written file names (relative to
+        ``out_dir``) under ``files``.
     """
     import pyarrow as pa
     import pyarrow.parquet as pq
@@ -501,14 +542,21 @@ def inspect(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     _plot(log, files["plot"])
 
     summary = summarize(log)
-    summary["files"] = {k: str(v) for k, v in files.items()}
-    state = "complete" if log.complete else "truncated (read up to the last complete message)"
-    print(f"{path}: {summary['ticks']} ticks, {summary['events']} events, {state}")
+    summary["files"] = {k: v.name for k, v in files.items()}
+    return summary
+
+
+def summary_text(path: str | Path, summary: Mapping[str, Any]) -> str:
+    """The human-readable form of an :func:`inspect` summary."""
+    state = summary["damage"] or "complete"
+    if state == "truncated":
+        state = "truncated (read up to the last complete message)"
+    lines = [f"{path}: {summary['ticks']} ticks, {summary['events']} events, {state}"]
     if "missing_ticks" in summary:
         first, last = summary["first_tick"], summary["last_tick"]
-        print(f"  ticks {first}..{last}, missing {summary['missing_ticks']}")
-    for name, (lo, hi) in summary["ranges"].items():
-        print(f"  {name:12s} {lo:14.6g} .. {hi:14.6g}")
-    for kind, count in summary["event_kinds"].items():
-        print(f"  event {kind}: {count}")
-    return summary
+        lines.append(f"  ticks {first}..{last}, missing {summary['missing_ticks']}")
+    lines += [
+        f"  {name:12s} {lo:14.6g} .. {hi:14.6g}" for name, (lo, hi) in summary["ranges"].items()
+    ]
+    lines += [f"  event {kind}: {count}" for kind, count in summary["event_kinds"].items()]
+    return "\n".join(lines)

@@ -103,8 +103,11 @@ def emit(
     with OSQP (eps 1e-5, time limit) and jax with its interior-point solver, so their inputs
     differ by up to ~1e-5 of u_max; the replay's difference is reported, not gated.
 
+    ``out`` is a new directory inside the caller's stage (runtime.outdir.staged_output),
+    which discards it if this raises.
+
     Raises:
-        RuntimeError: an LQG replay does not match within EQUIVALENCE_TOL (``out`` removed).
+        RuntimeError: an LQG replay does not match within EQUIVALENCE_TOL.
     """
     rng = np.random.default_rng(seed)
     known_y = 0.01 * rng.standard_normal((20, law.C.shape[0]))
@@ -140,9 +143,6 @@ def emit(
     controller = artifact.load(out)
     result = replay(controller, plant, step, seed=seed, options=options)
     if mpc is None and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
-        import shutil
-
-        shutil.rmtree(out, ignore_errors=True)
         raise RuntimeError(
             f"runtime replay differs from the jax evaluation: max |dbeta| = "
             f"{result.max_abs_dbeta:.3e} rad > {EQUIVALENCE_TOL:g} rad"

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import math
 import time
 from dataclasses import dataclass
@@ -47,10 +48,11 @@ import numpy as np
 from scipy.optimize import least_squares, linprog
 
 from runtime.errors import ConfigError
+from runtime.fileio import read_text
 from runtime.physics.params import GasParams, PlantParams
 from runtime.physics.plant import ALPHA, StepConfig
 from runtime.physics.valve import averaged_open_fraction, iso6358_flow, resolved_open_fraction
-from runtime.telemetry import TICK_TOPIC, read_log
+from runtime.telemetry import MCAP_MAGIC, TICK_TOPIC, read_log
 from runtime.units import BAR
 
 VALVE_COLUMNS = ("dc", "p_up", "p_down", "mdot")
@@ -116,10 +118,13 @@ def read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndar
     Extra columns are ignored. Raises ConfigError naming the file (missing, empty) or the
     first missing column or the column holding a value that is not a finite number.
     """
-    if not path.is_file():
-        raise ConfigError(str(path), "file not found")
-    with open(path, newline="") as f:
-        rows = [row for row in csv.reader(f) if row]
+    if path.is_file() and path.read_bytes()[:8] == MCAP_MAGIC:
+        raise ConfigError(str(path), "is an MCAP telemetry log, not CSV: give it a .mcap name")
+    text = read_text(path, what="CSV file")
+    try:
+        rows = [row for row in csv.reader(io.StringIO(text, newline="")) if row]
+    except csv.Error as exc:
+        raise ConfigError(str(path), f"not a CSV file: {exc}") from None
     if not rows:
         raise ConfigError(str(path), "empty file (expected a header row)")
     header = [h.strip() for h in rows[0]]

@@ -21,6 +21,7 @@ from runtime.telemetry import (
     inspect,
     read_log,
     read_ticks,
+    summary_text,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,8 +88,12 @@ def test_undeclared_field_and_bad_kind_are_config_errors(tmp_path):
         writer.log_tick(tick=0, p_c=1.0)
     with pytest.raises(ConfigError, match="tick_fields.x"):
         TelemetryWriter(tmp_path / "b.mcap", tick_fields={"x": "complex"})
-    with pytest.raises(ConfigError):
-        TelemetryWriter(tmp_path / "missing" / "c.mcap")
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(ConfigError, match="cannot create"):  # its parent is a file
+        TelemetryWriter(tmp_path / "a_file" / "c.mcap")
+    with TelemetryWriter(tmp_path / "new" / "d.mcap"):  # a missing parent is created
+        pass
+    assert (tmp_path / "new" / "d.mcap").is_file()
 
 
 def test_full_queue_drops_and_counts_without_blocking(tmp_path):
@@ -191,12 +196,14 @@ def test_sigkill_loses_at_most_20_ticks_and_reads_without_repair(tmp_path):
     assert 0 <= lost <= 20
 
 
-def test_inspect_exports_parquet_and_png_and_prints_a_summary(tmp_path, capsys):
+def test_inspect_exports_parquet_and_png_and_summarises(tmp_path):
     path = tmp_path / "run.mcap"
     _write(path, n=60)
-    summary = inspect(path, tmp_path / "out")
-    out = capsys.readouterr().out
-    assert "60 ticks" in out and "complete" in out
+    out = tmp_path / "out"
+    summary = inspect(path, out)
+    text = summary_text(path, summary)
+    assert "60 ticks" in text and "complete" in text and summary["damage"] is None
+    summary["files"] = {k: out / v for k, v in summary["files"].items()}
     assert summary["ticks"] == 60 and summary["missing_ticks"] == 0
     assert summary["modes"] == {"armed": 40, "tripped": 20}
     assert summary["event_kinds"] == {"trip": 1}

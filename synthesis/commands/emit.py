@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from runtime.cliutil import add_json_flag, print_json
+from runtime.cliutil import add_json_flag, output_stage, print_json, seed
 
 EMITTABLE = ("lqg-paper", "lqg-aware", "mpc")
 
@@ -19,8 +19,13 @@ def add_parser(sub) -> None:
         "the jax trace of the same seed (max |dbeta| <= 1e-6 rad).",
     )
     p.add_argument("--controller", required=True, choices=EMITTABLE)
-    p.add_argument("--out", type=Path, required=True, help="artifact directory (replaced)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="artifact directory (replaced only if the workbench wrote it)",
+    )
+    p.add_argument("--seed", type=seed, default=0, help="noise seed of the replay (0)")
     p.add_argument("--duration", type=float, default=5.0, help="replay length [s]")
     p.add_argument(
         "--jitter-bar", type=float, default=0.04, help="jitter amplitude [bar] (paper: 0.04)"
@@ -55,19 +60,20 @@ def run(args) -> int:
     step = StepConfig(
         substeps=args.substeps, history=int(math.ceil(0.01 * 200 * args.substeps)) + 2
     )
-    controller, replay = emit(
-        args.out,
-        name=args.controller,
-        law=law,
-        pressure=pressure,
-        plant=plant,
-        step=step,
-        compute_delay_ticks=1,
-        seed=args.seed,
-        options=RunOptions(duration=args.duration),
-        metrics={},
-        mpc=mpc,
-    )
+    with output_stage(args) as stage:
+        controller, replay = emit(
+            stage,
+            name=args.controller,
+            law=law,
+            pressure=pressure,
+            plant=plant,
+            step=step,
+            compute_delay_ticks=1,
+            seed=args.seed,
+            options=RunOptions(duration=args.duration),
+            metrics={},
+            mpc=mpc,
+        )
     summary = {
         "artifact": str(args.out),
         "controller": controller.name,

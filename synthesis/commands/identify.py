@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, print_json, staged_output
+from runtime.cliutil import add_json_flag, output_stage, print_json, seed
 from runtime.errors import ConfigError
 from runtime.units import BAR, P_ATM
 
@@ -113,14 +113,19 @@ def _experiment_parser(which, name: str, text: str) -> argparse.ArgumentParser:
     )
     p.add_argument("source", nargs="?", type=Path, help="measured data (see above)")
     p.add_argument("--simulate", action="store_true", help="run the experiment on the plant")
-    p.add_argument("--seed", type=int, default=None, help="--simulate: noise seed (0)")
+    p.add_argument("--seed", type=seed, default=None, help="--simulate: noise seed (0)")
     p.add_argument(
         "--noise-free", action="store_true", default=None, help="--simulate: no sensor noise"
     )
     p.add_argument(
         "--params", type=Path, default=None, help="plant parameter TOML (default: reference)"
     )
-    p.add_argument("--out", type=Path, default=None, help="output directory (replaced)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="output directory (replaced only if the workbench wrote it)",
+    )
     add_json_flag(p)
     return p
 
@@ -146,7 +151,7 @@ def _write_json(path: Path, summary: dict) -> None:
 def _report(args: argparse.Namespace, summary: dict, text: str, write) -> int:
     """Write the outputs (staged, only once everything is computed) and print."""
     if args.out is not None:
-        with staged_output(args.out) as stage:
+        with output_stage(args) as stage:
             write(stage)
         summary["out"] = str(args.out)
     if args.json:

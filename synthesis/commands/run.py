@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from runtime.cliutil import EXIT_NO_CANDIDATE, add_json_flag, print_json, staged_output
+from runtime.cliutil import EXIT_NO_CANDIDATE, add_json_flag, output_stage, print_json, seed
 
 
 def add_parser(sub) -> None:
@@ -19,11 +19,16 @@ def add_parser(sub) -> None:
         "3 no candidate met the study's requirements (the report says why).",
     )
     p.add_argument("study", type=Path, help="study TOML (default main job: studies/paper.toml)")
-    p.add_argument("--out", type=Path, required=True, help="output directory (replaced)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="output directory (replaced only if the workbench wrote it)",
+    )
     p.add_argument(
         "--quick", action="store_true", help="reduced study for CI (well under a minute)"
     )
-    p.add_argument("--seed", type=int, default=None, help="study seed (overrides the file)")
+    p.add_argument("--seed", type=seed, default=None, help="study seed (overrides the file)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -43,7 +48,7 @@ def _run_figure(args, data) -> int:
     module, name, settings, seed = prepare(data)
     if args.quick and hasattr(module, "quick"):
         settings = module.quick(settings)
-    with staged_output(args.out) as stage:
+    with output_stage(args) as stage:
         summary = run_figure(
             module, name, settings, seed=seed if args.seed is None else args.seed, out=stage
         )
@@ -61,7 +66,7 @@ def _run_comparison(args) -> int:
     study = load_study(args.study, quick=args.quick)
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
-    with staged_output(args.out) as stage:
+    with output_stage(args) as stage:
         result = run_study(study, stage, seed=study.seed, show_progress=not args.json)
     summary = {
         "chosen": result.chosen,

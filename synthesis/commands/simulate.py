@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from runtime.cliutil import add_json_flag, print_json, staged_output
+from runtime.cliutil import add_json_flag, output_stage, print_json, seed
 from runtime.tables import write_parquet
 
 
@@ -16,8 +16,13 @@ def add_parser(sub) -> None:
         "OUT/trace.parquet (every tick: state, measurements, inputs) and OUT/trace.png.",
     )
     p.add_argument("scenario", type=Path, help="scenario TOML (see studies/scenarios/)")
-    p.add_argument("--out", type=Path, required=True, help="output directory (replaced)")
-    p.add_argument("--seed", type=int, default=None, help="sensor-noise seed (overrides the file)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="output directory (replaced only if the workbench wrote it)",
+    )
+    p.add_argument("--seed", type=seed, default=None, help="sensor-noise seed (overrides the file)")
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -33,7 +38,7 @@ def run(args) -> int:
     if args.seed is not None:
         scenario = dataclasses.replace(scenario, seed=args.seed)
     columns, summary = run_scenario(scenario)
-    with staged_output(args.out) as stage:
+    with output_stage(args) as stage:
         write_parquet(columns, stage / "trace.parquet")
         plot_trace(
             columns, stage / "trace.png", title=f"{args.scenario.name} ({summary['pwm']} PWM)"
