@@ -23,6 +23,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+from runtime import interrupts
 from runtime.errors import ConfigError, SafetyError
 from runtime.outdir import check_output_dir, staged_output
 
@@ -30,15 +31,6 @@ EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NO_CANDIDATE, EXIT_SAFE_STOP = 0, 1, 2
 EXIT_PARTIAL = 5
 EXIT_SIGINT, EXIT_SIGTERM = 128 + signal.SIGINT, 128 + signal.SIGTERM
 SEED_MAX = 2**32 - 1
-
-
-class Terminated(BaseException):
-    """SIGTERM, raised in the main thread so that ``finally`` blocks (venting the valves,
-    removing a stage) run as they do for Ctrl-C."""
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated()
 
 
 def input_paths(args: argparse.Namespace) -> list[Path]:
@@ -73,14 +65,16 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
     """Parse ``argv``, check ``--out`` (if the command has one), run ``args.func(args)``
     and map known errors and interrupts to the exit codes of this module."""
     args = parser.parse_args(argv)
-    try:
-        previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    except ValueError:  # not the main thread (a test calling main() from a thread)
-        previous = None
+    with interrupts.handled():
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     try:
         if getattr(args, "out", None) is not None:
             check_output_dir(args.out, input_paths(args))
         code = int(args.func(args) or 0)
+        interrupts.raise_if_pending()
         sys.stdout.flush()  # inside the try: a reader that left shows here, not at exit
         return code
     except ConfigError as exc:
@@ -94,11 +88,8 @@ def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
         return EXIT_ERROR
     except KeyboardInterrupt:
         return _interrupted("SIGINT", EXIT_SIGINT)
-    except Terminated:
+    except interrupts.Terminated:
         return _interrupted("SIGTERM", EXIT_SIGTERM)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def _interrupted(name: str, code: int) -> int:

@@ -19,6 +19,7 @@ import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+from runtime import interrupts
 from runtime.errors import ConfigError
 
 MANIFEST = ".workbench-output.json"
@@ -152,6 +153,7 @@ def staged_output(
         (stage / _STAGE_OWNER).unlink()
         _write_manifest(stage, command)
         check_output_dir(out, inputs)  # again: files may have appeared during the run
+        interrupts.raise_if_pending()  # a signal whose exception was swallowed on the way
         _swap_into_place(stage, target)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)

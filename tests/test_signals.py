@@ -1,0 +1,98 @@
+"""Interrupts (issue "Nothing lost", item 8): SIGINT and SIGTERM end a command with exit
+130 or 143 and one line on stderr, the previous ``--out`` intact and the stage removed."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from runtime.outdir import MANIFEST
+from runtime.telemetry import TelemetryWriter
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, *args],
+        cwd=ROOT,
+        env=env,
+        text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+
+
+def _wait_for(predicate, timeout: float) -> None:
+    end = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < end, "the command never reached the point to interrupt"
+        time.sleep(0.05)
+
+
+def _previous_output(out: Path) -> dict[str, bytes]:
+    log = out.parent / "seed.mcap"
+    with TelemetryWriter(log) as writer:
+        writer.log_tick(tick=0, t=0.0)
+    subprocess.run(
+        [sys.executable, "-m", "runtime.cli", "inspect", str(log), "--out", str(out)],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
+    return {p.name: p.read_bytes() for p in out.iterdir()}
+
+
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
+def test_interrupted_study_keeps_the_previous_output(sig, code, tmp_path):
+    out = tmp_path / "O"
+    before = _previous_output(out)
+    proc = _start(
+        ["-m", "synthesis.cli", "run", "studies/paper.toml", "--quick", "--out", str(out)]
+    )
+    _wait_for(lambda: any(tmp_path.glob(".O.stage-*")) or proc.poll() is not None, 120)
+    time.sleep(1.0)  # inside the evaluation (compiling or running)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code, err
+    assert err.strip().splitlines() == [
+        f"interrupted ({sig.name}): stopped; previous outputs left as they were"
+    ]
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+    assert MANIFEST in before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["O", "seed.mcap"]
+
+
+def test_ctrl_c_on_deploy_is_one_line_and_exit_130(tmp_path):
+    art = tmp_path / "art"
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "synthesis.cli",
+            "emit",
+            "--controller",
+            "lqg-aware",
+            "--out",
+            str(art),
+            "--duration",
+            "1",
+        ],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+    )
+    log = tmp_path / "run.mcap"
+    proc = _start(["-m", "runtime.cli", str(art), "--duration", "60", "--log", str(log)])
+    _wait_for(lambda: log.exists() and log.stat().st_size > 2000 or proc.poll() is not None, 60)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(
+        "interrupted (SIGINT)"
+    )
