@@ -50,15 +50,46 @@ def output_stage(args: argparse.Namespace) -> Iterator[Path]:
         yield stage
 
 
-def seed(text: str) -> int:
-    """argparse type of ``--seed``: an integer in [0, 2**32 - 1]."""
-    try:
+def _shown(text: str) -> str:
+    return repr(text if len(text) <= 24 else text[:20] + "...")
+
+
+def number(lo: float, hi: float, unit: str = "", *, open_lo: bool = False):
+    """argparse type: a finite float in [lo, hi] (``(lo, hi]`` with ``open_lo``); the
+    usage error names the flag, the value and the range."""
+    span = f"{'(' if open_lo else '['}{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{_shown(text)} is not a number") from None
+        above = value > lo if open_lo else value >= lo
+        if not (math.isfinite(value) and above and value <= hi):
+            raise argparse.ArgumentTypeError(f"{_shown(text)} is not in {span}")
+        return value
+
+    parse.__name__ = "number"
+    return parse
+
+
+def integer(lo: int, hi: int):
+    """argparse type: an integer in [lo, hi] (usage error naming the flag otherwise)."""
+
+    def parse(text: str) -> int:
+        if len(text) > 24 or not text.strip().lstrip("+-").isdigit():
+            raise argparse.ArgumentTypeError(f"{_shown(text)} is not an integer")
         value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if not 0 <= value <= SEED_MAX:
-        raise argparse.ArgumentTypeError(f"{value} is not in [0, {SEED_MAX}]")
-    return value
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"{value} is not in [{lo}, {hi}]")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+seed = integer(0, SEED_MAX)
+seed.__doc__ = "argparse type of ``--seed``: an integer in [0, 2**32 - 1]."
 
 
 def run_main(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from mcap.exceptions import EndOfFile, McapError
 from mcap.records import Channel, Footer, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.writer import CompressionType, Writer
 
 from runtime.errors import ConfigError
@@ -79,11 +79,15 @@ def _property_schema(kind: str) -> dict[str, Any]:
     return {"type": "array", "items": {"type": ["number", "null"]}, "minItems": n, "maxItems": n}
 
 
-def _kind_from_schema(prop: Mapping[str, Any]) -> str:
-    kinds = prop.get("type")
-    if kinds == "array":
+def _kind_from_schema(prop: Any) -> str:
+    """The field kind a property of our tick schema declares; ValueError if it is not one
+    :func:`_property_schema` writes."""
+    kinds = prop.get("type") if isinstance(prop, dict) else None
+    if kinds == "array" and isinstance(prop.get("maxItems"), int) and prop["maxItems"] >= 0:
         return f"number[{prop['maxItems']}]"
-    return next(k for k in kinds if k != "null")
+    if isinstance(kinds, list) and len(kinds) == 2 and kinds[0] in _SCALARS and kinds[1] == "null":
+        return _SCALARS[kinds[0]]
+    raise ValueError(f"unknown property schema {prop!r}")
 
 
 def tick_schema(fields: Mapping[str, str]) -> dict[str, Any]:
@@ -267,7 +271,12 @@ class TelemetryWriter:
     def _run(self, schema: dict, metadata: dict[str, str]) -> None:
         stream = self._stream
         try:
-            writer = Writer(stream, use_chunking=False, compression=CompressionType.NONE)
+            writer = Writer(
+                stream,
+                use_chunking=False,
+                compression=CompressionType.NONE,
+                enable_data_crcs=True,  # read_log detects a corrupted complete log
+            )
             writer.start(profile=PROFILE, library="softarm-workbench")
             if metadata:
                 writer.add_metadata("softarm", {str(k): str(v) for k, v in metadata.items()})
@@ -309,10 +318,12 @@ class TelemetryWriter:
 class TelemetryLog:
     """A log read back: tick columns, events, the declared fields, and its state.
 
-    ``complete``: the footer was read. ``damage``: None for a complete log; "truncated"
-    when the file ends mid-record (a crash; everything before the cut is here); or
-    "corrupted at byte N: ..." when a record cannot be decoded with data after it (the
-    records before it are here, nothing after it).
+    ``complete``: the footer was read (and with it the data CRC checked). ``damage``: None
+    for a complete log; "truncated"
+    when the file ends mid-record (a crash; everything before the cut is here);
+    "corrupted after byte N: ..." when a record cannot be decoded with data after it (the
+    records before it are here, nothing after it); or "corrupted: data CRC mismatch" when
+    every record decoded but the data section's CRC (written at the end) disagrees.
     """
 
     ticks: dict[str, np.ndarray]
@@ -369,7 +380,7 @@ def read_log(path: str | Path) -> TelemetryLog:
     complete, damage, good = False, None, 0
     size = path.stat().st_size
     with open(path, "rb") as f:
-        reader = StreamReader(f, record_size_limit=64 * 2**20)
+        reader = StreamReader(f, validate_crcs=True, record_size_limit=64 * 2**20)
         try:
             for record in reader.records:
                 if isinstance(record, Schema):
@@ -394,16 +405,26 @@ def read_log(path: str | Path) -> TelemetryLog:
                 raise ConfigError(str(path), "not a telemetry MCAP log") from None
             if isinstance(exc, EndOfFile | struct.error) and f.tell() >= size:
                 damage = "truncated"
+            elif isinstance(exc, CRCValidationError):
+                damage = "corrupted: data CRC mismatch (a record read holds the damage)"
             else:
                 damage = f"corrupted after byte {good}: {type(exc).__name__}"
-        if not complete and damage is None:
+        if complete:  # footer read, data CRC checked: only the closing magic may be cut
+            damage = None
+        elif damage is None:
             damage = "truncated"
-    tick_schema_ = next((s for s in schemas.values() if s.get("title") == "softarm.Tick"), None)
+    tick_schema_ = next(
+        (s for s in schemas.values() if isinstance(s, dict) and s.get("title") == "softarm.Tick"),
+        None,
+    )
     if tick_schema_ is None:
         raise ConfigError(str(path), "no /tick channel in this log")
-    fields = {k: _kind_from_schema(p) for k, p in tick_schema_["properties"].items()}
-    ticks = {name: _column(kind, [r.get(name) for r in rows]) for name, kind in fields.items()}
-    ticks["log_time_ns"] = np.array(times, dtype=np.int64)
+    try:
+        fields = {k: _kind_from_schema(p) for k, p in tick_schema_["properties"].items()}
+        ticks = {name: _column(kind, [r.get(name) for r in rows]) for name, kind in fields.items()}
+        ticks["log_time_ns"] = np.array(times, dtype=np.int64)
+    except (AttributeError, KeyError, TypeError, ValueError, OverflowError) as exc:
+        raise ConfigError(str(path), f"damaged /tick schema or messages: {exc}") from None
     return TelemetryLog(ticks, events, fields, complete, metadata, damage)
 
 

@@ -19,7 +19,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, print_json
+from runtime.cliutil import add_json_flag, integer, print_json, seed
 from runtime.control.mpc import MpcParams, MpcSolver, OsqpSettings
 from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
@@ -41,9 +41,13 @@ TARGETS = {"osqp_p99_us": 100.0, "speedup_vs_cvxpy": 50.0, "max_input_error_rel"
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--solves", type=int, default=10_000, help="closed-loop OSQP solves")
-    parser.add_argument("--cvxpy-solves", type=int, default=300, help="states re-solved with cvxpy")
-    parser.add_argument("--seed", type=int, default=0, help="disturbance seed")
+    parser.add_argument(
+        "--solves", type=integer(1, 10**7), default=10_000, help="closed-loop OSQP solves"
+    )
+    parser.add_argument(
+        "--cvxpy-solves", type=integer(0, 10**6), default=300, help="states re-solved with cvxpy"
+    )
+    parser.add_argument("--seed", type=seed, default=0, help="disturbance seed")
     add_json_flag(parser)
 
 

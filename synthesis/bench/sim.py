@@ -21,7 +21,7 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 import synthesis.pytrees  # noqa: F401
-from runtime.cliutil import add_json_flag, print_json
+from runtime.cliutil import add_json_flag, integer, number, print_json, seed
 from runtime.physics.params import reference_params
 from runtime.physics.plant import (
     ALPHA,
@@ -37,20 +37,32 @@ from synthesis.simulate import rollout
 
 def add_arguments(parser) -> None:
     parser.add_argument(
-        "--seconds", type=float, default=10.0, help="simulated time per jax run [s]"
+        "--seconds",
+        type=number(0.0, 3600.0, "s", open_lo=True),
+        default=10.0,
+        help="simulated time per jax run [s]",
     )
     parser.add_argument(
-        "--numpy-seconds", type=float, default=0.1, help="simulated time, numpy [s]"
+        "--numpy-seconds",
+        type=number(0.0, 3600.0, "s", open_lo=True),
+        default=0.1,
+        help="simulated time, numpy [s]",
     )
     parser.add_argument(
-        "--scipy-seconds", type=float, default=0.5, help="simulated time, scipy [s]"
+        "--scipy-seconds",
+        type=number(0.0, 3600.0, "s", open_lo=True),
+        default=0.5,
+        help="simulated time, scipy [s]",
     )
     parser.add_argument(
-        "--grad-seconds", type=float, default=2.0, help="simulated time, gradient [s]"
+        "--grad-seconds",
+        type=number(0.0, 3600.0, "s", open_lo=True),
+        default=2.0,
+        help="simulated time, gradient [s]",
     )
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64, 1024])
-    parser.add_argument("--grad-batch", type=int, default=256)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--batches", type=integer(1, 1 << 20), nargs="+", default=[1, 64, 1024])
+    parser.add_argument("--grad-batch", type=integer(1, 1 << 16), default=256)
+    parser.add_argument("--seed", type=seed, default=0)
     add_json_flag(parser)
 
 

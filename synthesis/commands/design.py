@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, print_json
+from runtime.cliutil import add_json_flag, number, print_json
 from synthesis.lqg import DESIGNS, MODELS, DesignResult, design
 
 
@@ -20,8 +20,16 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--model", choices=MODELS, help="eq. (7) as printed, or ours (default paper)"
     )
-    parser.add_argument("--tau-p", type=float, help="inner-loop time constant [s] (lqg-aware)")
-    parser.add_argument("--rate", type=float, help="outer-loop rate [Hz], 200 / integer")
+    parser.add_argument(
+        "--tau-p",
+        type=number(1e-4, 1.0, "s"),
+        help="inner-loop time constant [s], in [1e-4, 1] (lqg-aware)",
+    )
+    parser.add_argument(
+        "--rate",
+        type=number(0.0, 200.0, "Hz", open_lo=True),
+        help="outer-loop rate [Hz], 200 / integer",
+    )
     add_json_flag(parser)
     parser.set_defaults(func=run)
 

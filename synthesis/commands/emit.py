@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from runtime.cliutil import add_json_flag, output_stage, print_json, seed
+from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
 
 EMITTABLE = ("lqg-paper", "lqg-aware", "mpc")
 
@@ -26,17 +26,29 @@ def add_parser(sub) -> None:
         help="artifact directory (replaced only if the workbench wrote it)",
     )
     p.add_argument("--seed", type=seed, default=0, help="noise seed of the replay (0)")
-    p.add_argument("--duration", type=float, default=5.0, help="replay length [s]")
     p.add_argument(
-        "--jitter-bar", type=float, default=0.04, help="jitter amplitude [bar] (paper: 0.04)"
+        "--duration",
+        type=number(0.0, 60.0, "s", open_lo=True),
+        default=5.0,
+        help="replay length [s], in (0, 60] (5)",
     )
-    p.add_argument("--substeps", type=int, default=5, help="plant sub-steps per tick in the replay")
+    p.add_argument(
+        "--jitter-bar",
+        type=number(0.0, 0.5, "bar"),
+        default=0.04,
+        help="jitter amplitude [bar], in [0, 0.5] (paper: 0.04)",
+    )
+    p.add_argument(
+        "--substeps",
+        type=integer(1, 100),
+        default=5,
+        help="plant sub-steps per tick in the replay, in [1, 100] (5)",
+    )
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
-    from runtime.errors import ConfigError
     from runtime.loop import RunOptions
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
@@ -44,12 +56,6 @@ def run(args) -> int:
     from synthesis.emit import emit
     from synthesis.study import Candidate
 
-    if not (math.isfinite(args.duration) and 0 < args.duration <= 60):
-        raise ConfigError("--duration", f"{args.duration!r} s is not in (0, 60]")
-    if not (math.isfinite(args.jitter_bar) and 0 <= args.jitter_bar <= 0.5):
-        raise ConfigError("--jitter-bar", f"{args.jitter_bar!r} is not in [0, 0.5] bar")
-    if not 1 <= args.substeps <= 100:
-        raise ConfigError("--substeps", f"{args.substeps!r} is not in [1, 100]")
     plant = reference_params()
     candidate = Candidate(
         name=args.controller, design=args.controller, jitter_amp=args.jitter_bar * 1e5

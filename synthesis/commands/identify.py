@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, output_stage, print_json, seed
+from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
 from runtime.errors import ConfigError
 from runtime.units import BAR, P_ATM
 
@@ -75,19 +75,30 @@ def add_parser(sub) -> None:
     valve = _experiment_parser(which, "valve", VALVE_HELP)
     valve.set_defaults(func=run_valve)
     arm = _experiment_parser(which, "arm", ARM_HELP)
+    hertz = number(0.0, 100.0, "Hz", open_lo=True)
     arm.add_argument(
-        "--period", type=float, default=10.0, help="multisine period [s] (%(default)s)"
-    )
-    arm.add_argument("--average", type=int, default=12, help="periods averaged (%(default)s)")
-    arm.add_argument("--discard", type=int, default=1, help="leading periods dropped (%(default)s)")
-    arm.add_argument(
-        "--fmin", type=float, default=0.1, help="lowest excited line [Hz] (%(default)s)"
-    )
-    arm.add_argument(
-        "--fmax", type=float, default=4.0, help="highest excited line [Hz] (%(default)s)"
+        "--period",
+        type=number(0.0, 3600.0, "s", open_lo=True),
+        default=10.0,
+        help="multisine period [s] (%(default)s)",
     )
     arm.add_argument(
-        "--dp-peak", type=float, default=None, help="--simulate: multisine peak [bar] (0.3)"
+        "--average", type=integer(1, 1000), default=12, help="periods averaged (%(default)s)"
+    )
+    arm.add_argument(
+        "--discard", type=integer(0, 1000), default=1, help="leading periods dropped (%(default)s)"
+    )
+    arm.add_argument(
+        "--fmin", type=hertz, default=0.1, help="lowest excited line [Hz] (%(default)s)"
+    )
+    arm.add_argument(
+        "--fmax", type=hertz, default=4.0, help="highest excited line [Hz] (%(default)s)"
+    )
+    arm.add_argument(
+        "--dp-peak",
+        type=number(0.0, 4.5, "bar", open_lo=True),
+        default=None,
+        help="--simulate: multisine peak [bar], in (0, 4.5] (0.3)",
     )
     arm.add_argument(
         "--model",

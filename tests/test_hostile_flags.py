@@ -1,0 +1,53 @@
+"""Hostile command-line values (issue "Nothing lost", item 10): every numeric flag of every
+command refuses NaN, infinities, huge, negative and non-numeric values with exit 2 and a
+message naming the flag, before any work starts and without writing anything."""
+
+import pytest
+
+from synthesis import cli as synthesize_cli
+
+BAD_VALUES = ("nan", "inf", "-inf", "-1e9", "1e400", "abc", "9" * 5000)
+
+# (main, command prefix, flag); each flag takes one number and none of BAD_VALUES
+SYNTHESIZE_FLAGS = [
+    (["simulate", "studies/scenarios/open_loop.toml", "--out", "{tmp}/o"], "--seed"),
+    (["run", "studies/paper.toml", "--out", "{tmp}/o"], "--seed"),
+    (["emit", "--controller", "lqg-aware", "--out", "{tmp}/o"], "--seed"),
+    (["emit", "--controller", "lqg-aware", "--out", "{tmp}/o"], "--duration"),
+    (["emit", "--controller", "lqg-aware", "--out", "{tmp}/o"], "--jitter-bar"),
+    (["emit", "--controller", "lqg-aware", "--out", "{tmp}/o"], "--substeps"),
+    (["design", "--controller", "lqg-aware"], "--tau-p"),
+    (["design", "--controller", "lqg-aware"], "--rate"),
+    (["identify", "valve", "--simulate"], "--seed"),
+    (["identify", "arm", "--simulate"], "--seed"),
+    (["identify", "arm", "--simulate"], "--period"),
+    (["identify", "arm", "--simulate"], "--average"),
+    (["identify", "arm", "--simulate"], "--discard"),
+    (["identify", "arm", "--simulate"], "--fmin"),
+    (["identify", "arm", "--simulate"], "--fmax"),
+    (["identify", "arm", "--simulate"], "--dp-peak"),
+    (["bench", "sim"], "--seed"),
+    (["bench", "sim"], "--grad-batch"),
+    (["bench", "sim"], "--batches"),
+    (["bench", "mpc"], "--seed"),
+    (["bench", "mpc"], "--solves"),
+    (["bench", "mpc"], "--cvxpy-solves"),
+]
+
+
+def _exit_code(main, argv) -> int:
+    try:
+        return main(argv)
+    except SystemExit as exc:  # argparse's usage errors
+        return exc.code
+
+
+@pytest.mark.parametrize(("prefix", "flag"), SYNTHESIZE_FLAGS, ids=lambda x: str(x))
+def test_synthesize_numeric_flags_refuse_bad_values(prefix, flag, tmp_path, capsys):
+    for value in BAD_VALUES:
+        argv = [a.format(tmp=tmp_path) for a in prefix] + [flag, value]
+        code = _exit_code(synthesize_cli.main, argv)
+        err = capsys.readouterr().err
+        assert code == 2, (argv, err)
+        assert flag in err and "Traceback" not in err, (argv, err)
+        assert list(tmp_path.iterdir()) == [], argv
