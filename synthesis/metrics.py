@@ -2,7 +2,8 @@
 
 Windows: the steady state is the span from 1.5 s after the last disturbance (or half the
 run if there is none) to the end; beta RMS is taken from 1 s on. A run that falls
-(|beta| > 90 deg) has NaN for the metrics that only make sense while balancing.
+(|beta| > 90 deg) has NaN for the metrics that only make sense while balancing
+(``WHEN_BALANCED``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,9 @@ FALL_ANGLE = jnp.pi / 2  # rad
 RECOVERED_ANGLE = jnp.radians(3.0)  # rad: recovered once |beta| stays below this
 RECOVERY_WINDOW = 2.5  # s after a disturbance in which recovery is sought
 BAR = 1e5
+# metrics defined only for a run that stayed up (NaN for one that fell): a mean of these
+# over runs is a mean over the balanced runs only
+WHEN_BALANCED = ("alpha_p2p_deg", "beta_rms_deg", "beta_peak_deg", "recovery_s")
 
 
 @dataclass(frozen=True)
@@ -64,19 +68,17 @@ def run_metrics(
     pulses = jnp.sum(duty > 0.0) / (windows.n_ticks / windows.rate)
     violation = jnp.mean((jnp.abs(alpha) > 0.95 * alpha_limit) | (jnp.max(p, axis=-1) > p_limit))
 
-    def when_balanced(v):
-        return jnp.where(balanced, v, nan)
-
-    return {
+    out = {
         "balanced_rate": balanced.astype(jnp.float64),
         "fell_time_s": fell_time,
-        "alpha_p2p_deg": when_balanced(alpha_p2p),
-        "beta_rms_deg": when_balanced(beta_rms),
-        "beta_peak_deg": when_balanced(beta_peak),
-        "recovery_s": when_balanced(recovery),
+        "alpha_p2p_deg": alpha_p2p,
+        "beta_rms_deg": beta_rms,
+        "beta_peak_deg": beta_peak,
+        "recovery_s": recovery,
         "p_track_rms_bar": track,
         "air_g": 1e3 * x[-1, M_SRC],
         "pulses_per_s": pulses,
         "p_peak_bar": (jnp.max(p) - p0) / BAR,
         "violation_rate": violation,
     }
+    return {k: jnp.where(balanced, v, nan) if k in WHEN_BALANCED else v for k, v in out.items()}

@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import synthesis.plots  # noqa: F401  (Agg backend)
-from synthesis.select import Ranked
+from synthesis.select import Aggregate, Ranked
 
 P_ATM = 101325.0
 
@@ -135,10 +135,13 @@ def _img(path: Path) -> str:
     return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}"/>'
 
 
-def _fmt(a) -> str:
+def _fmt(a: Aggregate) -> str:
+    """Mean ± 95% CI, "–" when undefined, and "(n/runs)" when some runs had no value."""
     if not math.isfinite(a.mean):
-        return "–"
-    return f"{a.mean:.3g}" + (f" ± {a.ci95:.2g}" if math.isfinite(a.ci95) else "")
+        text = "–"
+    else:
+        text = f"{a.mean:.3g}" + (f" ± {a.ci95:.2g}" if math.isfinite(a.ci95) else "")
+    return text + (f" ({a.n}/{a.runs})" if a.n < a.runs else "")
 
 
 def write_html(
@@ -171,6 +174,8 @@ td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}td:nth-child(2){{
 tr.fail{{color:#999}}img{{max-width:100%}}figure{{margin:1.5em 0}}</style></head><body>
 <h1>{html.escape(title)}</h1>{body}
 <h2>Ranking (held-out seeds and draws; mean ± 95% CI)</h2>
+<p>(n/N): the mean is over the n of N runs with a value (alpha p2p, beta and recovery
+have one only for a run that balanced); –: undefined, no run had a value.</p>
 <table><tr><th>#</th><th>candidate</th>{head}<th>requirements</th></tr>
 {"".join(rows)}</table>
 <h2>Figures</h2>{figs}

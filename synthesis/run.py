@@ -4,14 +4,22 @@ Stages: (1) optional gradient tuning of the ``tuning.base`` candidate on the tra
 (2) every candidate (sweep points and the tuned one included) on the train and the
 held-out runs; (3) ranking on held-out runs; (4) figures, ``report.html`` and
 ``metrics.parquet``; (5) the chosen candidate replayed through the runtime's numpy loop
-and written as an artifact to ``OUT/controller``.
+and written as an artifact to ``OUT/controller``; (6) ``OUT/summary.json``, the ranking and
+the verdict against the baseline (:func:`bar`). When no candidate qualifies, everything but
+the controller is written and the summary and the report say so.
+
+JSON under ``OUT`` is strict: an undefined value (a mean over zero balanced runs, a
+confidence interval from one run) is null, with ``<key>_reason`` next to it saying why.
 """
 
 from __future__ import annotations
 
+import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rich.progress import Progress
@@ -22,7 +30,8 @@ from synthesis import report
 from synthesis.candidates import outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
 from synthesis.evaluate import evaluate_candidate, run_set, step_config
-from synthesis.select import Ranked, rank
+from synthesis.metrics import WHEN_BALANCED
+from synthesis.select import Aggregate, Ranked, ci_reason, rank, undefined_reason
 from synthesis.study import EMITTABLE, METRICS, Candidate, Study
 from synthesis.tune import tune
 
@@ -42,11 +51,14 @@ REPLAY_SECONDS = 3.0
 
 @dataclass(frozen=True)
 class StudyResult:
+    """What ``run_study`` found; ``summary`` is what it wrote to ``OUT/summary.json``."""
+
     ranked: list[Ranked]
     chosen: str | None
     timings: dict[str, float]
-    replay_max_dbeta: float | None
+    replay_max_dbeta: float | None  # rad; None when no controller was emitted
     bar: dict
+    summary: dict
 
 
 def _metrics_table(results: dict[str, dict[str, dict[str, np.ndarray]]], labels, groups) -> dict:
@@ -67,36 +79,199 @@ def _metrics_table(results: dict[str, dict[str, dict[str, np.ndarray]]], labels,
     return {k: np.asarray(v) for k, v in cols.items()}
 
 
-def _bar(ranked: list[Ranked], chosen: str | None, baseline: str) -> dict:
-    """The issue's bar: chosen vs the paper's controller on held-out runs."""
+COMPARED = {  # metric -> (label, unit); lower is better
+    "alpha_p2p_deg": ("alpha limit cycle", "deg"),
+    "recovery_s": ("recovery", "s"),
+    "air_g": ("air", "g"),
+}
+
+
+def _share(k: int, n: int) -> str:
+    return f"{k} of {n} held-out runs ({100 * k / n:.0f}%)"
+
+
+def _value(metric: str, a: Aggregate) -> str:
+    unit = COMPARED[metric][1]
+    if metric not in WHEN_BALANCED:
+        return f"{a.mean:.3g} {unit}"
+    return f"{a.mean:.3g} {unit} over {a.n} balanced run{'' if a.n == 1 else 's'}"
+
+
+def _compare(metric: str, c: Aggregate, b: Aggregate) -> tuple[str, str]:
+    """(sentence, outcome) for one lower-is-better metric, chosen ``c`` vs baseline ``b``;
+    outcome is "better", "equal", "worse" or "undefined"."""
+    label = COMPARED[metric][0]
+    if math.isfinite(c.mean) and math.isfinite(b.mean):
+        outcome = "better" if c.mean < b.mean else "equal" if c.mean == b.mean else "worse"
+        return f"{label} {_value(metric, c)} vs the baseline's {_value(metric, b)}", outcome
+    if math.isfinite(c.mean):
+        why = undefined_reason(metric, b)
+        return f"{label} {_value(metric, c)}; the baseline's is undefined ({why})", "undefined"
+    if math.isfinite(b.mean):
+        why = undefined_reason(metric, c)
+        return f"{label} undefined ({why}) vs the baseline's {_value(metric, b)}", "undefined"
+    return f"{label} undefined for both ({undefined_reason(metric, c)})", "undefined"
+
+
+def bar(ranked: list[Ranked], chosen: str | None, baseline: str) -> dict:
+    """The issue's bar: the chosen candidate against the baseline on held-out runs.
+
+    Every sentence of ``verdict`` is built from the numbers stored next to it: balanced
+    runs (counts of the held-out runs), and the means of ``COMPARED`` (alpha limit cycle
+    [deg] and recovery [s] over balanced runs only, air [g] over all). The chosen
+    candidate beats the baseline when it is no worse on any of the four counts (more
+    balanced runs is better, lower means are better) and better on at least one;
+    ``beats_baseline`` is null, with ``beats_baseline_reason``, when a count cannot be
+    compared. An undefined mean is null with ``<key>_reason`` next to it.
+    """
     by_name = {r.name: r for r in ranked}
-    base = by_name[baseline].heldout
-    out = {"baseline": baseline, "baseline_balanced_rate": base["balanced_rate"].mean}
+    base = by_name[baseline]
+    out: dict = {
+        "baseline": baseline,
+        "chosen": chosen,
+        "held_out_runs": base.runs,
+        "baseline_balanced_runs": base.balanced,
+    }
     if chosen is None:
-        out["verdict"] = "no candidate met the requirements"
+        most = max(ranked, key=lambda r: r.balanced)  # the first of equals, in rank order
+        qualified = [r.name for r in ranked if r.qualified]
+        sentences = [
+            f"{len(qualified)} of the {len(ranked)} candidates met the requirements"
+            + (f" ({', '.join(qualified)}), none of an emittable design" if qualified else "")
+            + ", so no controller was emitted"
+        ]
+        if most.balanced == 0:
+            sentences.append(f"every candidate fell in each of the {most.runs} held-out runs")
+        else:
+            sentences.append(
+                f"the most balanced candidate, {most.name}, balances in "
+                f"{_share(most.balanced, most.runs)}, the baseline in "
+                f"{_share(base.balanced, base.runs)}"
+            )
+        out.update(
+            most_balanced=most.name,
+            most_balanced_runs=most.balanced,
+            beats_baseline=None,
+            qualified=qualified,
+            beats_baseline_reason="no candidate was chosen",
+            verdict="; ".join(sentences),
+        )
         return out
-    best = by_name[chosen].heldout
-    for metric in ("alpha_p2p_deg", "recovery_s", "air_g"):
-        out[f"chosen_{metric}"] = best[metric].mean
-        out[f"baseline_{metric}"] = base[metric].mean
-    if base["balanced_rate"].mean < 1.0:
-        fell = 100 * (1 - base["balanced_rate"].mean)
-        out["verdict"] = (
-            f"the baseline falls in {fell:.0f}% of held-out runs, so its limit cycle and "
-            "recovery are undefined there; the chosen controller balances in all"
+    best = by_name[chosen]
+    out["chosen_balanced_runs"] = best.balanced
+    sentences = [
+        f"the chosen controller balances in {_share(best.balanced, best.runs)} vs the "
+        f"baseline's {base.balanced} of {base.runs} ({100 * base.balanced / base.runs:.0f}%)"
+    ]
+    outcomes = {
+        "balance": "better"
+        if best.balanced > base.balanced
+        else "equal"
+        if best.balanced == base.balanced
+        else "worse"
+    }
+    for metric, (label, _) in COMPARED.items():
+        out.update(_mean_fields(f"chosen_{metric}", metric, best.heldout[metric]))
+        out.update(_mean_fields(f"baseline_{metric}", metric, base.heldout[metric]))
+        sentence, outcomes[label] = _compare(metric, best.heldout[metric], base.heldout[metric])
+        sentences.append(sentence)
+    by_outcome = {o: [k for k, v in outcomes.items() if v == o] for o in outcomes.values()}
+    if not {"worse", "undefined"} & by_outcome.keys():
+        beats = "better" in by_outcome
+        sentences.append(
+            "so it beats the baseline on every count"
+            if beats
+            else "so it equals the baseline on every count"
         )
+        out["beats_baseline"] = beats
     else:
-        better = (
-            best["alpha_p2p_deg"].mean < base["alpha_p2p_deg"].mean
-            and best["recovery_s"].mean <= base["recovery_s"].mean
-            and best["air_g"].mean <= base["air_g"].mean
-        )
-        out["verdict"] = (
-            "chosen beats the baseline"
-            if better
-            else "chosen does not beat the baseline on every count"
-        )
+        parts = [
+            f"{word} on {' and '.join(by_outcome[o])}"
+            for o, word in (
+                ("better", "better"),
+                ("equal", "equal"),
+                ("worse", "worse"),
+                ("undefined", "not comparable"),
+            )
+            if o in by_outcome
+        ]
+        sentences.append(f"so it does not beat the baseline on every count ({', '.join(parts)})")
+        if "worse" in by_outcome:
+            out["beats_baseline"] = False
+        else:
+            out["beats_baseline"] = None
+            out["beats_baseline_reason"] = (
+                f"not comparable on {' and '.join(by_outcome['undefined'])}"
+            )
+    out["verdict"] = "; ".join(sentences)
     return out
+
+
+def _mean_fields(key: str, metric: str, a: Aggregate) -> dict:
+    """``{key: mean}``, or ``{key: None, key_reason: why}`` when the mean is undefined."""
+    if math.isfinite(a.mean):
+        return {key: a.mean}
+    return {key: None, f"{key}_reason": undefined_reason(metric, a)}
+
+
+def _ci_fields(key: str, metric: str, a: Aggregate) -> dict:
+    """``{key: ci95}``, or ``{key: None, key_reason: why}`` when it is undefined."""
+    if math.isfinite(a.ci95):
+        return {key: a.ci95}
+    return {key: None, f"{key}_reason": ci_reason(metric, a)}
+
+
+def metric_fields(heldout: dict[str, Aggregate]) -> dict:
+    """Held-out means of every metric for JSON: null with ``<metric>_reason`` if undefined."""
+    out: dict = {}
+    for m in METRICS:
+        out.update(_mean_fields(m, m, heldout[m]))
+    return out
+
+
+def _candidate_summary(r: Ranked) -> dict:
+    ci: dict = {}
+    for m in METRICS:
+        ci.update(_ci_fields(m, m, r.heldout[m]))
+    return {
+        "name": r.name,
+        "group": r.group,
+        "qualified": r.qualified,
+        "reasons": list(r.reasons),
+        "held_out_runs": r.runs,
+        "balanced_runs": r.balanced,
+        "metrics": metric_fields(r.heldout),
+        "ci95": ci,
+        "n": {m: r.heldout[m].n for m in METRICS},  # runs with a value, of held_out_runs
+    }
+
+
+def json_ready(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None; a dict entry so replaced
+    (or a list holding one) gets ``<key>_reason`` next to it unless it has one already."""
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            out[k] = json_ready(v)
+            if f"{k}_reason" not in value and _has_nonfinite(v) and not isinstance(v, dict):
+                out[f"{k}_reason"] = "non-finite value"
+        return out
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _has_nonfinite(v: Any) -> bool:
+    if isinstance(v, list | tuple):
+        return any(_has_nonfinite(x) for x in v)
+    return isinstance(v, float) and not math.isfinite(v)
+
+
+def write_json(path: Path, value: Any) -> None:
+    """Write ``json_ready(value)`` as strict JSON (no NaN or Infinity tokens)."""
+    path.write_text(json.dumps(json_ready(value), indent=2, allow_nan=False) + "\n")
 
 
 def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True) -> StudyResult:
@@ -148,7 +323,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
     if chosen is not None:
         t0 = time.perf_counter()
         c = next(c for c in candidates if c.name == chosen)
-        metrics = {m: ranked[0].heldout[m].mean for m in METRICS}
+        metrics = metric_fields(next(r for r in ranked if r.name == chosen).heldout)
         _, replay = emit(
             out / "controller",
             name=c.name,
@@ -164,18 +339,22 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         replay_dbeta = replay.max_abs_dbeta
         timings["emit_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
-    bar = _bar(ranked, chosen, study.selection.baseline)
+    verdict = bar(ranked, chosen, study.selection.baseline)
     lines = [
-        f"Study {study.name}: {len(candidates)} candidates, {len(sets['train'].labels)} train and "
-        f"{len(sets['heldout'].labels)} held-out runs each, {study.duration:g} s, {study.pwm} PWM, "
-        f"{study.substeps} sub-steps per tick.",
-        f"Chosen: {chosen or 'none (no candidate met the requirements)'}."
+        f"Study {study.name}: {len(candidates)} candidates, "
+        + ("" if study.quick else f"{len(sets['train'].labels)} train and ")
+        + f"{len(sets['heldout'].labels)} held-out runs each"
+        + (" (--quick: no train runs)" if study.quick else "")
+        + f", {study.duration:g} s, {study.pwm} PWM, {study.substeps} sub-steps per tick.",
+        f"Chosen: {chosen or 'none'}."
+        + (" (No candidate met the requirements.)" if best is None else "")
         + (
-            f" (Ranked first: {best}, an MPC; the runtime artifact holds LQG laws only.)"
+            f" (Ranked first: {best}, design {designs[best]}; the runtime artifact holds "
+            f"{' and '.join(EMITTABLE)} laws only.)"
             if best is not None and best != chosen
             else ""
         ),
-        f"Against the paper's controller ({bar['baseline']}): {bar['verdict']}.",
+        f"Against the paper's controller ({verdict['baseline']}): {verdict['verdict']}.",
         f"Total time {timings['total_s']:.1f} s (evaluation {timings['evaluation_s']:.1f} s; "
         "first call per law shape, compilation included: "
         f"{', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
@@ -185,6 +364,22 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
             f"Runtime replay of the chosen controller: max |dbeta| = {replay_dbeta:.2e} rad over "
             f"{REPLAY_SECONDS:g} s."
         )
+    else:
+        lines.append(
+            "No controller was emitted: no candidate of an emittable design "
+            f"({', '.join(EMITTABLE)}) met the requirements."
+        )
+    summary = {
+        "chosen": chosen,
+        "candidates": [_candidate_summary(r) for r in ranked],
+        "bar": verdict,
+        "timings": timings,
+        "replay_max_abs_dbeta_rad": replay_dbeta,
+    }
+    if replay_dbeta is None:
+        summary["replay_max_abs_dbeta_rad_reason"] = "no controller was emitted"
+    summary = json_ready(summary)
+    write_json(out / "summary.json", summary)
     report.write_html(
         out / "report.html",
         title=f"Study {study.name}",
@@ -193,7 +388,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         figures=figures,
         columns=TABLE_COLUMNS,
     )
-    return StudyResult(ranked, chosen, timings, replay_dbeta, bar)
+    return StudyResult(ranked, chosen, timings, replay_dbeta, verdict, summary)
 
 
 def _figures(

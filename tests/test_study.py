@@ -13,6 +13,7 @@ from runtime import artifact
 from runtime.tables import read_parquet
 from synthesis.cli import main
 from synthesis.lqg import design
+from synthesis.study import EMITTABLE, load_study
 from synthesis.tune import dlqr_gain
 
 PAPER = Path(__file__).resolve().parents[1] / "studies" / "paper.toml"
@@ -66,10 +67,11 @@ def test_jax_riccati_gain_matches_python_control(name):
 
 @pytest.mark.slow
 def test_quick_study_runs_end_to_end(tmp_path, capsys):
+    """The quick paper study chooses the best qualified LQG, emits it and says so."""
     out = tmp_path / "out"
     code = main(["run", str(PAPER), "--out", str(out), "--quick", "--json"])
     summary = json.loads(capsys.readouterr().out)
-    assert code == (0 if summary["chosen"] else 3)
+    assert code == 0
     names = [c["name"] for c in summary["candidates"]]
     assert "paper-lqg-jitter" in names and len(names) == len(set(names))
     for name in ("report.html", "metrics.parquet", "traces.png", "pareto.png", "bode.png"):
@@ -77,7 +79,19 @@ def test_quick_study_runs_end_to_end(tmp_path, capsys):
     assert "data:image/png;base64," in (out / "report.html").read_text()  # self-contained
     table = read_parquet(out / "metrics.parquet")
     assert set(table["set"]) == {"heldout"}  # --quick ranks on held-out runs only
-    if summary["chosen"]:
-        controller = artifact.load(out / "controller")
-        assert controller.name == summary["chosen"]
-        assert summary["replay_max_abs_dbeta_rad"] <= 1e-6
+    # chosen: the first qualified candidate, in rank order, that the artifact can hold
+    designs = {c.name: c.design for c in load_study(PAPER, quick=True).candidates}
+    qualified = [c for c in summary["candidates"] if c["qualified"]]
+    chosen = next(c for c in qualified if designs[c["name"]] in EMITTABLE)
+    assert summary["chosen"] == chosen["name"]
+    # the requirement is balanced_rate >= 1: the chosen balanced in every held-out run
+    assert chosen["balanced_runs"] == chosen["held_out_runs"] == 2
+    assert summary["bar"]["chosen_balanced_runs"] == 2
+    assert summary["bar"]["verdict"].startswith(
+        "the chosen controller balances in 2 of 2 held-out runs (100%) vs the baseline's "
+    )
+    controller = artifact.load(out / "controller")
+    assert controller.name == chosen["name"]
+    assert controller.meta["metrics"] == chosen["metrics"]  # its own, not the first-ranked's
+    assert summary["replay_max_abs_dbeta_rad"] <= 1e-6
+    assert {**json.loads((out / "summary.json").read_text()), "out": str(out)} == summary

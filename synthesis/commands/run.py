@@ -60,32 +60,18 @@ def _run_figure(args, data) -> int:
 
 
 def _run_comparison(args) -> int:
+    import math
+    import sys
+
     from synthesis.run import run_study
-    from synthesis.study import METRICS, load_study
+    from synthesis.study import load_study
 
     study = load_study(args.study, quick=args.quick)
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
     with output_stage(args) as stage:
         result = run_study(study, stage, seed=study.seed, show_progress=not args.json)
-    summary = {
-        "chosen": result.chosen,
-        "candidates": [
-            {
-                "name": r.name,
-                "group": r.group,
-                "qualified": r.qualified,
-                "reasons": list(r.reasons),
-                "metrics": {m: r.heldout[m].mean for m in METRICS},
-                "ci95": {m: r.heldout[m].ci95 for m in METRICS},
-            }
-            for r in result.ranked
-        ],
-        "bar": result.bar,
-        "timings": result.timings,
-        "replay_max_abs_dbeta_rad": result.replay_max_dbeta,
-        "out": str(args.out),
-    }
+    summary = {**result.summary, "out": str(args.out)}  # OUT/summary.json, plus OUT
     if args.json:
         print_json(summary)
     else:
@@ -96,11 +82,21 @@ def _run_comparison(args) -> int:
         for i, r in enumerate(result.ranked[:15], 1):
             h = r.heldout
             flag = "" if r.qualified else "  (fails)"
-            print(
-                f"{i:3d} {r.name:45s} {h['balanced_rate'].mean:8.2f} "
-                f"{h['alpha_p2p_deg'].mean:9.2f} {h['beta_rms_deg'].mean:9.2f} "
-                f"{h['air_g'].mean:7.2f}{flag}"
-            )
+            cells = [
+                f"{v:{w}.2f}"
+                if math.isfinite(v)
+                else f"{'-':>{w}s}"  # -: undefined, why in summary.json
+                for v, w in (
+                    (h["balanced_rate"].mean, 8),
+                    (h["alpha_p2p_deg"].mean, 9),
+                    (h["beta_rms_deg"].mean, 9),
+                    (h["air_g"].mean, 7),
+                )
+            ]
+            print(f"{i:3d} {r.name:45s} {' '.join(cells)}{flag}")
         print(f"chosen: {result.chosen}; {result.bar['verdict']}")
         print(f"total {result.timings['total_s']:.1f} s -> {args.out}/report.html")
-    return 0 if result.chosen is not None else EXIT_NO_CANDIDATE
+    if result.chosen is None:
+        print(f"no controller emitted: {result.bar['verdict']}", file=sys.stderr)
+        return EXIT_NO_CANDIDATE
+    return 0
