@@ -25,13 +25,16 @@ from runtime.control.lqg import LqgParams, LqgState, lqg_init, lqg_update, valid
 from runtime.control.mpc import MpcParams, OsqpSettings
 from runtime.control.pressure import PressureLoopParams
 from runtime.errors import ArtifactError, ConfigError
+from runtime.fileio import parse_json, read_text
 from runtime.physics.params import (
     BladderParams,
     GasParams,
     ValveParams,
     check_field,
     check_laminar_band,
+    params_from_si,
 )
+from runtime.physics.plant import PWM_MODES
 
 SCHEMA_VERSION = 1
 KINDS = ("lqg", "mpc")  # mpc: the MPC on the LQG estimate, LQG as its fallback
@@ -51,6 +54,20 @@ PRESSURE_RANGES = {
     "jitter_amp": (0.0, 1e5),
     "jitter_flips": (0.0, 1e4),
 }
+# the fields of controller.json, and the arrays of controller.npz with their ranks
+TOP_KEYS = {
+    "schema_version", "kind", "name", "rates", "timing", "signals", "limits", "pressure_loop",
+    "meta", "osqp",
+}  # fmt: skip
+ARRAY_RANKS = {
+    "A_d": 2, "B_d": 2, "C": 2, "K": 2, "L": 2, "u_max": 1, "y_scale": 1, "u_scale": 1,
+    "known_y": 2, "known_u": 1,
+}  # fmt: skip
+SIGNALS_Y = [["alpha", "rad"], ["beta", "rad"], ["delta_p", "Pa"]]
+SIGNAL_U = ["delta_p_des", "Pa"]
+MAX_STATES, MAX_KNOWN, MAX_HORIZON = 64, 10_000, 500
+SCALE_PA_MAX = 1e6  # Pa, largest pressure size of one normalised unit
+SLACK_MAX = 1e9  # largest slack weight of an MPC artifact (cost units)
 # supervisor limits every artifact must carry, with their admissible ranges (SI units)
 LIMIT_RANGES = {
     "p_trip": (1.02e5, 5.5e5),  # below the 4.5 bar (gauge) bladder rating, paper Sec. II
@@ -173,8 +190,12 @@ def save(
     return directory
 
 
-def _reject_constant(token: str):
-    raise ArtifactError("controller.json", f"non-finite number {token} is not allowed")
+def _short(value: Any, limit: int = 60) -> str:
+    try:
+        text = repr(value)
+    except ValueError:  # an integer beyond Python's digit limit for str()
+        return "an integer with too many digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _get(doc: dict, path: str, kind: type | tuple[type, ...]) -> Any:
@@ -183,15 +204,36 @@ def _get(doc: dict, path: str, kind: type | tuple[type, ...]) -> Any:
         if not isinstance(node, dict) or part not in node:
             raise ArtifactError(path, "missing")
         node = node[part]
-    if isinstance(node, bool) or not isinstance(node, kind):
-        raise ArtifactError(path, f"expected {kind}, got {type(node).__name__} {node!r}")
+    if isinstance(node, bool) and bool not in (kind if isinstance(kind, tuple) else (kind,)):
+        raise ArtifactError(path, f"expected {_kind_name(kind)}, got bool {node!r}")
+    if not isinstance(node, kind):
+        raise ArtifactError(
+            path, f"expected {_kind_name(kind)}, got {type(node).__name__} {_short(node)}"
+        )
     return node
 
 
+def _kind_name(kind: type | tuple[type, ...]) -> str:
+    names = {dict: "an object", str: "a string", int: "an integer", float: "a number"}
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join(dict.fromkeys(names.get(k, k.__name__) for k in kinds))
+
+
 def _finite_number(doc: dict, path: str, *, lo: float = -math.inf, hi: float = math.inf) -> float:
-    value = float(_get(doc, path, (int, float)))
+    raw = _get(doc, path, (int, float))
+    try:
+        value = float(raw)
+    except OverflowError:  # a 400-digit integer
+        value = math.inf
     if not (math.isfinite(value) and lo <= value <= hi):
-        raise ArtifactError(path, f"{value!r} is not a finite number in [{lo:g}, {hi:g}]")
+        raise ArtifactError(path, f"{_short(raw)} is not a finite number in [{lo:g}, {hi:g}]")
+    return value
+
+
+def _integer(doc: dict, path: str, *, lo: int, hi: int) -> int:
+    value = _get(doc, path, int)
+    if not lo <= value <= hi:
+        raise ArtifactError(path, f"{_short(value)} is not an integer in [{lo}, {hi}]")
     return value
 
 
@@ -235,30 +277,194 @@ def _pressure_from_json(doc: dict) -> PressureLoopParams:
     return PressureLoopParams(**values)
 
 
-def _load_arrays(path: Path) -> dict[str, np.ndarray]:
+def _load_arrays(path: Path, kind: str) -> dict[str, np.ndarray]:
+    """Every array of the npz: real numbers only, finite, of the rank its field has; the
+    law's names, the known answers and (kind ``mpc`` only) ``mpc_*``, nothing else."""
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
-            arrays = {k: np.asarray(data[k], dtype=float) for k in data.files}
+            raw = {k: np.asarray(data[k]) for k in data.files}
     except (OSError, ValueError, TypeError, EOFError, KeyError, zipfile.BadZipFile) as exc:
         raise ArtifactError("controller.npz", f"unreadable: {exc}") from None
     for key in (*LQG_FIELDS, "known_y", "known_u"):
-        if key not in arrays:
+        if key not in raw:
             raise ArtifactError(f"controller.npz:{key}", "missing array")
-    for key, value in arrays.items():
-        if not np.all(np.isfinite(value)):
+    allowed = set(ARRAY_RANKS)
+    for key in raw:
+        if key not in allowed and not (kind == "mpc" and key.startswith("mpc_")):
+            raise ArtifactError(
+                f"controller.npz:{key}",
+                f"unknown array in a {kind!r} artifact; allowed: {sorted(allowed)}",
+            )
+    arrays = {}
+    for key, value in raw.items():
+        if value.dtype.kind not in "fiu":  # bool, complex, strings, bytes, dates
+            raise ArtifactError(
+                f"controller.npz:{key}", f"dtype {value.dtype} is not real numbers; give float64"
+            )
+        if key in ARRAY_RANKS and value.ndim != ARRAY_RANKS[key]:
+            raise ArtifactError(
+                f"controller.npz:{key}",
+                f"expected a {ARRAY_RANKS[key]}-D array, got shape {value.shape}",
+            )
+        arrays[key] = value.astype(float)
+        if not np.all(np.isfinite(arrays[key])):
             raise ArtifactError(f"controller.npz:{key}", "contains NaN or Inf")
+    n, p = arrays["A_d"].shape[0], arrays["C"].shape[0]
+    if not 1 <= n <= MAX_STATES:
+        raise ArtifactError("controller.npz:A_d", f"{n} states; allowed 1 to {MAX_STATES}")
+    if p not in (2, 3):
+        raise ArtifactError(
+            "controller.npz:C", f"{p} outputs; the loop measures (alpha, beta[, delta_p]): 2 or 3"
+        )
+    if arrays["B_d"].shape[1:] != (1,):
+        raise ArtifactError(
+            "controller.npz:B_d", f"shape {arrays['B_d'].shape}: the law has one input (n, 1)"
+        )
+    if not 1 <= arrays["known_y"].shape[0] <= MAX_KNOWN:
+        raise ArtifactError(
+            "controller.npz:known_y", f"{arrays['known_y'].shape[0]} rows; allowed 1 to {MAX_KNOWN}"
+        )
     return arrays
+
+
+def _check_scales(law: LqgParams) -> None:
+    """The runtime converts at its edges (y = y_phys / y_scale, Delta p_des = u * u_scale),
+    outside what the known answers check: each scale > 0 and of a physical size (an angle
+    unit up to 2 pi rad, a pressure unit up to SCALE_PA_MAX)."""
+    limits = {
+        "y_scale": [2 * math.pi, 2 * math.pi, SCALE_PA_MAX][: law.C.shape[0]],
+        "u_scale": [SCALE_PA_MAX],
+    }
+    for name, his in limits.items():
+        value = getattr(law, name)
+        if not np.all((value > 0) & (value <= np.asarray(his))):
+            raise ArtifactError(
+                f"controller.npz:{name}",
+                f"{value.tolist()}: each scale must lie in (0, {his}] (rad, rad, Pa)",
+            )
+
+
+def _numeric(key: str, fn, *args):
+    """``fn(*args)`` with floating-point overflow and invalid operations raised: a law whose
+    arithmetic overflows (entries near 1e300) is refused, naming ``key``."""
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            return fn(*args)
+    except (FloatingPointError, np.linalg.LinAlgError) as exc:
+        raise ArtifactError(
+            key, f"numerically unusable ({exc}); give moderate finite values"
+        ) from None
+
+
+def _signals(doc: dict, p: int) -> None:
+    """The signal labels must describe the law's inputs and outputs exactly."""
+    expected = {"y": SIGNALS_Y[:p], "u": SIGNAL_U}
+    got = _get(doc, "signals", dict)
+    if set(got) != set(expected):
+        raise ArtifactError("signals", f"expected exactly the keys {sorted(expected)}")
+    for key, want in expected.items():
+        if got[key] != want:
+            raise ArtifactError(f"signals.{key}", f"{_short(got[key])}; expected {want}")
+
+
+def _meta(doc: dict) -> dict[str, Any]:
+    """The provenance deploy relies on: the plant (SI, every parameter in its range) and
+    its digest, the evaluation's integration settings, the source commit and metrics."""
+    meta = _get(doc, "meta", dict)
+    try:
+        plant = params_from_si(_get(doc, "meta.plant", dict), "meta.plant")
+    except ArtifactError:
+        raise
+    except ConfigError as exc:
+        raise ArtifactError(exc.key, exc.message) from None
+    digest = _get(doc, "meta.plant_digest", str)
+    if digest != plant.digest():
+        raise ArtifactError(
+            "meta.plant_digest",
+            f"{_short(digest)} is not the digest of meta.plant ({plant.digest()})",
+        )
+    commit = _get(doc, "meta.source_commit", str)
+    if not (0 < len(commit) <= 100 and commit.isprintable()):
+        raise ArtifactError(
+            "meta.source_commit", f"{_short(commit)}: a commit id (or 'unknown'), 1-100 characters"
+        )
+    _get(doc, "meta.metrics", dict)
+    _get(doc, "meta.evaluation", dict)
+    _integer(doc, "meta.evaluation.seed", lo=0, hi=2**63 - 1)
+    duration = _finite_number(doc, "meta.evaluation.duration_s", lo=0.0, hi=3600.0)
+    if not duration > 0:
+        raise ArtifactError("meta.evaluation.duration_s", "must be > 0 s")
+    _integer(doc, "meta.evaluation.substeps", lo=1, hi=1000)
+    pwm = _get(doc, "meta.evaluation.pwm", str)
+    if pwm not in PWM_MODES:
+        raise ArtifactError("meta.evaluation.pwm", f"{_short(pwm)} is not one of {PWM_MODES}")
+    return meta
+
+
+def _osqp_settings(doc: dict) -> OsqpSettings:
+    """OSQP settings with every value in a range a 200 Hz loop can use."""
+    table = _get(doc, "osqp", dict)
+    names = [f.name for f in dataclasses.fields(OsqpSettings)]
+    if set(table) != set(names):
+        raise ArtifactError("osqp", f"expected exactly the keys {names}")
+    for name in ("eps_abs", "eps_rel"):
+        _finite_number(doc, f"osqp.{name}", lo=0.0, hi=1.0)
+    if not _finite_number(doc, "osqp.time_limit", lo=0.0, hi=1.0) > 0:
+        raise ArtifactError("osqp.time_limit", "must be > 0 s")
+    max_iter = _integer(doc, "osqp.max_iter", lo=1, hi=1_000_000)
+    _integer(doc, "osqp.check_termination", lo=1, hi=max_iter)
+    _get(doc, "osqp.polishing", bool)
+    try:
+        return OsqpSettings.from_dict(table)
+    except ConfigError as exc:
+        raise ArtifactError(exc.key, exc.message) from None
+
+
+def _mpc_ranges(mpc: MpcParams, u_max: float) -> None:
+    """The MPC's bounds inside the law's own (normalised units): input bounds within
+    +-u_max, a rate bound no wider than the input range, |alpha| <= pi (x1 <= 1), slack
+    weights up to SLACK_MAX (larger ones only make the QP ill-conditioned)."""
+    checks = {
+        "u_min": (-u_max <= mpc.u_min, f"must be >= -u_max = {-u_max:g}"),
+        "u_max": (mpc.u_max <= u_max, f"must be <= the law's u_max = {u_max:g}"),
+        "du_max": (mpc.du_max <= mpc.u_max - mpc.u_min, "must be <= u_max - u_min"),
+        "x1_max": (mpc.x1_max <= 1.0, "must be <= 1 (|alpha| <= pi)"),
+        "slack_linear": (mpc.slack_linear <= SLACK_MAX, f"must be <= {SLACK_MAX:g}"),
+        "slack_quadratic": (mpc.slack_quadratic <= SLACK_MAX, f"must be <= {SLACK_MAX:g}"),
+    }
+    for name, (ok, rule) in checks.items():
+        if not ok:
+            raise ArtifactError(f"controller.npz:mpc_{name}", f"{getattr(mpc, name)!r} {rule}")
 
 
 def _load_mpc(doc: dict, path: Path, law: LqgParams) -> tuple[MpcParams, OsqpSettings]:
     """The MPC problem (from ``mpc_*`` arrays, integers kept) and its OSQP settings."""
     with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
         raw = {k[4:]: np.asarray(data[k]) for k in data.files if k.startswith("mpc_")}
+    horizon = raw.get("horizon")
+    if horizon is not None and not (
+        horizon.shape == ()
+        and np.issubdtype(horizon.dtype, np.integer)
+        and 1 <= int(horizon) <= MAX_HORIZON
+    ):
+        raise ArtifactError(
+            "controller.npz:mpc_horizon", f"{_short(horizon)}: an integer in [1, {MAX_HORIZON}]"
+        )
+    model = raw.get("A_d")
+    if (
+        model is None
+        or model.shape != law.A_d.shape
+        or not np.allclose(model, law.A_d, rtol=1e-12, atol=0)
+    ):
+        raise ArtifactError("controller.npz:mpc_A_d", "the MPC model differs from the estimator's")
     try:
-        mpc = MpcParams.from_arrays(raw)
-        settings = OsqpSettings.from_dict(_get(doc, "osqp", dict))
+        mpc = _numeric("controller.npz:mpc", MpcParams.from_arrays, raw)
+    except ArtifactError:
+        raise
     except ConfigError as exc:
         raise ArtifactError(exc.key, str(exc)) from None
+    _mpc_ranges(mpc, float(np.max(law.u_max)))
+    settings = _osqp_settings(doc)
     if mpc.A_d.shape != law.A_d.shape or not np.allclose(mpc.A_d, law.A_d, rtol=1e-12, atol=0):
         raise ArtifactError("controller.npz:mpc_A_d", "the MPC model differs from the estimator's")
     return mpc, settings
@@ -270,27 +476,39 @@ def load(directory: str | Path) -> Controller:
     json_path, npz_path = directory / "controller.json", directory / "controller.npz"
     if not json_path.is_file() or not npz_path.is_file():
         raise ArtifactError(str(directory), "not an artifact (controller.json/.npz missing)")
-    try:
-        doc = json.loads(json_path.read_text(), parse_constant=_reject_constant)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    try:  # strict: UTF-8, no duplicate keys (a second "alpha_max" must not relax a limit)
+        doc = parse_json(read_text(json_path, what="controller.json"), "controller.json")
+    except ConfigError as exc:
+        raise ArtifactError(exc.key, exc.message) from None
+    except ValueError as exc:  # an integer beyond Python's digit limit
         raise ArtifactError("controller.json", f"not valid JSON: {exc}") from None
     if not isinstance(doc, dict):
         raise ArtifactError("controller.json", "top level must be an object")
     if _get(doc, "schema_version", int) != SCHEMA_VERSION:
         raise ArtifactError(
-            "schema_version", f"{doc['schema_version']!r}; supported: {SCHEMA_VERSION}"
+            "schema_version", f"{_short(doc['schema_version'])}; supported: {SCHEMA_VERSION}"
         )
+    unknown = set(doc) - TOP_KEYS
+    if unknown:
+        raise ArtifactError(sorted(unknown)[0], f"unknown field; allowed: {sorted(TOP_KEYS)}")
+    name = _get(doc, "name", str)
+    if not (0 < len(name) <= 200 and name.isprintable()):
+        raise ArtifactError("name", f"{_short(name)}: 1 to 200 printable characters")
     kind = _get(doc, "kind", str)
     if kind not in KINDS:
-        raise ArtifactError("kind", f"{kind!r} is not one of {KINDS}")
+        raise ArtifactError("kind", f"{_short(kind)} is not one of {KINDS}")
+    if (kind == "mpc") != ("osqp" in doc):
+        raise ArtifactError("osqp", f"required for kind 'mpc' only (kind is {kind!r})")
     inner = _finite_number(doc, "rates.inner_hz", lo=1.0, hi=10_000.0)
     outer = _finite_number(doc, "rates.outer_hz", lo=1.0, hi=inner)
     ratio = inner / outer
     if abs(ratio - round(ratio)) > 1e-9:
         raise ArtifactError("rates.outer_hz", f"{outer:g} Hz does not divide {inner:g} Hz")
-    delay = _get(doc, "timing.compute_delay_ticks", int)
-    if not 0 <= delay <= round(ratio):
-        raise ArtifactError("timing.compute_delay_ticks", f"{delay} is not in [0, {round(ratio)}]")
+    delay = _integer(doc, "timing.compute_delay_ticks", lo=0, hi=round(ratio))
+    if set(_get(doc, "timing", dict)) != {"compute_delay_ticks"}:
+        raise ArtifactError("timing", "expected exactly the key compute_delay_ticks")
+    if set(_get(doc, "rates", dict)) != {"inner_hz", "outer_hz"}:
+        raise ArtifactError("rates", "expected exactly the keys inner_hz, outer_hz")
     if set(_get(doc, "limits", dict)) != set(LIMIT_RANGES):
         raise ArtifactError("limits", f"expected exactly the keys {sorted(LIMIT_RANGES)}")
     limits = {
@@ -299,13 +517,31 @@ def load(directory: str | Path) -> Controller:
     pressure = _pressure_from_json(doc)
     if abs(pressure.rate - inner) > 1e-9:
         raise ArtifactError("pressure_loop.rate", "must equal rates.inner_hz")
-    arrays = _load_arrays(npz_path)
+    if not pressure.gas.p0 < pressure.p_max <= limits["p_trip"]:
+        raise ArtifactError(
+            "pressure_loop.p_max",
+            f"{pressure.p_max:g} Pa must lie above the ambient pressure_loop.gas.p0 "
+            f"({pressure.gas.p0:g} Pa) and at most limits.p_trip ({limits['p_trip']:g} Pa)",
+        )
+    if pressure.mapping == 1.0 and not pressure.p_bias > pressure.gas.p0:
+        raise ArtifactError(
+            "pressure_loop.p_bias", f"{pressure.p_bias:g} Pa: the bias must lie above ambient"
+        )
+    meta = _meta(doc)
+    arrays = _load_arrays(npz_path, kind)
     law = LqgParams(**{f: arrays[f] for f in LQG_FIELDS}, dt=1.0 / outer)
     try:
         validate_lqg_params(law)
     except ConfigError as exc:
         raise ArtifactError(exc.key, str(exc)) from None
-    radius = closed_loop_radius(law)
+    _check_scales(law)
+    if not np.max(law.u_max) <= limits["u_max"]:
+        raise ArtifactError(
+            "controller.npz:u_max",
+            f"{law.u_max.tolist()} exceeds the supervisor's limits.u_max ({limits['u_max']:g})",
+        )
+    _signals(doc, law.C.shape[0])
+    radius = _numeric("controller.npz:K", closed_loop_radius, law)
     if not radius < 1.0:
         raise ArtifactError(
             "controller.npz:K", f"closed loop on the design model unstable (radius {radius:.4f})"
@@ -317,17 +553,14 @@ def load(directory: str | Path) -> Controller:
         or known_u.shape != (known_y.shape[0],)
     ):
         raise ArtifactError("controller.npz:known_y", "shapes do not match the law")
-    replay = known_answer(law, known_y)
+    replay = _numeric("controller.npz:known_y", known_answer, law, known_y)
     if not np.allclose(replay, known_u, rtol=1e-9, atol=1e-12):
         raise ArtifactError(
             "controller.npz:known_u", "the law does not reproduce its known answers"
         )
-    meta = doc.get("meta", {})
-    if not isinstance(meta, dict):
-        raise ArtifactError("meta", "must be an object")
     mpc, osqp_settings = _load_mpc(doc, npz_path, law) if kind == "mpc" else (None, None)
     return Controller(
-        name=_get(doc, "name", str),
+        name=name,
         kind=kind,
         law=law,
         pressure=pressure,

@@ -93,6 +93,18 @@ def test_bad_json_fields_are_named(emitted, tmp_path, edit, field):
     assert info.value.key == field
 
 
+def test_duplicate_key_in_controller_json_is_refused(emitted, tmp_path):
+    """Issue item 3: an appended "alpha_max": 1.6 would relax the limit; it is refused."""
+    path = copy(emitted, tmp_path)
+    text = (path / "controller.json").read_text()
+    assert text.count('"alpha_max": ') == 1
+    text = text.replace('"alpha_max": ', '"alpha_max": 1.6, "alpha_max": ')
+    (path / "controller.json").write_text(text)
+    with pytest.raises(ArtifactError, match="duplicate key 'alpha_max'") as info:
+        artifact.load(path)
+    assert info.value.key == "controller.json"
+
+
 def test_nan_in_json_is_rejected(emitted, tmp_path):
     path = copy(emitted, tmp_path)
     text = (path / "controller.json").read_text().replace('"tau_p": 0.02', '"tau_p": NaN')
@@ -120,15 +132,28 @@ def test_unstable_gain_and_tampered_answers_are_rejected(emitted, tmp_path):
         artifact.load(path2)
 
 
+def json_fields(node, prefix=()):
+    """Every leaf path of controller.json (``meta.metrics`` as one: it is free-form)."""
+    for key, value in node.items():
+        path = prefix + (key,)
+        if isinstance(value, dict) and path != ("meta", "metrics"):
+            yield from json_fields(value, path)
+        else:
+            yield path
+
+
 def test_a_thousand_mutated_artifacts_are_all_rejected(emitted, tmp_path):
-    """Random corruptions of the arrays (scaled, NaN, reshaped) and of the JSON (fields
-    dropped or retyped, bytes truncated): every one refused with an ArtifactError."""
+    """Random corruptions of the arrays (scaled, NaN, reshaped) and of the JSON (any field,
+    meta included, dropped or retyped; bytes truncated): every one refused with an
+    ArtifactError."""
     rng = np.random.default_rng(0)
     with np.load(emitted[0] / "controller.npz") as data:
         arrays = {k: data[k] for k in data.files}
     text = (emitted[0] / "controller.json").read_text()
     doc = json.loads(text)
     path = tmp_path / "m"
+    fields = list(json_fields(doc))
+    assert {("meta", "evaluation", "substeps"), ("meta", "plant_digest")} <= set(fields)
     rejected = 0
     for i in range(1000):
         shutil.rmtree(path, ignore_errors=True)
@@ -147,15 +172,20 @@ def test_a_thousand_mutated_artifacts_are_all_rejected(emitted, tmp_path):
             else:
                 arr = arr.reshape(-1)[:-1]
             rewrite_npz(path, **{key: arr})
-        elif mode == 2:  # drop or retype a JSON field
+        elif mode == 2:  # drop or retype any JSON field, meta included
             mutated = json.loads(text)
-            section = rng.choice(["rates", "timing", "pressure_loop", "limits"])
-            key = rng.choice(sorted(mutated[section]))
-            if rng.random() < 0.5:
-                del mutated[section][key]
-            else:
-                bad_values = ["x", None, [1, 2], -1e9]
-                mutated[section][key] = bad_values[rng.integers(len(bad_values))]
+            field = fields[rng.integers(len(fields))]
+            node = mutated
+            for part in field[:-1]:
+                node = node[part]
+            value = node[field[-1]]
+            if rng.random() < 0.3:
+                del node[field[-1]]
+            elif isinstance(value, str):
+                node[field[-1]] = [None, 5, [value], ""][rng.integers(4)]
+            else:  # a number, list or object: retyped or pushed out of every range
+                bad = ["x", None, [1, 2], True, -1e300, 10**400]
+                node[field[-1]] = bad[rng.integers(len(bad))]
             (path / "controller.json").write_text(json.dumps(mutated))
         else:  # truncate a file
             name = rng.choice(["controller.json", "controller.npz"])
