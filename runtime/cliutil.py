@@ -14,17 +14,16 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import math
 import os
 import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 from runtime import interrupts
 from runtime.errors import ConfigError, SafetyError
+from runtime.fileio import dumps_json
 from runtime.outdir import check_output_dir, staged_output
 
 EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_NO_CANDIDATE, EXIT_SAFE_STOP = 0, 1, 2, 3, 4
@@ -128,21 +127,10 @@ def _interrupted(name: str, code: int) -> int:
     return code
 
 
-def _jsonable(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if hasattr(value, "tolist"):
-        return _jsonable(value.tolist())
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 def print_json(summary: dict) -> None:
-    """Print a machine-readable summary on stdout (non-finite floats become null)."""
-    print(json.dumps(_jsonable(summary), indent=2, allow_nan=False))
+    """Print a machine-readable summary on stdout (:func:`runtime.fileio.dumps_json`:
+    non-finite floats become null, with ``<key>_reason`` next to them)."""
+    print(dumps_json(summary))
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:

@@ -10,6 +10,7 @@ would let an appended ``"alpha_max": 1.6`` relax a safety limit. Here it is refu
 from __future__ import annotations
 
 import json
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -76,3 +77,41 @@ def parse_json(text: str, origin: str) -> Any:
         raise ConfigError(origin, f"not valid JSON: {exc}") from None
     except RecursionError:
         raise ConfigError(origin, "not valid JSON: nested too deeply") from None
+
+
+def json_ready(value: Any) -> Any:
+    """``value`` as plain JSON types (arrays via ``tolist``), every non-finite float
+    replaced by None; a dict entry so replaced (or a list holding one) gets
+    ``<key>_reason`` next to it ("non-finite value") unless the dict has one already."""
+    if hasattr(value, "tolist"):
+        value = value.tolist()
+    if isinstance(value, dict):
+        out = {}
+        for k, v in value.items():
+            out[str(k)] = json_ready(v)
+            if f"{k}_reason" not in value and not isinstance(v, dict) and _has_nonfinite(v):
+                out[f"{k}_reason"] = "non-finite value"
+        return out
+    if isinstance(value, list | tuple):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _has_nonfinite(v: Any) -> bool:
+    if hasattr(v, "tolist"):
+        v = v.tolist()
+    if isinstance(v, list | tuple):
+        return any(_has_nonfinite(x) for x in v)
+    return isinstance(v, float) and not math.isfinite(v)
+
+
+def dumps_json(value: Any) -> str:
+    """Strict JSON text of ``json_ready(value)`` (no NaN or Infinity tokens), indented."""
+    return json.dumps(json_ready(value), indent=2, allow_nan=False)
+
+
+def write_json(path: str | Path, value: Any) -> None:
+    """Write ``dumps_json(value)`` and a newline to ``path``."""
+    Path(path).write_text(dumps_json(value) + "\n", encoding="utf-8")

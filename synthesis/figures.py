@@ -8,14 +8,13 @@ The study file names a module of ``studies.figures`` and gives its settings in a
 from __future__ import annotations
 
 import importlib
-import json
 import pkgutil
 import time
 from pathlib import Path
 
 import studies.figures
-from runtime.cliutil import _jsonable
 from runtime.errors import ConfigError
+from runtime.fileio import write_json
 from runtime.tables import write_parquet
 
 
@@ -55,5 +54,5 @@ def run_figure(module, name: str, settings, *, seed: int, out: Path) -> dict:
     write_parquet(columns, out / f"{name}.parquet")
     module.plot(columns, summary, out / f"{name}.png")
     summary = {**summary, "compute_s": t1 - t0, "total_s": time.perf_counter() - t0}
-    (out / f"{name}.json").write_text(json.dumps(_jsonable(summary), indent=2, allow_nan=False))
+    write_json(out / f"{name}.json", summary)
     return summary

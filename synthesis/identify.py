@@ -120,7 +120,7 @@ def read_csv_columns(path: Path, required: tuple[str, ...]) -> dict[str, np.ndar
     """
     if path.is_file() and path.read_bytes()[:8] == MCAP_MAGIC:
         raise ConfigError(str(path), "is an MCAP telemetry log, not CSV: give it a .mcap name")
-    text = read_text(path, what="CSV file")
+    text = read_text(path)
     try:
         rows = [row for row in csv.reader(io.StringIO(text, newline="")) if row]
     except csv.Error as exc:

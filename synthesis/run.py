@@ -14,16 +14,15 @@ confidence interval from one run) is null, with ``<key>_reason`` next to it sayi
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from rich.progress import Progress
 
+from runtime.fileio import json_ready, write_json
 from runtime.loop import RunOptions
 from runtime.tables import write_parquet
 from synthesis import report
@@ -244,34 +243,6 @@ def _candidate_summary(r: Ranked) -> dict:
         "ci95": ci,
         "n": {m: r.heldout[m].n for m in METRICS},  # runs with a value, of held_out_runs
     }
-
-
-def json_ready(value: Any) -> Any:
-    """``value`` with every non-finite float replaced by None; a dict entry so replaced
-    (or a list holding one) gets ``<key>_reason`` next to it unless it has one already."""
-    if isinstance(value, dict):
-        out = {}
-        for k, v in value.items():
-            out[k] = json_ready(v)
-            if f"{k}_reason" not in value and _has_nonfinite(v) and not isinstance(v, dict):
-                out[f"{k}_reason"] = "non-finite value"
-        return out
-    if isinstance(value, list | tuple):
-        return [json_ready(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
-def _has_nonfinite(v: Any) -> bool:
-    if isinstance(v, list | tuple):
-        return any(_has_nonfinite(x) for x in v)
-    return isinstance(v, float) and not math.isfinite(v)
-
-
-def write_json(path: Path, value: Any) -> None:
-    """Write ``json_ready(value)`` as strict JSON (no NaN or Infinity tokens)."""
-    path.write_text(json.dumps(json_ready(value), indent=2, allow_nan=False) + "\n")
 
 
 def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True) -> StudyResult:

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.outdir import MANIFEST
 from runtime.tables import read_parquet
 from synthesis.cli import main
 
@@ -31,7 +32,8 @@ def run_quick(name: str, out: Path) -> dict:
     assert code == 0
     summary = json.loads(buffer.getvalue())
     assert sorted(p.name for p in out.iterdir()) == [
-        f"{name}.{e}" for e in ("json", "parquet", "png")
+        MANIFEST,
+        *(f"{name}.{e}" for e in ("json", "parquet", "png")),
     ]
     assert (out / f"{name}.png").stat().st_size > 20_000
     assert json.loads((out / f"{name}.json").read_text())["compute_s"] == summary["compute_s"]

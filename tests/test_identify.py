@@ -20,6 +20,7 @@ from mcap.writer import Writer
 import synthesis.cli
 from runtime.cliutil import run_main
 from runtime.errors import ConfigError
+from runtime.outdir import MANIFEST
 from runtime.physics.params import reference_params
 from runtime.tables import read_parquet
 from runtime.telemetry import TelemetryWriter
@@ -171,7 +172,7 @@ def test_arm_cli_outputs_and_csv_round_trip(arm_reference_run, capsys):
     crest = np.max(np.abs(ideal)) / np.sqrt(np.mean(ideal**2))
     assert summary["crest_factor"] == pytest.approx(crest, rel=0.01)
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["arm_bode.png", "arm_data.csv", "arm_fit.json", "arm_frf.parquet"]
+    assert names == [MANIFEST, "arm_bode.png", "arm_data.csv", "arm_fit.json", "arm_frf.parquet"]
     assert (out / "arm_bode.png").stat().st_size > 20_000
     assert json.loads((out / "arm_fit.json").read_text())["k"] == summary["k"]
     assert cli(["identify", "arm", str(out / "arm_data.csv"), "--json"]) == 0
@@ -243,6 +244,7 @@ def test_valve_cli_writes_fit_data_and_plot(tmp_path, capsys):
     for key in ("b", "a0", "a1"):
         assert np.isfinite(summary[key])
     assert sorted(p.name for p in out.iterdir()) == [
+        MANIFEST,
         "valve_data.csv",
         "valve_fit.json",
         "valve_model.png",
@@ -270,7 +272,11 @@ def _valve_csv(tmp_path, keep):
 
 def _expect_exit_2(argv, capsys, needle, tmp_path):
     out = tmp_path / "out"
-    assert cli([*argv, "--out", str(out)]) == 2
+    try:
+        code = cli([*argv, "--out", str(out)])
+    except SystemExit as usage_error:  # argparse: a flag's value out of its type's range
+        code = usage_error.code
+    assert code == 2
     captured = capsys.readouterr()
     assert needle in captured.err
     assert captured.out == ""  # no fit reported
@@ -343,8 +349,8 @@ def test_mcap_without_alpha_exits_2(tmp_path, capsys):
         (["identify", "arm", "x.csv", "--seed", "2"], "--seed: only applies with --simulate"),
         (["identify", "arm", "x.csv", "--friction", "negligible"], "--friction"),
         (["identify", "valve", "missing.csv"], "missing.csv: file not found"),
-        (["identify", "arm", "--simulate", "--average", "0"], "average: must be >= 1"),
-        (["identify", "arm", "--simulate", "--dp-peak", "-1"], "--dp-peak: must be > 0"),
+        (["identify", "arm", "--simulate", "--average", "0"], "--average: 0 is not in [1, 1000]"),
+        (["identify", "arm", "--simulate", "--dp-peak", "-1"], "--dp-peak: '-1' is not in (0,"),
         (["identify", "arm", "--simulate", "--model", "cubic"], "--model: 'cubic' is not"),
     ],
 )

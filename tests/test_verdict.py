@@ -12,10 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.fileio import write_json
 from runtime.tables import read_parquet
 from synthesis.cli import main
 from synthesis.metrics import WHEN_BALANCED
-from synthesis.run import bar, metric_fields, write_json
+from synthesis.run import bar, metric_fields
 from synthesis.select import rank
 from synthesis.study import METRICS, Selection
 

@@ -10,7 +10,6 @@ positional argument is only ever an input.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 
 from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
 from runtime.errors import ConfigError
+from runtime.fileio import write_json
 from runtime.units import BAR, P_ATM
 
 L_PER_S_BAR = 1e-3 / BAR  # 1 l/(s*bar) in m^3/(s*Pa)
@@ -154,11 +154,6 @@ def _check_mode(args: argparse.Namespace, simulate_only: tuple[str, ...]) -> Non
             raise ConfigError(flag, "only applies with --simulate")
 
 
-def _write_json(path: Path, summary: dict) -> None:
-    """The summary (plain Python numbers, all finite) as an indented JSON file."""
-    path.write_text(json.dumps(summary, indent=2, allow_nan=False) + "\n")
-
-
 def _report(args: argparse.Namespace, summary: dict, text: str, write) -> int:
     """Write the outputs (staged, only once everything is computed) and print."""
     if args.out is not None:
@@ -204,7 +199,7 @@ def run_valve(args: argparse.Namespace) -> int:
     def write(stage: Path) -> None:
         columns = data.columns() | {"mdot_f0": fit.mdot_f0, "flowing": fit.flowing}
         ident.write_csv(stage / "valve_data.csv", columns)
-        _write_json(stage / "valve_fit.json", summary)
+        write_json(stage / "valve_fit.json", summary)
         plot_valve(data, fit, stage / "valve_model.png", gas=params.gas, truth=summary.get("truth"))
 
     return _report(args, summary, text, write)
@@ -364,7 +359,7 @@ def run_arm(args: argparse.Namespace) -> int:
 
         ident.write_csv(stage / "arm_data.csv", data.columns())
         write_parquet(frf_columns(est, summary), stage / "arm_frf.parquet")
-        _write_json(stage / "arm_fit.json", summary)
+        write_json(stage / "arm_fit.json", summary)
         plot_bode(est, summary, stage / "arm_bode.png")
 
     return _report(args, summary, text, write)
