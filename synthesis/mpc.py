@@ -10,8 +10,9 @@ bound on alpha. Three faces solve it:
   solved with CLARABEL (or any cvxpy solver); an oracle independent of the runtime's
   condensing and of OSQP.
 * :class:`runtime.control.mpc.MpcSolver`: the runtime OSQP problem.
-* :func:`jax_solve`: a fixed-iteration interior-point method on the same condensed QP,
-  pure and vmappable over states and over problem data (:class:`JaxQp`), for the
+* :func:`jax_solve`: a Mehrotra interior-point method on the same condensed QP that
+  iterates until its scaled residuals and gap meet the tolerances (``lax.while_loop``,
+  capped), pure and vmappable over states and over problem data (:class:`JaxQp`), for the
   closed-loop jax simulation; failures are values (residuals and a converged flag).
 
 :func:`design_mpc` validates every input before any solve and raises
@@ -325,19 +326,29 @@ class JaxQp(NamedTuple):
 class JaxQpResult(NamedTuple):
     """Outcome of :func:`jax_solve` (failures are values, nothing raises).
 
-    u0: the first input. v: (N,) the input corrections. kkt_error: largest KKT residual
-    (primal, dual, complementarity) relative to the problem's scale. converged: bool,
-    ``kkt_error <= JAX_TOLERANCE``.
+    Attributes:
+        u0: the first input [Delta p / p_bar]. v: (N,) input corrections. s: (N,) slacks
+            of the alpha bound [alpha / pi]. lam: (7N,) multipliers (>= 0) of the
+            rows of G z <= b, in the order of ``_Iterate``.
+        converged: bool, ``kkt_error <= tolerance``.
+        kkt_error: the scaled KKT error of the returned iterate (``_kkt_error``; the
+            gap enters multiplied by JAX_TOLERANCE / JAX_GAP_TOLERANCE).
+        iterations: int32, predictor-corrector steps taken (<= the cap).
     """
 
     u0: Any
     v: Any
+    s: Any
+    lam: Any
     converged: Any
     kkt_error: Any
+    iterations: Any
 
 
-JAX_ITERATIONS = 20  # predictor-corrector steps; 15 converged on every test state
-JAX_TOLERANCE = 1e-8  # relative KKT residual (see _kkt_error) at which an iterate is frozen
+JAX_ITERATIONS = 50  # cap on predictor-corrector steps; the loop stops at convergence
+JAX_TOLERANCE = 1e-8  # scaled primal and dual residuals of a converged iterate (_kkt_error)
+JAX_GAP_TOLERANCE = 1e-10  # its scaled duality gap t' lambda / (1 + |f|)
+JAX_REFINEMENT = 1  # iterative-refinement passes on each Newton system
 JAX_INITIAL_MULTIPLIER = 0.2  # initial multipliers, relative to slack_linear + 2 h
 JAX_STEP_FRACTION = 0.99  # fraction of the step to the boundary of t, lambda > 0
 
@@ -411,12 +422,28 @@ def _residuals(qp: JaxQp, it: _Iterate, b):
 
 
 def _kkt_error(qp: JaxQp, it: _Iterate, b):
-    """Largest KKT residual, relative: primal to 1 + max|b|; dual and complementarity to the
-    input curvature 2 h (a residual r moves v by about r / 2 h)."""
+    """Largest scaled KKT residual (dimensionless), as Clarabel and OSQP scale theirs.
+
+    Primal: max|G z + t - b| / (1 + max(max|b|, max|G z|)). Dual, per block of z (v, s):
+    max|r| / (1 + the largest term of the sum that forms it: H z, q, G' lambda). Gap:
+    t' lambda / (1 + |f(z)|), f(z) = h |v|^2 + w1 sum(s) + w2 |s|^2 (the QP's objective
+    less the constant x0' P x0), weighted by JAX_TOLERANCE / JAX_GAP_TOLERANCE, so that
+    error <= JAX_TOLERANCE means residuals <= JAX_TOLERANCE and gap <= JAX_GAP_TOLERANCE.
+    """
     r_v, r_s, r_p, comp = _residuals(qp, it, b)
-    dual = jnp.maximum(jnp.max(jnp.abs(r_v)), jnp.max(jnp.abs(r_s)))
-    dual = jnp.maximum(dual, jnp.max(comp)) / (2.0 * qp.h)
-    return jnp.maximum(dual, jnp.max(jnp.abs(r_p)) / (1.0 + jnp.max(jnp.abs(b))))
+    gt_v, gt_s = _gt_times(qp, it.lam)
+    amax = lambda a: jnp.max(jnp.abs(a))  # noqa: E731
+    primal = amax(r_p) / (1.0 + jnp.maximum(amax(b), amax(_g_times(qp, it.v, it.s))))
+    dual_v = amax(r_v) / (1.0 + jnp.maximum(amax(2.0 * qp.h * it.v), amax(gt_v)))
+    s_scale = jnp.maximum(
+        jnp.maximum(amax(2.0 * qp.slack_quadratic * it.s), qp.slack_linear), amax(gt_s)
+    )
+    dual_s = amax(r_s) / (1.0 + s_scale)
+    objective = (
+        qp.h * it.v @ it.v + qp.slack_linear * jnp.sum(it.s) + qp.slack_quadratic * it.s @ it.s
+    )
+    gap = jnp.sum(comp) / (1.0 + jnp.abs(objective))
+    return jnp.max(jnp.stack([primal, dual_v, dual_s, gap * (JAX_TOLERANCE / JAX_GAP_TOLERANCE)]))
 
 
 def _step_to_boundary(value, delta):
@@ -426,7 +453,12 @@ def _step_to_boundary(value, delta):
 
 
 class _Normal(NamedTuple):
-    """The normal matrix H + G' D G (D = lambda / t) with s eliminated (diagonal block)."""
+    """The normal matrix H + G' D G (D = lambda / t) with s eliminated (diagonal block).
+
+    The Schur weight of an alpha row, d3 + d4 - (d4 - d3)^2 / m_s, is formed as
+    ((d3 + d4) (2 w2 + d5) + 4 d3 d4) / m_s: all terms positive, no cancellation when
+    d3 or d4 grows to 1e15 and more near the solution.
+    """
 
     chol: Any  # Cholesky factor of the Schur complement on v, (N, N)
     coupling: Any  # (N,) d4 - d3: the (s, w_x) coupling
@@ -440,62 +472,107 @@ def _normal(qp: JaxQp, it: _Iterate) -> _Normal:
     d3, d4, d5 = d[4 * n_h : 5 * n_h], d[5 * n_h : 6 * n_h], d[6 * n_h :]
     coupling = d4 - d3
     m_s = 2.0 * qp.slack_quadratic + d3 + d4 + d5
-    weights = jnp.concatenate([d1 + d2, d3 + d4 - coupling**2 / m_s])
+    weights = jnp.concatenate(
+        [d1 + d2, ((d3 + d4) * (2.0 * qp.slack_quadratic + d5) + 4.0 * d3 * d4) / m_s]
+    )
     schur = 2.0 * qp.h * jnp.eye(n_h) + jnp.einsum("ri,r,rj->ij", qp.g, weights, qp.g)
     return _Normal(jnp.linalg.cholesky(schur), coupling, m_s)
 
 
-def _newton(qp: JaxQp, it: _Iterate, normal: _Normal, r_v, r_s, r_p, r_c):
-    """Solve the linearised KKT system for (dv, ds, dt, dlam), eliminating dt and dlam.
-
-    With dt = -r_p - G dz and dlam = (r_c + lam r_p + lam G dz) / t, the normal equations
-    are (H + G' D G) dz = -r_d - G' ((r_c + lam r_p) / t).
-    """
+def _solve_normal(qp: JaxQp, normal: _Normal, rhs_v, rhs_s):
+    """(dv, ds) with (H + G' D G) (dv, ds) = (rhs_v, rhs_s), s eliminated."""
     n_h = qp.g.shape[1]
-    rhs_v, rhs_s = _gt_times(qp, (r_c + it.lam * r_p) / it.t)
-    rhs_v, rhs_s = -r_v - rhs_v, -r_s - rhs_s
     gx = qp.g[2 * n_h :]
     reduced = rhs_v - gx.T @ (normal.coupling * rhs_s / normal.m_s)
     dv = jax.scipy.linalg.cho_solve((normal.chol, True), reduced)
     ds = (rhs_s - normal.coupling * (gx @ dv)) / normal.m_s
-    g_dz = _g_times(qp, dv, ds)
-    dt = -r_p - g_dz
-    dlam = (r_c + it.lam * r_p + it.lam * g_dz) / it.t
+    return dv, ds
+
+
+def _newton(qp: JaxQp, it: _Iterate, normal: _Normal, r_v, r_s, gap_b, target):
+    """Solve the linearised KKT system for (dv, ds, dt, dlam).
+
+    The system, unreduced in (dz, dlam) with W = t / lam (no division by t):
+    H dz + G' dlam = -r_d and G dz - W dlam = rhs_p, where rhs_p = b - G z - target / lam
+    (target: sigma mu - dt_aff dlam_aff, 0 for the predictor). It is solved through the
+    normal equations (H + G' D G) dz = -r_d + G' D rhs_p, dlam = D (G dz - rhs_p), then
+    refined on the unreduced residual.
+    """
+    rhs_p = gap_b - target / it.lam
+    w = it.t / it.lam
+    d = it.lam / it.t
+
+    def solve(e_v, e_s, e_p):
+        gt_v, gt_s = _gt_times(qp, d * e_p)
+        dv, ds = _solve_normal(qp, normal, e_v + gt_v, e_s + gt_s)
+        return dv, ds, d * (_g_times(qp, dv, ds) - e_p)
+
+    dv, ds, dlam = solve(-r_v, -r_s, rhs_p)
+    for _ in range(JAX_REFINEMENT):
+        gt_v, gt_s = _gt_times(qp, dlam)
+        e_v = -r_v - 2.0 * qp.h * dv - gt_v
+        e_s = -r_s - 2.0 * qp.slack_quadratic * ds - gt_s
+        e_p = rhs_p - _g_times(qp, dv, ds) + w * dlam
+        cv, cs, cl = solve(e_v, e_s, e_p)
+        dv, ds, dlam = dv + cv, ds + cs, dlam + cl
+    dt = (target - it.t * dlam) / it.lam - it.t
     return dv, ds, dt, dlam
 
 
 def _ipm_step(qp: JaxQp, it: _Iterate, b) -> _Iterate:
     """One Mehrotra predictor-corrector step."""
     r_v, r_s, r_p, comp = _residuals(qp, it, b)
+    gap_b = b - _g_times(qp, it.v, it.s)
     mu = jnp.mean(comp)
     normal = _normal(qp, it)
-    _, _, dt_a, dlam_a = _newton(qp, it, normal, r_v, r_s, r_p, -it.t * it.lam)
+    _, _, dt_a, dlam_a = _newton(qp, it, normal, r_v, r_s, gap_b, jnp.zeros_like(b))
     a_aff = jnp.minimum(_step_to_boundary(it.t, dt_a), _step_to_boundary(it.lam, dlam_a))
     mu_aff = jnp.mean((it.t + a_aff * dt_a) * (it.lam + a_aff * dlam_a))
-    r_c = -it.t * it.lam - dt_a * dlam_a + (mu_aff / mu) ** 3 * mu
-    dv, ds, dt, dlam = _newton(qp, it, normal, r_v, r_s, r_p, r_c)
+    target = (mu_aff / mu) ** 3 * mu - dt_a * dlam_a
+    dv, ds, dt, dlam = _newton(qp, it, normal, r_v, r_s, gap_b, target)
     step = JAX_STEP_FRACTION * jnp.minimum(
         _step_to_boundary(it.t, dt), _step_to_boundary(it.lam, dlam)
     )
     return _Iterate(it.v + step * dv, it.s + step * ds, it.t + step * dt, it.lam + step * dlam)
 
 
-def _where(condition, a: _Iterate, b: _Iterate) -> _Iterate:
+def _where(condition, a, b):
     return jax.tree_util.tree_map(lambda x, y: jnp.where(condition, x, y), a, b)
 
 
-def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS) -> JaxQpResult:
-    """Solve the MPC QP at (x0 (n,), u_prev) with a fixed number of interior-point steps.
+class _Loop(NamedTuple):
+    """Carry of the iteration: steps taken, current and best iterates and their errors."""
+
+    steps: Any
+    it: _Iterate
+    error: Any
+    best: _Iterate
+    best_error: Any
+    done: Any  # converged, or the last update was not finite
+
+
+def jax_solve(
+    qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS, tolerance: float = JAX_TOLERANCE
+) -> JaxQpResult:
+    """Solve the MPC QP at (x0 (n,), u_prev): interior point until converged, capped.
 
     A primal-dual interior-point method (Mehrotra predictor-corrector, infeasible start;
-    the slacks s are eliminated, so each step factors one (N, N) matrix): pure, jittable,
-    vmappable over states and over a stacked ``qp``. An iterate that has converged, or
-    whose update is not finite, is frozen, and the iterate with the smallest KKT error is
-    returned, so extra iterations are harmless.
+    the slacks s are eliminated, so each step factors one (N, N) matrix, and each Newton
+    system gets JAX_REFINEMENT passes of iterative refinement on its unreduced residual,
+    which keeps the dual residual at 1e-11 where the normal equations alone stall near
+    1e-8). It stops at ``kkt_error <= tolerance`` (:func:`_kkt_error`), after ``iterations``
+    steps, or before a step that is not finite, and returns the iterate with the smallest
+    error. Pure, jittable, vmappable over states and over a stacked ``qp``; under ``vmap``
+    the loop runs until the slowest element stops (the others are held). Reverse-mode
+    differentiation through it is not supported (``lax.while_loop``); forward mode is.
 
     Args:
-        qp: :func:`jax_qp`. x0: (n,) state. u_prev: scalar, input applied last tick.
-        iterations: number of steps (static).
+        qp: :func:`jax_qp`. x0: (n,) state, normalised. u_prev: scalar, the input applied
+            last tick [Delta p / p_bar], clipped to [u_min, u_max] as in the runtime.
+        iterations: cap on the steps (static); measured: median 10, worst 21 over 20,000
+            states of eleven designs.
+        tolerance: the stopping threshold of ``kkt_error`` (0 runs to the cap, e.g. to
+            measure how far below the tolerance the residuals can go).
 
     Returns:
         :class:`JaxQpResult`.
@@ -507,25 +584,34 @@ def jax_solve(qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS) -> Jax
     start = _Iterate(
         v=jnp.zeros(n_h), s=jnp.zeros(n_h), t=jnp.maximum(b, 1.0), lam=jnp.full(b.shape, lam0)
     )
+    error0 = _kkt_error(qp, start, b)
+    init = _Loop(jnp.int32(0), start, error0, start, error0, error0 <= tolerance)
 
-    def body(carry, _):
-        it, best, best_error = carry
-        error = _kkt_error(qp, it, b)
-        best = _where(error < best_error, it, best)
-        new = _ipm_step(qp, it, b)
+    def advance(loop: _Loop) -> _Loop:
+        new = _ipm_step(qp, loop.it, b)
         finite = jnp.all(jnp.array([jnp.all(jnp.isfinite(leaf)) for leaf in new]))
-        it = _where((error <= JAX_TOLERANCE) | ~finite, it, new)
-        return (it, best, jnp.minimum(error, best_error)), None
+        error = jnp.where(finite, _kkt_error(qp, new, b), loop.error)
+        it = _where(finite, new, loop.it)
+        better = error < loop.best_error
+        return _Loop(
+            steps=loop.steps + finite.astype(jnp.int32),
+            it=it,
+            error=error,
+            best=_where(better, it, loop.best),
+            best_error=jnp.minimum(error, loop.best_error),
+            done=(error <= tolerance) | ~finite,
+        )
 
-    (last, best, best_error), _ = jax.lax.scan(
-        body, (start, start, jnp.asarray(jnp.inf, dtype=b.dtype)), None, length=iterations
-    )
-    last_error = _kkt_error(qp, last, b)
-    final = _where(last_error < best_error, last, best)
-    error = jnp.minimum(last_error, best_error)
+    def running(loop: _Loop):
+        return ~loop.done & (loop.steps < iterations)
+
+    out = jax.lax.while_loop(running, advance, init)
     return JaxQpResult(
-        u0=-qp.k @ x0 + final.v[0],
-        v=final.v,
-        converged=error <= JAX_TOLERANCE,
-        kkt_error=error,
+        u0=-qp.k @ x0 + out.best.v[0],
+        v=out.best.v,
+        s=out.best.s,
+        lam=out.best.lam,
+        converged=out.best_error <= tolerance,
+        kkt_error=out.best_error,
+        iterations=out.steps,
     )

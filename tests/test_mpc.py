@@ -38,6 +38,10 @@ TIGHT_OSQP = OsqpSettings(
 TIGHT_CLARABEL = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
 STATE_STD = np.array([0.04, 0.05, 0.015, 0.03])  # random states: alpha ~ 7 deg, beta ~ 2.7 deg
 ACTIVE_TOL = 1e-6
+N_CASES = 1000  # random states of the solver comparisons (about 10 s on 2 loaded cores)
+# Required accuracy of the jax input against an independent solve (issue 13: jax QP vs DAQP
+# within 1e-6), normalised u = Delta p / p_bar, i.e. 0.1 Pa.
+JAX_INPUT_TOL = 1e-6
 
 
 def _design(a_d, b_d, **overrides) -> MpcParams:
@@ -76,12 +80,10 @@ def _active(params: MpcParams, ref: M.CvxpyMpc, u_prev: float) -> bool:
     return bool(at_input.any() or at_rate.any() or at_alpha.any())
 
 
-@pytest.fixture(
-    scope="module", params=[250, pytest.param(1000, marks=pytest.mark.slow)], ids=["250", "1000"]
-)
-def cases(request, params):
+@pytest.fixture(scope="module")
+def cases(params):
     """Random cases solved by CLARABEL (tight) and by the runtime OSQP problem (tight, cold)."""
-    x, u_prev = _random_cases(params, request.param)
+    x, u_prev = _random_cases(params, N_CASES)
     ref = M.CvxpyMpc(params)
     u_ref, active = [], []
     for xi, ui in zip(x, u_prev, strict=True):
@@ -278,8 +280,8 @@ def test_unconstrained_mpc_is_the_lqr(pressure_loop):
 def test_osqp_matches_clarabel(cases):
     """Runtime OSQP problem (condensed, tight settings) vs cvxpy/CLARABEL: |du0| <= 1e-5.
 
-    OSQP may instead report failure (not ok) on a rare state: measured 0 of 250 and 1 of
-    1000 (maximum iterations, 50 000, with a residual stalled near 1e-4).
+    OSQP may instead report failure (not ok) on a rare state: measured 1 of 1000 (maximum
+    iterations, 50 000, with a residual stalled near 1e-4).
     """
     ok = cases["ok"]
     assert ok.mean() >= 0.995
@@ -287,19 +289,53 @@ def test_osqp_matches_clarabel(cases):
     np.testing.assert_allclose(cases["u_osqp"][ok], cases["u_ref"][ok], rtol=0, atol=1e-5)
 
 
-def test_jax_matches_osqp(params, cases):
-    """Fixed-iteration jax interior point (vmapped over states) vs OSQP: |du0| <= 1e-4.
-
-    Where OSQP did not converge, against CLARABEL instead (same bound). The converged flag
-    (relative KKT residual <= 1e-8) can miss on a rare state whose dual residual stalls
-    near 1e-8 as the Newton systems become ill-conditioned: measured 2 of 250, 4 of 1000.
-    """
+@pytest.fixture(scope="module")
+def jax_cases(params, cases):
+    """The jax QP, jitted and vmapped over the states of ``cases``: default tolerances, and
+    tolerance 0 (every state runs to the cap: its smallest error is the residual floor)."""
     qp = M.jax_qp(params)
-    result = jax.jit(jax.vmap(lambda x, u: M.jax_solve(qp, x, u)))(cases["x"], cases["u_prev"])
-    assert np.mean(np.asarray(result.converged)) >= 0.99
+    x, u_prev = cases["x"], cases["u_prev"]
+    solve = jax.jit(jax.vmap(lambda xi, ui: M.jax_solve(qp, xi, ui)))
+    floor = jax.jit(jax.vmap(lambda xi, ui: M.jax_solve(qp, xi, ui, tolerance=0.0)))
+    return solve(x, u_prev), floor(x, u_prev)
+
+
+def test_jax_converges_on_every_state_with_margin(cases, jax_cases):
+    """Every one of the 1000 random states converges (57 % with an active constraint), with
+    margins that another CPU's rounding cannot use up.
+
+    Iterations: measured median 11, worst 16, against the cap of 50; the check asks for
+    half the cap. Residual floor (the smallest scaled KKT error reached within the cap):
+    measured worst 2e-10, 50 times below the tolerance; the check asks for 10 times.
+    Before the iterative refinement of the Newton systems the floor was 2e-9 to 9e-8 and
+    2 to 5 of 250 states missed the tolerance, depending on the CPU.
+    """
+    result, floor = jax_cases
+    assert cases["active"].sum() >= 400  # measured 573 of 1000
+    assert np.all(np.asarray(result.converged))
+    assert np.all(np.asarray(result.kkt_error) <= M.JAX_TOLERANCE)
+    assert int(np.max(np.asarray(result.iterations))) <= M.JAX_ITERATIONS // 2
+    assert float(np.max(np.asarray(floor.kkt_error))) <= M.JAX_TOLERANCE / 10
+
+
+def test_jax_matches_osqp_and_clarabel(cases, jax_cases):
+    """The converged jax inputs match the runtime OSQP problem (tight, polished) and
+    cvxpy/CLARABEL (tight) to JAX_INPUT_TOL = 1e-6 on all 1000 states.
+
+    Where the tolerance comes from: each solver's stated tolerances bound its scaled
+    residuals and duality gap; a rigorous bound on the input error from them (strong
+    convexity in v, curvature 2 h, with weak duality: |du0| <= sqrt(gap / h)) holds but is
+    about 1e-4, because complementarity enters under a square root. The comparison uses
+    the project's requirement instead, which must hold for the three solvers pairwise:
+    measured worst jax-OSQP 2e-8, OSQP-CLARABEL 1.4e-7 and jax-CLARABEL 1.3e-7 (CLARABEL's
+    own deviation), 7 times below it. States where OSQP reported failure are compared with
+    CLARABEL only.
+    """
+    result, _ = jax_cases
     u_jax, ok = np.asarray(result.u0), cases["ok"]
-    np.testing.assert_allclose(u_jax[ok], cases["u_osqp"][ok], rtol=0, atol=1e-4)
-    np.testing.assert_allclose(u_jax, cases["u_ref"], rtol=0, atol=1e-4)
+    np.testing.assert_allclose(u_jax[ok], cases["u_osqp"][ok], rtol=0, atol=JAX_INPUT_TOL)
+    np.testing.assert_allclose(u_jax, cases["u_ref"], rtol=0, atol=JAX_INPUT_TOL)
+    np.testing.assert_allclose(cases["u_osqp"][ok], cases["u_ref"][ok], rtol=0, atol=JAX_INPUT_TOL)
 
 
 def test_jax_vmaps_over_problem_data(params):
