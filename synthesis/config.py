@@ -76,6 +76,11 @@ def get_number(
     value = table.get(name, default)
     if value is None:
         raise ConfigError(full, "missing")
+    return check_number(full, value, lo=lo, hi=hi)
+
+
+def check_number(full: str, value: Any, *, lo=-math.inf, hi=math.inf) -> float:
+    """``value`` (an entry named ``full``) as a finite number in [lo, hi]."""
     number = _finite(value)
     if number is None:
         raise ConfigError(full, f"{show(value)} is not a finite number")

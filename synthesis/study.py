@@ -19,6 +19,7 @@ from pathlib import Path
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
 from synthesis.config import (
+    check_number,
     get_choice,
     get_integer,
     get_number,
@@ -215,7 +216,7 @@ def _sweep_candidates(
         if not isinstance(values, list) or not values:
             raise ConfigError(f"{key}.{axis}", "a sweep range must be a non-empty list of numbers")
         for i, v in enumerate(values):
-            number = get_number({"v": v}, f"{key}.{axis}[{i}]", "v")
+            number = check_number(f"{key}.{axis}[{i}]", v)
             if not lo <= number * factor <= hi:
                 raise ConfigError(
                     f"{key}.{axis}",
@@ -266,7 +267,7 @@ def _selection(data: dict, names: set[str]) -> Selection:
             and rule[0] in (">=", "<=")
         ):
             raise ConfigError(full, f'expected [">=" or "<=", number], got {show(rule)}')
-        require[metric] = (rule[0], get_number({"v": rule[1]}, full, "v"))
+        require[metric] = (rule[0], check_number(full, rule[1]))
     if "minimize" not in table:
         raise ConfigError("selection.minimize", f"missing; give one of {METRICS}")
     chosen = {"minimize": table["minimize"], "then": table.get("then", table["minimize"])}
@@ -446,8 +447,12 @@ def shrink(study: Study) -> Study:
 
 def read_toml(path: str | Path) -> dict:
     """Parse a study file (strict UTF-8 TOML); a missing or malformed file is a
-    ConfigError naming it."""
-    return read_config(path, what="study file")
+    ConfigError naming it; so is a ``study`` entry that is not a table (the command
+    reads ``[study] kind`` before validating the rest)."""
+    data = read_config(path, what="study file")
+    if not isinstance(data.get("study", {}), dict):
+        raise ConfigError("study", f"expected a table [study], got {show(data['study'])}")
+    return data
 
 
 def load_study(path: str | Path, *, quick: bool = False) -> Study:
