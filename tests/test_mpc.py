@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import synthesis  # noqa: F401  (x64 before any jax array is made)
 from runtime.control.mpc import MpcParams, MpcSolver, OsqpSettings
 from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
@@ -339,7 +338,12 @@ def test_jax_matches_osqp_and_clarabel(cases, jax_cases):
 
 
 def test_jax_vmaps_over_problem_data(params):
-    """A stacked JaxQp of two designs (R = 10 and 40) vmaps like two separate solves."""
+    """A stacked JaxQp of two designs (R = 10 and 40) vmaps like two separate solves.
+
+    Batched and single solves may round differently (batched kernels), and the interior
+    point turns rounding into differences up to its accuracy, not the ulp: measured 0.0
+    here, required JAX_INPUT_TOL; the designs differ by more than 1e-3.
+    """
     other = _design(params.A_d, params.B_d, R=4 * PAPER_R)
     qps = [M.jax_qp(params), M.jax_qp(other)]
     stacked = jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *qps)
@@ -347,7 +351,7 @@ def test_jax_vmaps_over_problem_data(params):
     u0 = jax.jit(lambda qp, xi, ui: M.jax_solve(qp, xi, ui).u0)
     batch = jax.vmap(u0)(stacked, x, u_prev)
     single = [float(u0(qp, xi, ui)) for qp, xi, ui in zip(qps, x, u_prev, strict=True)]
-    np.testing.assert_allclose(np.asarray(batch), single, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(batch), single, rtol=0, atol=JAX_INPUT_TOL)
     assert abs(float(u0(qps[1], x[0], u_prev[0])) - single[0]) > 1e-3
 
 
