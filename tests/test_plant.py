@@ -5,8 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
+from runtime.control.pressure import default_pressure_params, desired_mass_flow
+from runtime.physics.chamber import bladder_volumes, pressure_rate
 from runtime.physics.params import reference_params
 from runtime.physics.plant import (
     ALPHA,
@@ -15,6 +19,7 @@ from runtime.physics.plant import (
     M_B,
     NX,
     P_A,
+    P_B,
     StepConfig,
     advance_tick_unrolled,
     initial_state,
@@ -175,3 +180,57 @@ def test_vmap_over_parameters_matches_single_runs():
         single = np.asarray(sim(P.replace(**{"arm.k": float(k)})))
         assert np.max(np.abs(batched[i] - single)) <= 1e-12 * np.max(np.abs(single))
     assert batched.shape == (3, 41, NX)
+
+
+# ------------------------------------------------------------- eq. (1) with kappa != 1
+# Every other test runs kappa = 1 (paper Sec. V); the plant admits 1.0-1.4 (PLANT.md sec. 2).
+
+
+@pytest.mark.parametrize("kappa", [1.0, 1.2, 1.4])
+def test_closed_bladders_follow_the_polytropic_law(kappa):
+    """Eq. (1) with no mass flow is the polytropic process p V^kappa = const: all valves shut
+    (duty 0, inside the dead band), no bypass, the arm released at -0.5 rad with 0.3 bar in
+    bladder A, so that it swings and each bladder's volume changes by 19-31 %. A plant with
+    kappa dropped keeps p V instead: off by 9 % at kappa = 1.4.
+
+    Tolerance: the law is exact for the ODE; the drift is the RK4 truncation error at
+    dt = 0.25 ms (measured <= 7e-12 relative, 16 times less at dt / 2: RK4's dt^4), bounded
+    here by 1e-9."""
+    params = P.replace(**{"gas.kappa": kappa, "bypass.enabled": 0.0})
+    config = StepConfig(pwm="averaged")
+    s = initial_state(params, config, xp=np, alpha=-0.5, beta=HANGING, p_a=P.gas.p0 + 0.3e5)
+    xs = [s.x]
+    for _ in range(60):  # 0.3 s: the arm swings through most of its response
+        s = advance_tick_unrolled(params, s, np.zeros(4), config, xp=np)
+        xs.append(s.x)
+    x = np.array(xs)
+    v_a, v_b, _, _ = bladder_volumes(x[:, ALPHA], params.bladder, xp=np)
+    assert np.ptp(v_a) / v_a[0] > 0.15 and np.ptp(v_b) / v_b[0] > 0.15  # the volumes do change
+    for p, v in ((x[:, P_A], v_a), (x[:, P_B], v_b)):
+        invariant = p * v**kappa
+        assert np.max(np.abs(invariant / invariant[0] - 1.0)) <= 1e-9
+
+
+@settings(max_examples=200, derandomize=True, deadline=None)
+@given(
+    kappa_plant=st.floats(1.0, 1.4),
+    kappa_ctrl=st.floats(1.0, 1.4),
+    p=st.floats(0.5e5, 5e5),
+    p_des=st.floats(0.5e5, 5e5),
+    volume=st.floats(1e-5, 1e-3),
+    volume_rate=st.floats(-1e-3, 1e-3),
+)
+def test_eq10_inverts_eq1_for_any_kappa(kappa_plant, kappa_ctrl, p, p_des, volume, volume_rate):
+    """The desired flow of eq. (10) fed to eq. (1) gives dp/dt = (kappa_plant / kappa_ctrl)
+    (p_des - p) / tau_p: eq. (9) when the controller's kappa is the plant's (paper
+    Sec. IV-A), with the p dV/dt terms cancelling for every pair of kappas.
+
+    Tolerance: ~16 roundings on each side over terms bounded by
+    S = |p_des - p| / tau_p + 2 kappa_plant p |dV/dt| / V, so 2 * 16 * u * S (u = 2^-53)."""
+    gas = P.gas.__class__(**{**vars(P.gas), "kappa": kappa_plant})
+    pr = default_pressure_params(P, kappa=kappa_ctrl, bypass_on=0.0)
+    mdot = desired_mass_flow(pr, p, p_des, volume, volume_rate)
+    got = pressure_rate(p, volume, volume_rate, mdot, gas)
+    want = kappa_plant / kappa_ctrl * (p_des - p) / pr.tau_p
+    scale = abs(p_des - p) / pr.tau_p + 2.0 * kappa_plant * p * abs(volume_rate) / volume
+    assert abs(got - want) <= 2 * 16 * 2.0**-53 * scale
