@@ -18,6 +18,7 @@ Non-finite floats are written as JSON ``null`` and read back as NaN.
 from __future__ import annotations
 
 import enum
+import importlib.util
 import json
 import math
 import re
@@ -525,7 +526,7 @@ def _plot(log: TelemetryLog, path: Path) -> None:
 
 def inspect(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
     """Export ``ticks.parquet``, ``events.parquet`` and ``telemetry.png`` (pressures,
-    angles, duties, timing) of a log into ``out_dir``.
+    angles, duties, timing; only where matplotlib is installed) of a log into ``out_dir``.
 
     Returns:
         The summary (see :func:`summarize`) with the written file names (relative to
@@ -560,9 +561,12 @@ def inspect(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
         "data": [json.dumps(e.get("data", {})) for e in log.events],
     }
     pq.write_table(pa.table(events, schema=event_schema), files["events"])
-    _plot(log, files["plot"])
-
     summary = summarize(log)
+    if importlib.util.find_spec("matplotlib") is None:  # the runtime install has no plots
+        del files["plot"]
+        summary["plot_skipped"] = "matplotlib is not installed (pip install '.[plots]')"
+    else:
+        _plot(log, files["plot"])
     summary["files"] = {k: v.name for k, v in files.items()}
     return summary
 

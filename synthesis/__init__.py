@@ -1,5 +1,4 @@
-"""Synthesis: jax simulation, designs, tuning, selection and the `synthesize` command."""
+"""Synthesis: jax simulation, designs, tuning, selection and the `synthesize` command.
 
-import jax
-
-jax.config.update("jax_enable_x64", True)
+Importing it has no global effect: see :mod:`synthesis.jaxsetup` for float64.
+"""

@@ -11,6 +11,7 @@ import importlib
 import sys
 
 from runtime.cliutil import run_main
+from synthesis.jaxsetup import enable_float64
 
 # Each module defines ``add_parser(subparsers)``, which registers a sub-command whose
 # ``func(args) -> int`` does the work.
@@ -29,6 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    enable_float64()  # before any jax array is made (see synthesis.jaxsetup)
     return run_main(build_parser(), argv)
 
 

@@ -18,7 +18,6 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-import synthesis.pytrees  # noqa: F401
 from runtime.control.lqg import LqgState, lqg_estimate, lqg_init, lqg_update
 from runtime.control.pressure import (
     PressureLoopParams,
@@ -34,8 +33,12 @@ from runtime.physics.plant import (
     mocap_measurement,
     pressure_measurement,
 )
+from synthesis.jaxsetup import require_float64
 from synthesis.mpc import jax_solve
+from synthesis.pytrees import register_pytrees
 from synthesis.simulate import STATUS_OK, _health, make_tick
+
+register_pytrees()  # PlantParams and the law parameters as pytrees
 
 N_NOISE = 5  # per tick: mocap alpha, beta; pressure p_src, p_A, p_B
 
@@ -134,6 +137,7 @@ def simulate_closed_loop(
         kicks: (n_ticks,) impulsive changes of the pendulum rate [rad/s] applied at the
             start of each tick (manual disturbances, paper Fig. 9).
     """
+    require_float64()
     tick = make_tick(config.step)
     latency = plant.sensors.mocap_latency * config.step.tick_rate
 

@@ -13,9 +13,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import synthesis.pytrees  # noqa: F401
 from runtime.physics.mechanics import arm_acceleration, pendulum_acceleration
 from runtime.physics.params import PlantParams
+from synthesis.jaxsetup import require_float64
+from synthesis.pytrees import register_pytrees
+
+register_pytrees()  # PlantParams and the law parameters as pytrees
 
 STATE_SCALE = np.array([np.pi, 10 * np.pi, np.pi, 10 * np.pi])  # Sec. III-C
 P_BAR = 1e5  # Pa, input normalisation p_bar (Sec. III-C, eq. (15))
@@ -46,6 +49,7 @@ def arm_pendulum_rhs(params: PlantParams, s, dp):
 
 def linearize(params: PlantParams) -> control.StateSpace:
     """Continuous LTI model (A, B, C, D) in normalised coordinates (compare eq. (7), (8))."""
+    require_float64()
     s0 = jnp.zeros(4)
     jac_s = jax.jacfwd(arm_pendulum_rhs, argnums=1)(params, s0, 0.0)
     jac_u = jax.jacfwd(arm_pendulum_rhs, argnums=2)(params, s0, 0.0)

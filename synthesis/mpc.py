@@ -30,7 +30,6 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
-import synthesis  # noqa: F401  (enables float64 in jax)
 from runtime.control.mpc import (
     MpcParams,
     check_limits,
@@ -40,6 +39,7 @@ from runtime.control.mpc import (
 )
 from runtime.errors import ConfigError
 from synthesis.config import weight_matrix
+from synthesis.jaxsetup import require_float64
 from synthesis.linearize import P_BAR, STATE_SCALE
 
 DT = 0.02  # s, outer loop period (50 Hz, paper Sec. V-B)
@@ -355,6 +355,7 @@ JAX_STEP_FRACTION = 0.99  # fraction of the step to the boundary of t, lambda > 
 
 def jax_qp(params: MpcParams) -> JaxQp:
     """The :class:`JaxQp` of validated ``params`` (float64 jax arrays)."""
+    require_float64()
     g, f = constraint_rows(params)
     n_h = params.horizon
     ones = np.ones(n_h)

@@ -2,6 +2,8 @@
 
 The runtime never imports jax; synthesis registers the frozen dataclasses so a batch of
 plants is one ``PlantParams`` whose leaves are arrays, and ``jax.vmap`` maps over it.
+Each module that traces with them calls :func:`register_pytrees` where it is defined
+(idempotent), rather than relying on an import's side effect.
 """
 
 from __future__ import annotations
@@ -10,6 +12,8 @@ import dataclasses
 
 import jax
 
+from runtime.control.lqg import LqgParams, StateSpaceControllerParams
+from runtime.control.pressure import PressureLoopParams
 from runtime.physics import params as P
 
 _REGISTERED = False
@@ -35,17 +39,7 @@ def register_pytrees() -> None:
         jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=[])
     groups = [f.name for f in dataclasses.fields(P.PlantParams) if f.name != "provenance"]
     jax.tree_util.register_dataclass(P.PlantParams, data_fields=groups, meta_fields=["provenance"])
-    _REGISTERED = True
-
-
-register_pytrees()
-
-
-def _register_controller_params() -> None:
-    """Controller laws' parameter dataclasses: arrays are leaves, periods are static."""
-    from runtime.control.lqg import LqgParams, StateSpaceControllerParams
-    from runtime.control.pressure import PressureLoopParams
-
+    # the controller laws' parameters: arrays are leaves, periods are static
     for cls, meta in (
         (LqgParams, ["dt"]),
         (StateSpaceControllerParams, ["dt"]),
@@ -53,6 +47,4 @@ def _register_controller_params() -> None:
     ):
         names = [f.name for f in dataclasses.fields(cls) if f.name not in meta]
         jax.tree_util.register_dataclass(cls, data_fields=names, meta_fields=meta)
-
-
-_register_controller_params()
+    _REGISTERED = True

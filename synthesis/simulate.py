@@ -15,7 +15,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-import synthesis.pytrees  # noqa: F401  (registers the parameter pytrees)
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
     ALPHA,
@@ -28,6 +27,10 @@ from runtime.physics.plant import (
     initial_state,
     plant_substep,
 )
+from synthesis.jaxsetup import require_float64
+from synthesis.pytrees import register_pytrees
+
+register_pytrees()  # PlantParams and the law parameters as pytrees
 
 STATUS_OK, STATUS_NONFINITE, STATUS_DIVERGED = 0, 1, 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_NONFINITE: "non-finite", STATUS_DIVERGED: "diverged"}
@@ -105,6 +108,7 @@ def rollout(
             (n_ticks + 1,) sequence of imposed Delta p [Pa] at the tick boundaries
             (linear in between).
     """
+    require_float64()
     tick = make_tick(config, ideal_actuator=ideal_actuator)
     if ideal_actuator:
         drives = (drive[:-1], drive[1:])

@@ -2,7 +2,7 @@
 
 import jax
 
-import synthesis  # noqa: F401  (enables x64 and registers the parameter pytrees)
+from synthesis.jaxsetup import enable_float64
 
-jax.config.update("jax_enable_x64", True)
+enable_float64()
 jax.config.update("jax_numpy_rank_promotion", "raise")

@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-import synthesis  # noqa: F401  (x64 before any jax array is made)
 from runtime.control.lqg import (
     LqgParams,
     lqg_as_state_space,

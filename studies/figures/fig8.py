@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-import synthesis  # noqa: F401  (x64 and the parameter pytrees)
 from runtime.control.pressure import default_pressure_params
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params

@@ -20,7 +20,6 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.integrate import solve_ivp
 
-import synthesis.pytrees  # noqa: F401
 from runtime.cliutil import add_json_flag, integer, number, print_json, seed
 from runtime.physics.params import reference_params
 from runtime.physics.plant import (
@@ -32,7 +31,10 @@ from runtime.physics.plant import (
     restriction_flows,
 )
 from runtime.physics.valve import averaged_open_fraction
+from synthesis.pytrees import register_pytrees
 from synthesis.simulate import rollout
+
+register_pytrees()  # PlantParams and the law parameters as pytrees
 
 
 def add_arguments(parser) -> None:
