@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, print_json, run_main
+from runtime.cliutil import add_json_flag, print_json, run_main, seed
+from runtime.errors import ConfigError
 
 
 def _bench_one(path: Path, *, duration: float, seed: int) -> dict:
@@ -36,6 +37,10 @@ def _bench_one(path: Path, *, duration: float, seed: int) -> dict:
 
 
 def _run(args) -> int:
+    if not (math.isfinite(args.duration) and 0.0 < args.duration <= 3600.0):
+        raise ConfigError(
+            "--duration", f"{args.duration!r} s is not in (0, 3600]; give e.g. --duration 10"
+        )
     runs = [_bench_one(p, duration=args.duration, seed=args.seed) for p in args.artifacts]
     by_kind = {r["kind"]: r for r in runs}
     lateness = np.concatenate([[r["lateness_p99_us"]] for r in runs])
@@ -68,8 +73,8 @@ def main(argv: list[str] | None = None) -> int:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("artifacts", type=Path, nargs="+", help="controller artifact directories")
-    p.add_argument("--duration", type=float, default=10.0, help="run time [s]")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--duration", type=float, default=10.0, help="run time [s], in (0, 3600]")
+    p.add_argument("--seed", type=seed, default=0, help="sensor-noise seed (>= 0)")
     add_json_flag(p)
     p.set_defaults(func=_run)
     return run_main(p, argv)

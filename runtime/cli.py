@@ -30,8 +30,16 @@ SUBCOMMANDS = ("emulate", "inspect", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from runtime.cliutil import seed
+
     p = argparse.ArgumentParser(
-        prog="deploy", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="deploy",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="A run exits 0 when it completed its duration (the summary says whether it "
+        "balanced) and 4 when it ended in a safe state instead: a supervisor trip (sensor "
+        "timeout or device lost, a device that stopped following, a limit), or a refusal "
+        "to arm; one line on stderr says why, and the summary's end_reason names it.",
     )
     p.add_argument(
         "artifact", type=Path, help="controller artifact directory (controller.json + .npz)"
@@ -44,7 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     pacing.add_argument("--realtime", action="store_true", help="paced at 200 Hz (the default)")
     p.add_argument("--log", type=Path, default=None, help="write an MCAP telemetry log (Foxglove)")
-    p.add_argument("--seed", type=int, default=0, help="sensor-noise seed of the simulated plant")
+    p.add_argument(
+        "--seed", type=seed, default=0, help="sensor-noise seed of the simulated plant (>= 0)"
+    )
     p.add_argument(
         "--substeps",
         type=int,
@@ -54,7 +64,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--beta0", type=float, default=5.0, help="simulated plant: initial beta [deg]")
     udp = p.add_argument_group("udp plant")
-    udp.add_argument("--port", type=int, default=0, help="local UDP port (0: any free port)")
+    udp.add_argument(
+        "--port",
+        type=int,
+        default=None,
+        help="local UDP port, where the device sends its sensor frames (required with "
+        "--plant udp; 0 picks a free one; the bound address is printed on stderr)",
+    )
     udp.add_argument("--peer-port", type=int, default=None, help="the bridge's UDP port")
     udp.add_argument("--peer-host", default="127.0.0.1", help="the bridge's address")
     udp.add_argument("--bind", default="127.0.0.1", help="local address (loopback unless told)")
@@ -101,9 +117,11 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
 
     if args.plant == "sim":
         evaluation = controller.meta.get("evaluation", {})
-        substeps = args.substeps or (2 if realtime else int(evaluation.get("substeps", 20)))
-        if not 1 <= substeps <= 1000:
-            raise ConfigError("--substeps", f"{substeps} is not in [1, 1000]")
+        substeps = args.substeps
+        if substeps is None:
+            substeps = 2 if realtime else int(evaluation.get("substeps", 20))
+        elif not 1 <= substeps <= 1000:
+            raise ConfigError("--substeps", f"{substeps} is not in [1, 1000]; give 1 to 1000")
         step = StepConfig(
             substeps=substeps,
             history=int(math.ceil(0.01 * 200 * substeps)) + 2,
@@ -116,36 +134,52 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
     from runtime.io.protocol import load_key
     from runtime.io.udp import UdpBridge
 
+    if args.port is None:
+        raise ConfigError(
+            "--port", "the udp plant needs the local port the device sends to (0: any free port)"
+        )
+    if not 0 <= args.port <= 65535:
+        raise ConfigError("--port", f"{args.port} is not a UDP port; give 0 to 65535")
     if args.peer_port is None:
         raise ConfigError("--peer-port", "the udp plant needs the bridge's port")
+    if not 1 <= args.peer_port <= 65535:
+        raise ConfigError("--peer-port", f"{args.peer_port} is not a UDP port; give 1 to 65535")
     if not (args.key_file or args.key_env):
         raise ConfigError("--key-file", "the udp plant needs a key (--key-file or --key-env)")
     key = load_key(key_file=args.key_file, key_env=args.key_env)
+    p0 = _artifact_plant(controller).gas.p0
     bridge = UdpBridge(
         key=key, peer_port=args.peer_port, port=args.port, host=args.bind, peer_host=args.peer_host
     )
-    return UdpPlant(bridge), _artifact_plant(controller).gas.p0
+    print(f"deploy: bridge {bridge.local_address} -> {bridge.peer_address}", file=sys.stderr)
+    sys.stderr.flush()
+    return UdpPlant(bridge), p0
 
 
 def run(args) -> int:
     from runtime import artifact
-    from runtime.loop import realtime_priority
+    from runtime.cliutil import EXIT_SAFE_STOP
+    from runtime.loop import END_COMPLETED, realtime_priority
     from runtime.loop import run as run_loop
 
     if args.plant not in PLANTS:
         raise ConfigError("--plant", f"{args.plant!r} is not one of {PLANTS}")
     if not (math.isfinite(args.duration) and 0 < args.duration <= 3600):
         raise ConfigError("--duration", f"{args.duration!r} s is not in (0, 3600]")
+    if not (math.isfinite(args.beta0) and abs(args.beta0) < 90.0):
+        raise ConfigError("--beta0", f"{args.beta0!r} deg is not in (-90, 90)")
     realtime = not args.lockstep
     if args.plant == "udp" and not realtime:
         raise ConfigError("--lockstep", "only the simulated plant can run in lockstep")
     controller = artifact.load(args.artifact)
     n_ticks = int(round(args.duration * controller.inner_hz))
     plant, p0 = _plant(args, controller, n_ticks, realtime)
-    telemetry = _open_log(args.log, controller) if args.log else None
+    telemetry, entered = None, False
     live = _status_line if (realtime and sys.stderr.isatty() and not args.json) else None
     try:
+        telemetry = _open_log(args.log, controller) if args.log else None
         with realtime_priority() if realtime else contextlib.nullcontext(None) as spin:
+            entered = True  # from here the loop runs the plant's shutdown on every way out
             _, summary = run_loop(
                 controller,
                 plant,
@@ -157,24 +191,58 @@ def run(args) -> int:
                 spin=spin or 0.0,
             )
     finally:
+        if live:
+            sys.stderr.write("\n")
         if telemetry is not None:
             stats = telemetry.close()
         if hasattr(plant, "bridge"):
-            _vent_and_close(plant)
-    if live:
-        sys.stderr.write("\n")
+            plant.bridge.close() if entered else _vent_and_close(plant)
     summary.update({"controller": controller.name, "plant": args.plant, "realtime": realtime})
     if telemetry is not None:
         summary["log"] = {"path": str(args.log), "written": stats.written, "dropped": stats.dropped}
     if args.json:
         print_json(summary)
     else:
-        print(
-            f"{controller.name}: balanced={summary['balanced']} "
-            f"alpha p2p={summary['alpha_p2p_deg']} deg beta rms={summary['beta_rms_deg']} deg "
-            f"ticks={summary['ticks']} late={summary['late_ticks']} trips={summary['trips']}"
-        )
+        print(_summary_text(controller.name, summary))
+    if summary["end_reason"] != END_COMPLETED:
+        print(f"deploy: safe stop: {_end_line(summary)}", file=sys.stderr)
+        return EXIT_SAFE_STOP
     return 0
+
+
+def _summary_text(name: str, summary: dict) -> str:
+    text = (
+        f"{name}: end={summary['end_reason']} balanced={summary['balanced']} "
+        f"alpha p2p={summary['alpha_p2p_deg']} deg beta rms={summary['beta_rms_deg']} deg "
+        f"ticks={summary['ticks']}/{summary['ticks_planned']} "
+        f"fresh={summary['fresh_samples']} late={summary['late_ticks']} trips={summary['trips']}"
+    )
+    link = summary.get("link")
+    if link is not None:
+        rejected = {k: v for k, v in link["rejected"].items() if v}
+        checks = {k: v for k, v in link["host_checks"].items() if v}
+        text += (
+            f"\n  link: sent={link['sent']} accepted={link['accepted']} "
+            f"rejected={rejected or 0} host_checks={checks or 0}"
+        )
+    return text
+
+
+def _end_line(summary: dict) -> str:
+    """One line: why the run ended in a safe state and what the shutdown did."""
+    line = f"{summary['end_reason']}: {summary['end_detail']}"
+    trip = summary.get("trip")
+    if trip is not None and trip["t_s"] is not None:
+        line += f" (t = {trip['t_s']:.3f} s)"
+    shutdown = summary.get("shutdown") or {}
+    if shutdown.get("device_lost"):
+        line += "; device lost: no frames while venting, its watchdog vents"
+    elif shutdown.get("vented"):
+        closed = "closed" if shutdown.get("closed_acknowledged") else "CLOSED not acknowledged"
+        line += f"; device vented, {closed}"
+    elif "vented" in shutdown:
+        line += "; vent not confirmed by the device"
+    return line
 
 
 def _open_log(path: Path, controller):
@@ -185,11 +253,12 @@ def _open_log(path: Path, controller):
 
 
 def _vent_and_close(plant) -> None:
-    """Leave the device venting (the watchdog would too, later) and close the socket."""
+    """Last resort when a run never reached the loop's own shutdown: one VENT (zero duties,
+    as the protocol requires without ARM), then close the socket."""
     from runtime.io.protocol import CommandFlags
 
     try:
-        plant.bridge.send_command((0.0, 1.0, 0.0, 1.0), CommandFlags.VENT)
+        plant.bridge.send_command((0.0, 0.0, 0.0, 0.0), CommandFlags.VENT)
     finally:
         plant.bridge.close()
 

@@ -23,6 +23,7 @@ import math
 import os
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -69,6 +70,20 @@ def noise_rows(seed: int, n_ticks: int) -> np.ndarray:
     return np.random.default_rng(seed).standard_normal((n_ticks, 5))
 
 
+class LinkHealth(NamedTuple):
+    """What a plant interface knows about its link at the start of a tick (supervisor
+    inputs, see :class:`runtime.supervisor.SupervisorInput`)."""
+
+    sensor_invalid: bool = False
+    invalid_detail: str = ""
+    device_latched: bool = False
+    device_lag_ticks: int = 0
+    device_fault: str = ""
+
+
+HEALTHY = LinkHealth()
+
+
 class SimPlant:
     """The numpy plant with the sensor model of ``synthesis.closed_loop``.
 
@@ -112,45 +127,233 @@ class SimPlant:
         x = self.state.x
         return {"alpha": x[ALPHA], "beta": x[BETA], "p_a": x[P_A], "p_b": x[P_B]}
 
+    def health(self, k: int) -> LinkHealth:
+        return HEALTHY
+
+    def shutdown(self) -> dict:
+        """Nothing to do: the simulated plant ends with the run (its last tick's duties
+        were already the supervisor's safe ones after a trip)."""
+        return {"simulated": True}
+
+
+ARM_WAIT_S = 2.0
+"""Start-up: how long the host waits for an unlatched frame acknowledging its VENT [s]."""
+SHUTDOWN_VENT_S = 3.0
+"""Shutdown: longest VENT phase [s] (a bladder at 4 bar empties in well under a second)."""
+SHUTDOWN_LOST_S = 0.1
+"""Shutdown: no fresh frame for this long [s] ends it (device lost; its watchdog vents)."""
+SHUTDOWN_CLOSE_S = 0.1
+"""Shutdown: how long the host sends CLOSED waiting for the device to acknowledge it [s]."""
+_ZERO = (0.0, 0.0, 0.0, 0.0)
+
 
 class UdpPlant:
-    """A valve/sensor bridge over UDP (``runtime.io.udp.UdpBridge``)."""
+    """A valve/sensor bridge over UDP (``runtime.io.udp.UdpBridge``), with the host's checks
+    of docs/protocol.md: the device's ``time_ns`` must increase from frame to frame, its
+    ``ack_sequence`` must name a command the host sent, and while the host commands ARM the
+    newest ARM command acknowledged by a frame with the ARMED bit must have been sent at
+    most ``follow_lag_ticks`` ticks ago (:attr:`LinkHealth.device_lag_ticks` is its age
+    in ticks, counted from the start of the current run of ARM commands at most; beyond
+    the limit the supervisor trips).
 
-    def __init__(self, bridge):
+    Args:
+        bridge: the UDP bridge. follow_lag_ticks: see :class:`SupervisorConfig`.
+        clock: monotonic clock [s] (start-up and shutdown pacing).
+    """
+
+    def __init__(self, bridge, *, follow_lag_ticks: int = 8, clock=time.perf_counter):
         self.bridge = bridge
+        self.follow_lag = follow_lag_ticks
+        self.clock = clock
         self.invalid = 0
         self.latched = False
+        self.status = 0
+        self.checks = {"time_ns_not_increasing": 0, "ack_never_sent": 0}
+        self.statuses_seen = 0  # OR of every status word received
+        self.events: list[tuple[str, str, dict]] = []
+        self._invalid_detail = ""
+        self._fault = ""
+        self._sent: dict[int, tuple[int, int]] = {}  # sequence -> (tick, flags)
+        self._arm_from: int | None = None
+        self._last_follow: int | None = None
+        self._last_time_ns: int | None = None
+        self._rejects_seen: set = set()
+        self._tick = -1
 
-    def prepare(self, *, timeout: float = 2.0):
-        """Command VENT every 5 ms until a sensor frame arrives without the device's LATCHED
-        bit (the device refuses ARM after power-up or a watchdog stage until it has seen a
-        safe command); returns that frame, or None on timeout."""
+    # -- commands and frames --------------------------------------------------------------
+
+    def _send(self, tick: int, duties, flags) -> int:
         from runtime.io.protocol import CommandFlags
 
-        deadline = time.perf_counter() + timeout
-        while time.perf_counter() < deadline:
-            self.bridge.send_command((0.0, 1.0, 0.0, 1.0), CommandFlags.VENT)
+        if flags is not CommandFlags.ARM:
+            duties = _ZERO  # duties must be zero without ARM (docs/protocol.md)
+        seq = self.bridge.send_command(duties, flags)
+        self._sent[seq] = (tick, int(flags))
+        if len(self._sent) > 256:
+            del self._sent[next(iter(self._sent))]
+        return seq
+
+    def _poll(self, tick: int):
+        """Poll the bridge, apply the host's frame checks; the newest acceptable frame."""
+        from runtime.io.protocol import CONTENT_REJECTS, CommandFlags, DeviceStatus
+
+        poll = self.bridge.poll()
+        self.invalid = poll.invalid
+        if poll.invalid:
+            self._invalid_detail = ", ".join(r.value for r in poll.rejected if r in CONTENT_REJECTS)
+        for reason in poll.rejected:
+            if reason not in self._rejects_seen:
+                self._rejects_seen.add(reason)
+                self.events.append(
+                    ("rejection", f"first {reason.value} rejection", {"reason": reason.value})
+                )
+        frame = poll.frame
+        if frame is None:
+            return None
+        if self._last_time_ns is not None and frame.time_ns <= self._last_time_ns:
+            self.checks["time_ns_not_increasing"] += 1
+            self._fault = (
+                f"device time_ns {frame.time_ns} not after the previous frame's "
+                f"{self._last_time_ns} (frame dropped)"
+            )
+            return None
+        self._last_time_ns = frame.time_ns
+        ack = frame.ack_sequence
+        if ack > self.bridge.last_sequence:
+            self.checks["ack_never_sent"] += 1
+            self._fault = f"device acknowledged command {ack}, which the host never sent"
+        status = int(frame.status)
+        if status != self.status:
+            self.events.append(
+                ("device_status", f"status {status:#x}", {"status": status, "bits": _bits(status)})
+            )
+        self.status = status
+        self.statuses_seen |= status
+        self.latched = bool(status & DeviceStatus.LATCHED)
+        sent = self._sent.get(ack)
+        if status & DeviceStatus.ARMED and sent is not None and sent[1] == CommandFlags.ARM:
+            # the newest ARM command the device is known to have acted on: when it was sent
+            self._last_follow = (
+                sent[0] if self._last_follow is None else max(self._last_follow, sent[0])
+            )
+        return frame
+
+    # -- the loop's interface --------------------------------------------------------------
+
+    def prepare(self, *, timeout: float = ARM_WAIT_S):
+        """Start-up: command VENT every 5 ms until a fresh frame acknowledges one of these
+        VENTs without the device's LATCHED bit (the device refuses ARM after power-up or a
+        watchdog stage until it has seen a safe command); returns that frame, or None when
+        none came within ``timeout`` (the run is then refused)."""
+        from runtime.io.protocol import CommandFlags
+
+        deadline = self.clock() + timeout
+        first = None
+        while self.clock() < deadline:
+            seq = self._send(-1, _ZERO, CommandFlags.VENT)
+            first = first or seq
             time.sleep(0.005)
-            frame = self.sample(0)
-            if frame is not None and not self.latched:
+            frame = self._poll(-1)
+            if frame is not None and not self.latched and frame.ack_sequence >= first:
                 return frame
         return None
 
     def sample(self, k: int):
-        poll = self.bridge.poll()
-        self.invalid = poll.invalid
-        if poll.frame is None:
-            return None
-        from runtime.io.protocol import DeviceStatus
+        self._tick = k
+        return self._poll(k)
 
-        self.latched = bool(poll.frame.status & DeviceStatus.LATCHED)
-        return poll.frame
+    def health(self, k: int) -> LinkHealth:
+        lag = 0
+        if self._arm_from is not None:
+            since = self._arm_from if self._last_follow is None else self._last_follow
+            lag = k - max(since, self._arm_from)  # ticks since that command was sent
+        return LinkHealth(
+            sensor_invalid=self.invalid > 0,
+            invalid_detail=self._invalid_detail if self.invalid else "",
+            device_latched=self.latched,
+            device_lag_ticks=lag,
+            device_fault=self._fault,
+        )
 
     def apply(self, k: int, duty, mode: sv.Mode) -> None:
-        self.bridge.send_command(tuple(float(d) for d in duty), sv.command_flags(mode))
+        from runtime.io.protocol import CommandFlags
+
+        flags = sv.command_flags(mode)
+        if flags is CommandFlags.ARM:
+            if self._arm_from is None:
+                self._arm_from = k
+        else:
+            self._arm_from = None
+        self._send(k, tuple(float(d) for d in duty), flags)
 
     def truth(self) -> dict[str, float]:
         return {}
+
+    def shutdown(self) -> dict:
+        """The host's clean shutdown (docs/protocol.md, *Shutdown*): VENT every 5 ms until a
+        fresh frame acknowledges a VENT with neither VENT_ACTIVE nor ARMED (the bladders are
+        at ambient), then CLOSED until a frame acknowledges it. Stops early when no fresh
+        frame comes for :data:`SHUTDOWN_LOST_S` (the device is gone; its watchdog vents),
+        and sends no CLOSED unless the vent completed (the device keeps venting)."""
+        from runtime.io.protocol import CommandFlags, DeviceStatus
+
+        t0 = self.clock()
+        result = {"vented": False, "closed_acknowledged": False, "device_lost": False}
+        busy = DeviceStatus.VENT_ACTIVE | DeviceStatus.ARMED
+        last_fresh, first = t0, None
+        while True:
+            seq = self._send(self._tick, _ZERO, CommandFlags.VENT)
+            first = first or seq
+            time.sleep(0.005)
+            now = self.clock()
+            frame = self._poll(self._tick)
+            if frame is not None:
+                last_fresh = now
+                if frame.ack_sequence >= first and not frame.status & busy:
+                    result["vented"] = True
+                    break
+            elif now - last_fresh > SHUTDOWN_LOST_S:
+                result["device_lost"] = True
+                break
+            if now - t0 > SHUTDOWN_VENT_S:
+                break
+        if result["vented"]:
+            t1, first = self.clock(), None
+            while self.clock() - t1 < SHUTDOWN_CLOSE_S:
+                seq = self._send(self._tick, _ZERO, CommandFlags.CLOSED)
+                first = first or seq
+                time.sleep(0.005)
+                frame = self._poll(self._tick)
+                if frame is not None and frame.ack_sequence >= first:
+                    result["closed_acknowledged"] = True
+                    break
+        result["duration_ms"] = (self.clock() - t0) * 1e3
+        result["final_command"] = "closed" if result["vented"] else "vent"
+        return result
+
+    def link_summary(self) -> dict:
+        """Every counter of the link: the bridge's (sent, received, rejections by reason,
+        every reason listed) and the host's frame checks; the device's status bits seen."""
+        import dataclasses
+
+        from runtime.io.protocol import DeviceStatus
+
+        counters = dataclasses.asdict(self.bridge.counters)
+        return {
+            **counters,
+            "host_checks": dict(self.checks),
+            "local": self.bridge.local_address,
+            "peer": self.bridge.peer_address,
+            "device_emulated": bool(self.statuses_seen & DeviceStatus.EMULATED),
+            "device_fault_injected": bool(self.statuses_seen & DeviceStatus.FAULT_INJECTED),
+            "device_status_bits_seen": _bits(self.statuses_seen),
+        }
+
+
+def _bits(status: int) -> list[str]:
+    from runtime.io.protocol import DeviceStatus
+
+    return [b.name for b in DeviceStatus if status & b]
 
 
 @contextlib.contextmanager
@@ -202,6 +405,11 @@ def supervisor_config(controller: Controller, plant_p0: float) -> sv.SupervisorC
     )
 
 
+END_COMPLETED = "completed"
+END_REFUSED = "refused_to_arm"
+END_INTERRUPTED = "interrupted"
+
+
 def run(
     controller: Controller,
     plant,
@@ -212,22 +420,80 @@ def run(
     telemetry=None,
     on_tick=None,
     spin: float = SPIN_S,
+    end_on_trip: bool = True,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Run ``controller`` against ``plant`` (SimPlant or UdpPlant) for ``n_ticks`` ticks.
 
-    Returns per-tick columns (measured and, for the simulated plant, true angles and
-    pressures; duties; set points; timing; mode) and a summary. ``telemetry`` is an
-    optional ``runtime.telemetry.TelemetryWriter``; ``on_tick(k, record)`` a callback;
+    The run ends early at a supervisor trip (``end_on_trip``; otherwise it goes on in the
+    latched safe state, as synthesis's replay wants), and is refused when the plant gives
+    no sample to arm on or the first sample violates a limit. Every way out, an exception
+    included, ends with ``plant.shutdown()`` (UDP: VENT until vented, then CLOSED).
+
+    Returns per-tick columns of the ticks run (measured and, for the simulated plant, true
+    angles and pressures; ``fresh``: a sample arrived that tick; duties; set points;
+    timing; mode) and a summary whose ``end_reason`` is ``"completed"``, a trip reason
+    (:class:`runtime.supervisor.Trip` value) or ``"refused_to_arm"``, with ``end_detail``.
+    ``telemetry`` is an optional ``runtime.telemetry.TelemetryWriter`` (ticks, and events:
+    mode changes, the trip, link rejections, the end); ``on_tick(k, record)`` a callback;
     ``spin`` the busy-wait window before each deadline (see :func:`realtime_priority`).
     """
-    law, every, delay = controller.law, controller.outer_every, controller.compute_delay_ticks
     cfg = supervisor_config(controller, p0)
+    end = {"reason": END_INTERRUPTED, "detail": "the run was interrupted", "tick": None}
+    shutdown: dict = {}
+    state = {"ticks": 0}
+    try:
+        cols, summary = _run_ticks(
+            controller, plant, cfg, n_ticks, realtime, telemetry, on_tick, spin, end_on_trip, end,
+            state,
+        )  # fmt: skip
+    finally:
+        shutdown = plant.shutdown() if hasattr(plant, "shutdown") else {}
+        _drain_events(plant, telemetry, state["ticks"])
+        if telemetry is not None:
+            link = plant.link_summary() if hasattr(plant, "link_summary") else None
+            telemetry.log_event(
+                "end", end["detail"], tick=end["tick"], reason=end["reason"],
+                detail=end["detail"], shutdown=shutdown, link=link,
+            )  # fmt: skip
+    summary["shutdown"] = shutdown
+    if hasattr(plant, "link_summary"):
+        summary["link"] = plant.link_summary()
+    return cols, summary
+
+
+def _drain_events(plant, telemetry, tick) -> None:
+    events = getattr(plant, "events", None)
+    if not events:
+        return
+    if telemetry is not None:
+        for kind, message, data in events:
+            telemetry.log_event(kind, message, tick=tick, **data)
+    events.clear()
+
+
+def _run_ticks(
+    controller, plant, cfg, n_ticks, realtime, telemetry, on_tick, spin, end_on_trip, end, state
+):
+    law, every, delay = controller.law, controller.outer_every, controller.compute_delay_ticks
     sup = sv.init(cfg)
     first = plant.prepare()
+    refusal = None
     if first is None:
-        raise sv.SafetyError("no sensor sample from an unlatched device: refusing to arm")
-    sup = sv.update(cfg, sup, sv.SupervisorInput(tick=0, sensors=first))
-    sup = sv.rearm(cfg, sup, tick=0)
+        refusal = "no sensor frame from an unlatched device acknowledging VENT within 2 s"
+    else:
+        sup = sv.update(cfg, sup, sv.SupervisorInput(tick=0, sensors=first))
+        try:
+            sup = sv.rearm(cfg, sup, tick=0)
+        except sv.SafetyError as exc:
+            refusal = str(exc)
+    if refusal is not None:
+        end.update(reason=END_REFUSED, detail=refusal, tick=0)
+        _drain_events(plant, telemetry, 0)
+        summary = summarize({}, late_ticks=0, n_ticks=n_ticks, ticks_run=0, every=every)
+        summary.update(_end_fields(end, [], sup, 1.0 / controller.inner_hz))
+        return {}, summary
+    if telemetry is not None:
+        telemetry.log_event("arm", "armed", tick=0, mode=sup.mode.value)
     pls = pressure_init(
         controller.pressure, (first.p_src, first.p_a, first.p_b), first.alpha, xp=scalarxp
     )
@@ -253,6 +519,7 @@ def run(
         "p_b_des",
     )
     cols = {k: np.full(n_ticks, np.nan) for k in names}
+    fresh = np.zeros(n_ticks, dtype=bool)
     duties = np.zeros((n_ticks, 4))
     modes: list[str] = []
     period = 1.0 / controller.inner_hz
@@ -261,6 +528,9 @@ def run(
     overrun = safe_entered = False
     trips: list[str] = []
     last_sample = first
+    mode_before = sup.mode
+    ran = 0
+    health = getattr(plant, "health", None)  # optional, as shutdown(): a bare plant has none
     for k in range(n_ticks):
         if realtime:
             lag = _wait_until(start + k * period, spin)
@@ -271,6 +541,7 @@ def run(
             late += overrun
         sample = plant.sample(k)
         t0 = time.perf_counter()
+        link = health(k) if health is not None else HEALTHY
         sup = sv.update(
             cfg,
             sup,
@@ -280,12 +551,16 @@ def run(
                 duties=prev_duty,
                 overrun=overrun,
                 estimator_norm=math.hypot(*ocs.x_hat.tolist()),
-                sensor_invalid=getattr(plant, "invalid", 0) > 0,
-                device_latched=getattr(plant, "latched", False),
+                sensor_invalid=link.sensor_invalid,
+                device_latched=link.device_latched,
+                invalid_detail=link.invalid_detail,
+                device_lag_ticks=link.device_lag_ticks,
+                device_fault=link.device_fault,
             ),
         )
         if sample is not None:
             last_sample = sample
+            fresh[k] = True
         s = last_sample
         if k % every == 0:
             if realtime and overrun and k > 0:
@@ -310,10 +585,13 @@ def run(
         cols["compute_s"][k] = time.perf_counter() - t0  # supervisor + controllers, not the plant
         plant.apply(k, duty, sup.mode)
         prev_duty = duty
+        ran = state["ticks"] = k + 1
         if sup.mode in sv.SAFE_MODES and not safe_entered and sup.mode is not sv.Mode.CLOSED:
             safe_entered = True
-        if sup.mode is sv.Mode.TRIPPED and (not trips or trips[-1] != sup.reason.value):
+        tripped_now = sup.mode is sv.Mode.TRIPPED and (not trips or trips[-1] != sup.reason.value)
+        if tripped_now:
             trips.append(sup.reason.value)
+            end.update(reason=sup.reason.value, detail=sup.detail, tick=k)
         cols["t"][k] = (k + 1) * period
         cols["alpha"][k], cols["beta"][k], cols["p_a"][k], cols["p_b"][k] = (
             s.alpha,
@@ -328,6 +606,17 @@ def run(
         duties[k] = duty
         modes.append(sup.mode.value)
         if telemetry is not None:
+            if sup.mode is not mode_before:
+                telemetry.log_event(
+                    "mode", f"{mode_before.value} -> {sup.mode.value}", tick=k,
+                    mode=sup.mode.value, previous=mode_before.value,
+                )  # fmt: skip
+            if tripped_now:
+                telemetry.log_event(
+                    "trip", sup.detail, tick=k, reason=sup.reason.value, detail=sup.detail,
+                    t_s=float(cols["t"][k]),
+                )  # fmt: skip
+            _drain_events(plant, telemetry, k)
             telemetry.log_tick(
                 tick=k,
                 t=cols["t"][k],
@@ -349,6 +638,9 @@ def run(
                 compute_us=cols["compute_s"][k] * 1e6,
                 overrun=bool(overrun),
             )
+        elif getattr(plant, "events", None):
+            plant.events.clear()
+        mode_before = sup.mode
         if on_tick is not None:
             on_tick(
                 k,
@@ -363,21 +655,48 @@ def run(
                     "late_ticks": late,
                 },
             )
+        if tripped_now and end_on_trip:
+            break
+    else:
+        if not trips:
+            end.update(reason=END_COMPLETED, detail=f"ran {n_ticks} ticks", tick=n_ticks - 1)
+    cols = {name: col[:ran] for name, col in cols.items()}
+    cols["fresh"] = fresh[:ran]
     for j in range(4):
-        cols[f"duty_{j + 1}"] = duties[:, j]
-    summary = summarize(cols, late_ticks=late, n_ticks=n_ticks, every=every)
+        cols[f"duty_{j + 1}"] = duties[:ran, j]
+    summary = summarize(cols, late_ticks=late, n_ticks=n_ticks, ticks_run=ran, every=every)
+    summary.update(_end_fields(end, trips, sup, period))
+    summary["balanced"] = summary["balanced"] and summary["completed"]
     summary.update(
         {
             "safe_state_entered": safe_entered,
-            "trips": trips,
-            "final_mode": sup.mode.value,
             "max_consecutive_outer_overruns": max_outer_miss_streak,
         }
     )
     if solver is not None:
-        summary["mpc_solves"] = (n_ticks + every - 1) // every
+        summary["mpc_solves"] = (ran + every - 1) // every
         summary["mpc_fallbacks"] = mpc_fallbacks
     return cols, summary
+
+
+def _end_fields(end: dict, trips: list[str], sup, period: float) -> dict:
+    completed = end["reason"] == END_COMPLETED
+    trip = None
+    if sup.mode is sv.Mode.TRIPPED and end["reason"] != END_REFUSED:
+        trip = {
+            "reason": sup.reason.value,
+            "detail": sup.detail,
+            "tick": sup.trip_tick,
+            "t_s": None if sup.trip_tick is None else (sup.trip_tick + 1) * period,
+        }
+    return {
+        "completed": completed,
+        "end_reason": end["reason"],
+        "end_detail": end["detail"],
+        "trip": trip,
+        "trips": trips,
+        "final_mode": sup.mode.value,
+    }
 
 
 def _mpc_step(law, solver: MpcSolver, state: LqgState, y):
@@ -390,31 +709,54 @@ def _mpc_step(law, solver: MpcSolver, state: LqgState, y):
     return LqgState(x_hat=x_hat, u_prev=np.array([u])), u, ok
 
 
-def summarize(cols: dict[str, np.ndarray], *, late_ticks: int, n_ticks: int, every: int) -> dict:
-    """Balance and limit-cycle figures of a run (second half taken as steady state).
+def summarize(
+    cols: dict[str, np.ndarray], *, late_ticks: int, n_ticks: int, ticks_run: int, every: int
+) -> dict:
+    """Balance and limit-cycle figures of a run over the ticks it ran (the second half of
+    them taken as steady state). ``balanced`` here means |beta| < 90 deg throughout; the
+    run's summary also requires that it completed.
 
-    Angles are the true ones for the simulated plant, the measured ones otherwise.
+    Angles are the true ones for the simulated plant; otherwise the measured ones, and only
+    on ticks where a sample arrived (``fresh``): a tick without one repeats the previous
+    sample for the controllers, never for the figures.
     """
-    beta = cols["beta_true"] if np.all(np.isfinite(cols["beta_true"])) else cols["beta"]
-    alpha = cols["alpha_true"] if np.all(np.isfinite(cols["alpha_true"])) else cols["alpha"]
-    finite = bool(np.all(np.isfinite(beta)))
+    n = ticks_run
+    empty = np.zeros(0)
+    beta_t = cols.get("beta_true", empty)
+    truth = bool(n) and bool(np.all(np.isfinite(beta_t)))
+    if truth:
+        beta, alpha, index = beta_t, cols["alpha_true"], np.arange(n)
+    elif n:
+        mask = cols["fresh"]
+        beta, alpha, index = cols["beta"][mask], cols["alpha"][mask], np.flatnonzero(mask)
+    else:
+        beta = alpha = index = empty
+    finite = bool(beta.size) and bool(np.all(np.isfinite(beta)))
     balanced = finite and bool(np.max(np.abs(beta)) < np.pi / 2)
-    half = slice(n_ticks // 2, None)
-    compute = cols["compute_s"]
+    second = index >= n // 2
+    steady = finite and bool(np.any(second))
+    compute = cols.get("compute_s", empty)
     outer = compute[::every]
-    inner = np.delete(compute, np.arange(0, n_ticks, every))
-    late = cols["late_s"][np.isfinite(cols["late_s"])]
+    inner = np.delete(compute, np.arange(0, n, every))
+    late = cols.get("late_s", empty)
+    late = late[np.isfinite(late)]
+
+    def pct(a, q):
+        return float(np.percentile(a, q) * 1e6) if a.size else None
+
     return {
         "balanced": balanced,
-        "alpha_p2p_deg": float(np.degrees(np.ptp(alpha[half]))) if finite else None,
-        "beta_rms_deg": float(np.degrees(np.sqrt(np.mean(beta[half] ** 2)))) if finite else None,
-        "ticks": n_ticks,
+        "alpha_p2p_deg": float(np.degrees(np.ptp(alpha[second]))) if steady else None,
+        "beta_rms_deg": float(np.degrees(np.sqrt(np.mean(beta[second] ** 2)))) if steady else None,
+        "ticks": int(n),
+        "ticks_planned": int(n_ticks),
+        "fresh_samples": int(n if truth else beta.size),
         "late_ticks": int(late_ticks),
-        "lateness_p50_us": float(np.percentile(late, 50) * 1e6) if late.size else None,
-        "lateness_p99_us": float(np.percentile(late, 99) * 1e6) if late.size else None,
+        "lateness_p50_us": pct(late, 50),
+        "lateness_p99_us": pct(late, 99),
         "lateness_max_us": float(np.max(late) * 1e6) if late.size else None,
-        "compute_p99_us_outer_ticks": float(np.percentile(outer, 99) * 1e6),
-        "compute_p99_us_inner_ticks": float(np.percentile(inner, 99) * 1e6) if inner.size else None,
+        "compute_p99_us_outer_ticks": pct(outer, 99),
+        "compute_p99_us_inner_ticks": pct(inner, 99),
     }
 
 
@@ -429,7 +771,8 @@ def run_simulated(
     telemetry=None,
     on_tick=None,
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """Run against the in-process numpy plant (see :class:`SimPlant`)."""
+    """Run against the in-process numpy plant (see :class:`SimPlant`) for the whole noise
+    sequence: a trip does not end it (synthesis compares every tick with its own engine)."""
     sim = SimPlant(plant, step, noise, beta0=options.beta0, kicks=kicks)
     return run(
         controller,
@@ -439,4 +782,5 @@ def run_simulated(
         p0=plant.gas.p0,
         telemetry=telemetry,
         on_tick=on_tick,
+        end_on_trip=False,
     )

@@ -73,6 +73,9 @@ class Trip(enum.Enum):
     ESTIMATOR_DIVERGED = "estimator_diverged"
     OVERRUNS = "overruns"
     DEVICE_LATCHED = "device_latched"
+    SENSOR_INVALID = "sensor_invalid"
+    DEVICE_NOT_FOLLOWING = "device_not_following"
+    DEVICE_FAULT = "device_fault"
 
 
 @dataclass(frozen=True)
@@ -99,6 +102,11 @@ class SupervisorConfig:
         overrun_k, overrun_m: trip when k of the last m ticks overran (m <= 64).
         device_grace_ticks: a device LATCHED status is ignored this many ticks after arming
             (frames already in flight were made before the device saw the safe command).
+        follow_lag_ticks: while the host commands ARM, DEVICE_NOT_FOLLOWING trips when the
+            newest ARM command that a fresh frame with the ARMED bit acknowledged (its
+            ``ack_sequence``) was sent more than this many ticks ago (8: 40 ms, the device's
+            own link timeout); the bookkeeping is the plant interface's
+            (:class:`runtime.loop.UdpPlant`).
         vent_open_margin, vent_close_margin: an exhaust opens above p0 + open margin and,
             once open, closes below p0 + close margin [Pa].
     """
@@ -120,6 +128,7 @@ class SupervisorConfig:
     overrun_k: int = 3
     overrun_m: int = 20
     device_grace_ticks: int = 4
+    follow_lag_ticks: int = 8
     vent_open_margin: float = 2e3
     vent_close_margin: float = 5e2
 
@@ -146,6 +155,7 @@ class SupervisorConfig:
             ("estimator_norm_max", self.estimator_norm_max > 0.0, "must be positive"),
             ("overrun_m", 1 <= self.overrun_k <= self.overrun_m <= 64, "needs 1 <= k <= m <= 64"),
             ("device_grace_ticks", self.device_grace_ticks >= 0, "must be >= 0"),
+            ("follow_lag_ticks", self.follow_lag_ticks >= 1, "must be >= 1"),
             (
                 "vent_open_margin",
                 0.0 < self.vent_close_margin < self.vent_open_margin,
@@ -162,6 +172,7 @@ class SupervisorConfig:
             "overrun_k",
             "overrun_m",
             "device_grace_ticks",
+            "follow_lag_ticks",
         )
         for name in ints:
             if not isinstance(getattr(self, name), int):
@@ -210,9 +221,16 @@ class SupervisorInput(NamedTuple):
         duties: (4,) duties applied during the previous tick (for the stuck-sensor check).
         overrun: the previous tick missed its deadline.
         estimator_norm: norm of the estimator state, None on ticks without an estimate.
-        sensor_invalid: an authenticated sensor frame with invalid content (non-finite
-            values) was dropped since the previous tick (``SensorPoll.invalid > 0``).
+        sensor_invalid: an authenticated sensor frame with invalid content (a reserved
+            field or an undefined status bit set, non-finite values) was dropped since the
+            previous tick (``SensorPoll.invalid > 0``): a device fault, SENSOR_INVALID.
         device_latched: the fresh frame's LATCHED status bit (device watchdog tripped).
+        invalid_detail: what was invalid (the rejection reasons), for the trip detail.
+        device_lag_ticks: ticks since the device last showed that it follows the host's ARM
+            commands (0 while the host does not command ARM); see ``follow_lag_ticks``.
+        device_fault: a description when a fresh frame broke the protocol's rules for an
+            authenticated device (``time_ns`` not increasing, an acknowledged sequence the
+            host never sent); "" otherwise. Trips DEVICE_FAULT.
     """
 
     tick: int
@@ -222,6 +240,9 @@ class SupervisorInput(NamedTuple):
     estimator_norm: float | None = None
     sensor_invalid: bool = False
     device_latched: bool = False
+    invalid_detail: str = ""
+    device_lag_ticks: int = 0
+    device_fault: str = ""
 
 
 class SupervisorState(NamedTuple):
@@ -383,7 +404,10 @@ def update(
             name = "p_a" if stuck[0] >= stuck[1] else "p_b"
             fault = Trip.STUCK_SENSOR, f"{name} repeated on {worst} ticks with flow commanded"
     if fault is None and inp.sensor_invalid:
-        fault = Trip.NON_FINITE, "authenticated sensor frame with non-finite values"
+        what = inp.invalid_detail or "invalid content"
+        fault = Trip.SENSOR_INVALID, f"authenticated sensor frame rejected: {what}"
+    if fault is None and inp.device_fault:
+        fault = Trip.DEVICE_FAULT, inp.device_fault
     norm = inp.estimator_norm
     if (
         fault is None
@@ -405,6 +429,16 @@ def update(
         and armed_for >= config.device_grace_ticks
     ):
         fault = Trip.DEVICE_LATCHED, "device watchdog latched while armed"
+    if (
+        fault is None
+        and inp.device_lag_ticks > config.follow_lag_ticks
+        and state.mode not in (Mode.VENT, Mode.TRIPPED)
+    ):
+        fault = (
+            Trip.DEVICE_NOT_FOLLOWING,
+            f"the newest ARM command the device acknowledged while armed was sent "
+            f"{inp.device_lag_ticks} ticks ago (limit {config.follow_lag_ticks})",
+        )
     if fault is None and missing >= config.vent_after:
         fault = Trip.SENSOR_TIMEOUT, f"{missing} consecutive sensor periods missing"
 

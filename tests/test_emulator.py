@@ -140,6 +140,45 @@ def test_vent_holds_exhausts_open_to_ambient_then_closes_without_chatter():
     assert duties == (0.0, 1.0, 0.0, 0.0)
 
 
+def test_clean_shutdown_vent_then_closed_leaves_the_device_unlatched():
+    """docs/protocol.md, Shutdown: after the host's VENT and CLOSED, its silence runs the
+    watchdog (stage 2 vents whatever is left) without latching, so the next ARM applies."""
+    device = _armed_device()
+    device.on_command(_cmd(3, CommandFlags.VENT), 6 * MS)
+    duties, status = device.step(10 * MS, 2e5, 2e5)
+    assert duties == (0.0, 1.0, 0.0, 1.0) and status & DeviceStatus.VENT_ACTIVE
+    device.on_command(_cmd(4, CommandFlags.CLOSED), 11 * MS)
+    duties, status = device.step(15 * MS, P0, P0)
+    assert duties == (0.0,) * 4 and not status & (DeviceStatus.ARMED | DeviceStatus.LATCHED)
+    for now in range(20, 400, 5):  # the host is gone
+        duties, status = device.step(now * MS, P0, P0)
+        assert not status & DeviceStatus.LATCHED and duties == (0.0,) * 4
+    assert status & DeviceStatus.WD_VENT and not status & DeviceStatus.LINK_OK
+    stages = [e for e in device.events if e["event"].startswith("watchdog")]
+    assert [e["latched"] for e in stages] == [False, False]
+    device.on_command(_cmd(5), 401 * MS)
+    duties, status = device.step(405 * MS, 2e5, 2e5)
+    assert duties == (0.4, 0.3, 0.0, 0.2) and status & DeviceStatus.ARMED
+    assert device.ack == 5
+
+
+def test_refused_arms_do_not_hold_a_latched_device_in_stage_one():
+    """While latched, ARMs keep LINK_OK and are acknowledged, but the watchdog stays timed
+    from the last command acted on: stage 2 vents 100 ms after it."""
+    device = _armed_device()  # last command acted on: ARM at 3 ms
+    device.step(3 * MS + 35 * MS, 2e5, 2e5)  # stage 1, latched
+    seq = 3
+    for now in range(40, 130, 5):
+        device.on_command(_cmd(seq), (now - 1) * MS)
+        duties, status = device.step(now * MS, 2e5, 2e5)
+        assert status & DeviceStatus.LATCHED and status & DeviceStatus.LINK_OK
+        assert not status & DeviceStatus.ARMED and duties[0] == duties[2] == 0.0
+        assert device.ack == seq
+        seq += 1
+    assert status & DeviceStatus.WD_VENT and duties == (0.0, 1.0, 0.0, 1.0)
+    assert device.arm_refused == seq - 3
+
+
 @pytest.mark.parametrize(
     ("spec", "expected"),
     [
@@ -148,6 +187,11 @@ def test_vent_holds_exhausts_open_to_ambient_then_closes_without_chatter():
         ("nan:p_a@0.2", ("nan", "p_a", 0.2)),
         ("stuck:beta", ("stuck", "beta", 0.0)),
         ("blackout:inf@1.0", ("blackout", math.inf, 1.0)),
+        ("unarmed@1.5", ("unarmed", 0, 1.5)),
+        ("ack-frozen@1", ("ack-frozen", 0, 1.0)),
+        ("clock-back:0.5@1", ("clock-back", 0.5, 1.0)),
+        ("bad-status:12@1", ("bad-status", 12, 1.0)),
+        ("bad-reserved@0.1", ("bad-reserved", 0, 0.1)),
     ],
 )
 def test_fault_specs(spec, expected):
@@ -156,7 +200,18 @@ def test_fault_specs(spec, expected):
 
 
 @pytest.mark.parametrize(
-    "spec", ["stuck-open:5@1", "source:-1@1", "nan:p_x@1", "boom:1@1", "blackout:0@1", "nan:p_a@x"]
+    "spec",
+    [
+        "stuck-open:5@1",
+        "source:-1@1",
+        "nan:p_x@1",
+        "boom:1@1",
+        "blackout:0@1",
+        "nan:p_a@x",
+        "unarmed:1@1",
+        "bad-status:3@1",
+        "clock-back:-1@1",
+    ],
 )
 def test_bad_fault_specs_exit_2(spec, tmp_path, capsys):
     key = write_key_file(tmp_path / "key")
@@ -474,7 +529,11 @@ def test_over_pressure_is_vented_with_the_peak_below_the_limit(tmp_path, fault, 
 
 @pytest.mark.parametrize(
     ("fault", "reason", "max_ticks"),
-    [("nan:p_a@0.9", Trip.NON_FINITE, 2), ("stuck:p_b@0.9", Trip.STUCK_SENSOR, 40)],
+    [
+        ("nan:p_a@0.9", Trip.SENSOR_INVALID, 2),
+        ("bad-status:12@0.9", Trip.SENSOR_INVALID, 2),
+        ("stuck:p_b@0.9", Trip.STUCK_SENSOR, 40),
+    ],
 )
 def test_sensor_faults_trip_the_host_and_vent(tmp_path, fault, reason, max_ticks):
     # a frozen p_b reading makes the test regulator run B away, which the alpha limit
@@ -491,7 +550,7 @@ def test_sensor_faults_trip_the_host_and_vent(tmp_path, fault, reason, max_ticks
     ticks = (trip[1] - _fault_ns(summary)) / (5 * MS)
     print(f"{fault}: host tripped {reason.value} {ticks:.1f} ticks after the fault")
     assert 0 < ticks <= max_ticks
-    if reason is Trip.NON_FINITE:  # the first invalid frame trips the same tick
+    if reason is Trip.SENSOR_INVALID:  # the first invalid frame trips the same tick
         first_invalid = next(t for t in trace if t[4] > 0)
         assert first_invalid[0] == trip[0]
     assert _vented(summary, "p_a") and _vented(summary, "p_b")

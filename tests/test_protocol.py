@@ -353,7 +353,11 @@ def test_bridge_sends_commands_and_returns_the_newest_sensor_frame():
         assert poll.frame is None and poll.invalid + poll2.invalid == 1
         counters = bridge.counters
         assert counters.sent == 2 and counters.accepted == 3
-        assert counters.rejected == {"stale_sequence": 1, "non_finite": 1}
+        assert {k: v for k, v in counters.rejected.items() if v} == {
+            "stale_sequence": 1,
+            "non_finite": 1,
+        }
+        assert set(counters.rejected) == {r.value for r in Reject}  # every counter, zeros too
     device.close()
 
 
@@ -367,7 +371,7 @@ def test_bridge_drops_datagrams_from_other_peers_even_when_signed():
         assert bridge.poll_sensors() is None
         device.sendto(sensor(100), addr)
         assert _wait_poll(bridge).frame.sequence == 100
-        assert bridge.counters.rejected == {"foreign_peer": 5}
+        assert {k: v for k, v in bridge.counters.rejected.items() if v} == {"foreign_peer": 5}
     device.close()
     intruder.close()
 
@@ -410,3 +414,53 @@ def test_poll_cost_is_small():
         print(f"poll+send: median {costs[150] * 1e6:.0f} us, p99 {costs[297] * 1e6:.0f} us")
         assert costs[150] < 1e-3
     device.close()
+
+
+def test_bridge_reports_content_rejections_by_reason_and_its_addresses():
+    """Authenticated frames with an undefined status bit or a non-zero reserved field are
+    content rejections (a device fault: the host trips sensor_invalid), named per poll."""
+    device = _device()
+    with UdpBridge(key=KEY, peer_port=device.getsockname()[1]) as bridge:
+        addr = ("127.0.0.1", bridge.local_port)
+        assert bridge.local_address == f"127.0.0.1:{bridge.local_port}"
+        bad_status = CODEC.seal(_raw(sensor(30), 80, "<I", int(DeviceStatus.LINK_OK) | 1 << 9))
+        bad_reserved = CODEC.seal(_raw(sensor(31), 84, "<I", 1))
+        for frame in (bad_status, bad_reserved, sensor(31)[:-1], sensor(32)[:-1] + b"x"):
+            device.sendto(frame, addr)
+        time.sleep(0.05)
+        poll = bridge.poll()
+        assert poll.frame is None and poll.invalid == 2
+        assert poll.rejected == (Reject.FLAGS, Reject.RESERVED, Reject.LENGTH, Reject.TAG)
+        seq = bridge.send_command((0.0,) * 4, CommandFlags.VENT)
+        assert bridge.last_sequence == seq
+    device.close()
+
+
+def _raw(frame: bytes, offset: int, fmt: str, value) -> bytes:
+    data = bytearray(frame[:-TAG_BYTES])
+    struct.pack_into(fmt, data, offset, value)
+    return bytes(data)
+
+
+@pytest.mark.parametrize(
+    ("text", "ok"),
+    [
+        (SECRET.hex(), True),
+        (SECRET.hex() + "\n", True),
+        (SECRET.hex().upper() + "\r\n", True),
+        (" " + SECRET.hex(), False),  # the documented format: hex digits and one newline
+        (SECRET.hex() + "\n\n", False),
+        (SECRET.hex()[:2] + " " + SECRET.hex()[2:], False),
+        (SECRET.hex() + "0", False),
+        ("", False),
+    ],
+)
+def test_key_file_format_is_exactly_hex_and_one_optional_newline(tmp_path, text, ok):
+    path = tmp_path / "k"
+    path.write_bytes(text.encode())
+    path.chmod(0o600)
+    if ok:
+        assert Codec(load_key(key_file=path)).decode_command(command(1)).sequence == 1
+    else:
+        with pytest.raises(ConfigError, match="hexadecimal"):
+            load_key(key_file=path)

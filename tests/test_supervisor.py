@@ -134,10 +134,36 @@ def test_nan_gives_the_safe_state_within_one_tick_and_vents_the_unknown_bladder(
     state = step(state, 1, noisy(p_a=math.nan, p_b=P0 + 100.0))
     assert state.mode is Mode.TRIPPED and state.reason is Trip.NON_FINITE
     assert state.duties == (0.0, 1.0, 0.0, 0.0)  # A unknown: exhaust held open; B at ambient
-    # a non-finite frame dropped by the bridge (SensorPoll.invalid) trips the same way
-    state = step(armed(), 1, None, sensor_invalid=True)
-    assert state.reason is Trip.NON_FINITE
+    # an authenticated frame the bridge dropped for its content (SensorPoll.invalid) trips
+    # at once too, as sensor_invalid (docs/protocol.md), whatever was wrong in it
+    state = step(armed(), 1, None, sensor_invalid=True, invalid_detail="non_finite")
+    assert state.reason is Trip.SENSOR_INVALID and "non_finite" in state.detail
     assert state.duties == (0.0, 1.0, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("what", ["flags", "reserved", "non_finite"])
+def test_an_invalid_authenticated_frame_trips_sensor_invalid_not_non_finite(what):
+    state = step(armed(), 1, None, sensor_invalid=True, invalid_detail=what)
+    assert state.mode is Mode.TRIPPED and state.reason is Trip.SENSOR_INVALID
+    assert Trip.SENSOR_INVALID.value == "sensor_invalid" and what in state.detail
+
+
+def test_a_device_that_stops_following_trips_after_the_documented_lag():
+    assert CFG.follow_lag_ticks == 8  # 40 ms: docs/protocol.md, host behaviour
+    state = armed()
+    for k in range(1, 20):
+        state = step(state, k, device_lag_ticks=min(k, CFG.follow_lag_ticks))
+        assert state.mode is Mode.ARMED
+    state = step(state, 20, device_lag_ticks=CFG.follow_lag_ticks + 1)
+    assert state.reason is Trip.DEVICE_NOT_FOLLOWING and "9 ticks" in state.detail
+    # disarmed (VENT): the host commands no ARM, nothing to follow
+    vent = step(init(CFG), 1, device_lag_ticks=100)
+    assert vent.mode is Mode.VENT
+
+
+def test_a_device_protocol_fault_trips_device_fault():
+    state = step(armed(), 1, device_fault="device time_ns 5 not after the previous frame's 9")
+    assert state.reason is Trip.DEVICE_FAULT and "time_ns" in state.detail
 
 
 def test_first_reason_is_kept_while_tripped():
@@ -344,6 +370,7 @@ def test_default_limit_is_below_the_rating_under_either_reading():
         dict(stuck_ticks=2.5),
         dict(vent_open_margin=100.0),
         dict(p_min=True),
+        dict(follow_lag_ticks=0),
     ],
 )
 def test_bad_config_is_refused_naming_the_key(kwargs):

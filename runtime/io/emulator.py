@@ -31,6 +31,11 @@ Faults (``--fault KIND:ARG@T``, T seconds after start): ``stuck-open:V`` valve V
 stuck open; ``source:PA`` regulator failure, source at PA [Pa absolute]; ``nan:CH`` and
 ``stuck:CH`` a sensor channel (p_src, p_a, p_b, temperature, alpha, beta) reads NaN or
 freezes bit-identically; ``blackout:S`` every command dropped for S seconds (``inf``).
+Device faults the host must notice by itself (no LATCHED): ``unarmed@T`` the host's
+duties are no longer applied (valves closed, ARMED clear); ``ack-frozen@T`` the
+``ack_sequence`` stops moving; ``clock-back:S@T`` the frames' ``time_ns`` steps back by S
+seconds; ``bad-status:BIT@T`` / ``bad-reserved@T`` authenticated frames with an undefined
+status bit (8-31) or a non-zero reserved field.
 ``--drop-commands P`` / ``--drop-sensors P`` drop datagrams at random (seeded).
 """
 
@@ -50,6 +55,7 @@ import numpy as np
 from runtime.cliutil import add_json_flag, print_json, run_main
 from runtime.errors import ConfigError
 from runtime.io.protocol import (
+    TAG_BYTES,
     AuthKey,
     Codec,
     CommandFlags,
@@ -85,7 +91,19 @@ MAX_LAG_NS = 50_000_000
 """Behind schedule by more than this, the emulator resynchronises instead of catching up."""
 
 CHANNELS = ("p_src", "p_a", "p_b", "temperature", "alpha", "beta")
-FAULT_KINDS = ("stuck-open", "source", "nan", "stuck", "blackout")
+FAULT_KINDS = (
+    "stuck-open",
+    "source",
+    "nan",
+    "stuck",
+    "blackout",
+    "unarmed",
+    "ack-frozen",
+    "clock-back",
+    "bad-status",
+    "bad-reserved",
+)
+NO_ARG_FAULTS = ("unarmed", "ack-frozen", "bad-reserved")
 TEMPERATURE_SIGMA = 0.05  # K, assumed temperature sensor noise
 
 
@@ -113,10 +131,19 @@ def parse_fault(text: str) -> Fault:
         start = float(when) if sep else 0.0
     except ValueError:
         start = -1.0
-    if kind not in FAULT_KINDS or not colon or not math.isfinite(start) or start < 0.0:
+    has_arg = bool(colon) if kind not in NO_ARG_FAULTS else not colon
+    if kind not in FAULT_KINDS or not has_arg or not math.isfinite(start) or start < 0.0:
         raise ConfigError(
-            "--fault", f"{text!r}: expected KIND:ARG@T, KIND one of {FAULT_KINDS}, T >= 0 s"
+            "--fault",
+            f"{text!r}: expected KIND:ARG@T (or KIND@T for {', '.join(NO_ARG_FAULTS)}), "
+            f"KIND one of {FAULT_KINDS}, T >= 0 s",
         )
+    if kind in NO_ARG_FAULTS:
+        return Fault(kind, 0, start)
+    if kind == "bad-status":
+        if not (arg.isdigit() and 8 <= int(arg) <= 31):
+            raise ConfigError("--fault", f"{text!r}: status bit must be an undefined one, 8-31")
+        return Fault(kind, int(arg), start)
     if kind == "stuck-open":
         if arg not in ("1", "2", "3", "4"):
             raise ConfigError("--fault", f"{text!r}: valve must be 1, 2, 3 or 4")
@@ -133,6 +160,8 @@ def parse_fault(text: str) -> Fault:
         raise ConfigError("--fault", f"{text!r}: source pressure must be a positive number [Pa]")
     if kind == "blackout" and not value > 0.0:
         raise ConfigError("--fault", f"{text!r}: blackout length must be > 0 s (or inf)")
+    if kind == "clock-back" and not (math.isfinite(value) and value > 0.0):
+        raise ConfigError("--fault", f"{text!r}: clock step must be a positive number [s]")
     return Fault(kind, value, start)
 
 
@@ -162,6 +191,8 @@ class DeviceLogic:
         self.p0, self.open_margin, self.close_margin = p0, open_margin, close_margin
         self.last: CommandFrame | None = None
         self.last_arrival_ns = start_ns
+        self.link_ns: int | None = None
+        self.ack = 0
         self.latched = True
         self.stage = 0
         self.exhaust_open = (False, False)
@@ -187,16 +218,26 @@ class DeviceLogic:
         self.events.append(event)
 
     def on_command(self, frame: CommandFrame, now_ns: int) -> None:
-        """A valid command arrived at ``now_ns``."""
-        if self.last is not None:
-            self.max_gap_ns = max(self.max_gap_ns, now_ns - self.last_arrival_ns)
-        self.last, self.last_arrival_ns = frame, now_ns
+        """A valid command arrived at ``now_ns``.
+
+        Every valid command is acknowledged (``ack``) and keeps LINK_OK. An ARM refused
+        while latched changes nothing else: it neither becomes the command acted on nor
+        restarts the watchdog, so a latched device goes on to stage 2 (vent) unless a VENT
+        or CLOSED arrives. Any other command restarts the watchdog (stage 0); VENT and
+        CLOSED clear the latch.
+        """
+        if self.link_ns is not None:
+            self.max_gap_ns = max(self.max_gap_ns, now_ns - self.link_ns)
+        self.link_ns, self.ack = now_ns, frame.sequence
+        if frame.flags is CommandFlags.ARM and self.latched:
+            self.arm_refused += 1
+            return
+        self.last, self.last_arrival_ns, self.stage = frame, now_ns, 0
         if frame.flags is CommandFlags.ARM:
-            self.arm_refused += self.latched
             return
         self.commanded_exhaust = (0.0, 0.0)
         if self.latched:
-            self.latched, self.stage = False, 0
+            self.latched = False
             self._event(now_ns, "latch_cleared")
 
     def _vent(self, p_a: float, p_b: float) -> tuple[float, float, float, float]:
@@ -226,17 +267,23 @@ class DeviceLogic:
         # TICK_MARGIN_NS the process was descheduled and a stage may come late
         overshoot = 0 if self._expected_ns is None else now_ns - self._expected_ns
         self._expected_ns = now_ns + next_ns
+        flags = None if self.last is None else self.last.flags
         if stage > self.stage:
-            self.stage, self.latched = stage, True
+            # a stage latches only when it interrupts ARM: after a VENT or CLOSED the host
+            # had already made the device safe (its clean shutdown), see docs/protocol.md
+            interrupts = flags is CommandFlags.ARM
+            self.stage, self.latched = stage, self.latched or interrupts
             name = "watchdog_vent" if stage == 2 else "watchdog_inlets_closed"
-            self._event(now_ns, name, next_ms=next_ns / 1e6, overshoot_ms=overshoot / 1e6)
+            self._event(
+                now_ns, name, next_ms=next_ns / 1e6, overshoot_ms=overshoot / 1e6,
+                latched=self.latched,
+            )  # fmt: skip
         status = DeviceStatus(0)
-        if age < INLET_TIMEOUT_NS:
+        if self.link_ns is not None and now_ns - self.link_ns < INLET_TIMEOUT_NS:
             status |= DeviceStatus.LINK_OK
         if self.latched:
             status |= DeviceStatus.LATCHED
         status |= (DeviceStatus(0), DeviceStatus.WD_INLETS_CLOSED, DeviceStatus.WD_VENT)[self.stage]
-        flags = None if self.last is None else self.last.flags
         # a VENT command keeps venting through stage 1; stage 2 vents whatever was commanded
         venting = self.stage == 2 or flags is CommandFlags.VENT
         if venting:
@@ -324,6 +371,7 @@ class Emulator:
         self.frozen: dict[str, float] = {}
         self.peak = {"p_a": float(self.plant.x[P_A]), "p_b": float(self.plant.x[P_B])}
         self.active_faults: set[Fault] = set()
+        self._frozen_ack: int | None = None
         self.stop = False
 
     def _active(self, kind: str, t: float):
@@ -386,14 +434,25 @@ class Emulator:
             values[f.arg] = math.nan
         return values
 
-    def _send(self, now_ns: int, values: dict[str, float], ack: int, status: DeviceStatus) -> None:
+    def _send(
+        self, now_ns: int, values: dict[str, float], ack: int, status: DeviceStatus, t: float
+    ) -> None:
         if self.drop_sensors > 0.0 and self.rng.random() < self.drop_sensors:
             self.stats["sensors_dropped"] += 1
             return
         self.sequence += 1
+        for f in self._active("clock-back", t):
+            now_ns -= int(f.arg * 1e9)
         frame = self.codec.encode_sensor(
             sequence=self.sequence, time_ns=now_ns, ack_sequence=ack, status=status, **values
         )
+        raw = bytearray(frame[:-TAG_BYTES])
+        for f in self._active("bad-status", t):  # authenticated, with an undefined bit
+            raw[80:84] = (int(status) | 1 << f.arg).to_bytes(4, "little")
+        if self._active("bad-reserved", t):
+            raw[84:88] = (1).to_bytes(4, "little")
+        if raw != frame[:-TAG_BYTES]:
+            frame = self.codec.seal(bytes(raw))
         try:
             self.sock.sendto(frame, self.peer)
         except OSError:
@@ -412,10 +471,16 @@ class Emulator:
         params = self._plant_params(t)
         values = self._measure(t, params)
         duties, status = device.step(now, values["p_a"], values["p_b"], next_ns=next_ns)
+        if self._active("unarmed", t) and status & DeviceStatus.ARMED:
+            # a firmware fault: the host's duties quietly not applied, no LATCHED
+            duties, status = (0.0, 0.0, 0.0, 0.0), status & ~DeviceStatus.ARMED
         status |= DeviceStatus.EMULATED
         if self.active_faults:
             status |= DeviceStatus.FAULT_INJECTED
-        self._send(now, values, 0 if device.last is None else device.last.sequence, status)
+        ack = device.ack
+        if self._active("ack-frozen", t):
+            ack = self._frozen_ack = self._frozen_ack or ack
+        self._send(now, values, ack, status, t)
         applied = np.array(duties, dtype=float)
         for f in self._active("stuck-open", t):
             applied[f.arg - 1] = 1.0
@@ -484,6 +549,12 @@ class Emulator:
                 "finite": bool(np.all(np.isfinite(x))),
             },
             "faults": [{"kind": f.kind, "arg": f.arg, "start_s": f.start} for f in self.faults],
+            "device": {
+                "latched": device.latched,
+                "watchdog_stage": device.stage,
+                "last_command": None if device.last is None else device.last.flags.name,
+                "ack_sequence": device.ack,
+            },
         }
 
     def close(self) -> None:

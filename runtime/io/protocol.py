@@ -46,6 +46,7 @@ import enum
 import hmac
 import math
 import os
+import re
 import secrets
 import stat
 import struct
@@ -209,12 +210,20 @@ class AuthKey:
         raise TypeError("AuthKey cannot be pickled (it would copy the secret)")
 
 
+_HEX_KEY = re.compile(r"(?:[0-9a-fA-F]{2})+")
+
+
 def _key_from_hex(text: str, source: str) -> AuthKey:
-    try:
-        secret = bytes.fromhex(text.strip())
-    except ValueError:
-        raise ConfigError(source, "key is not hexadecimal text") from None
-    return AuthKey(secret, source=source)
+    """The key of a key file or variable: hexadecimal digits only (two per byte, either case),
+    optionally followed by one line ending (``\n`` or ``\r\n``); nothing else."""
+    body = text.removesuffix("\n").removesuffix("\r") if text.endswith("\n") else text
+    if not _HEX_KEY.fullmatch(body):
+        raise ConfigError(
+            source,
+            "key is not hexadecimal text (an even number of digits 0-9a-f, one optional "
+            "trailing newline, nothing else)",
+        )
+    return AuthKey(bytes.fromhex(body), source=source)
 
 
 def load_key(*, key_file: str | Path | None = None, key_env: str | None = None) -> AuthKey:
@@ -290,6 +299,11 @@ class Codec:
         mac = self._mac.copy()
         mac.update(body)
         return mac.digest()[:TAG_BYTES]
+
+    def seal(self, body: bytes) -> bytes:
+        """``body`` followed by its tag: a frame signed as is, without any content check
+        (fault injection and tests: a key holder sending what the encoders refuse)."""
+        return bytes(body) + self._tag(bytes(body))
 
     def encode_command(self, *, sequence: int, time_ns: int, duties, flags: CommandFlags) -> bytes:
         """An 80-byte command frame.
@@ -445,3 +459,7 @@ class Receiver:
     def counts(self) -> dict[str, int]:
         """Rejections by reason name (only the reasons seen)."""
         return {reason.value: n for reason, n in self.rejected.items()}
+
+    def all_counts(self) -> dict[str, int]:
+        """Rejections by reason name, every reason of :class:`Reject` (zeros included)."""
+        return {reason.value: self.rejected[reason] for reason in Reject}

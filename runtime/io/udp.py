@@ -67,11 +67,14 @@ def resolve_peer(host: str, port: int) -> tuple[str, int]:
 
 @dataclass(frozen=True)
 class SensorPoll:
-    """Result of one poll: the newest valid frame (None if none arrived) and how many
-    authenticated frames were dropped for their content (non-finite values, bad bits)."""
+    """Result of one poll: the newest valid frame (None if none arrived), how many
+    authenticated frames were dropped for their content (reserved fields, undefined status
+    bits, non-finite values: a device fault, see docs/protocol.md) and the reasons of every
+    datagram dropped in this poll, in arrival order (content reasons included)."""
 
     frame: SensorFrame | None
     invalid: int
+    rejected: tuple[Reject, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -83,7 +86,7 @@ class BridgeCounters:
     received: int
     receive_errors: int
     accepted: int
-    rejected: dict[str, int]
+    rejected: dict[str, int]  # every reason of runtime.io.protocol.Reject, zeros included
 
 
 class UdpBridge:
@@ -130,6 +133,21 @@ class UdpBridge:
     def local_port(self) -> int:
         return self._sock.getsockname()[1]
 
+    @property
+    def local_address(self) -> str:
+        """``host:port`` this end is bound to (where the device must send)."""
+        host, port = self._sock.getsockname()[:2]
+        return f"{host}:{port}"
+
+    @property
+    def peer_address(self) -> str:
+        return f"{self._peer[0]}:{self._peer[1]}"
+
+    @property
+    def last_sequence(self) -> int:
+        """Sequence number of the last command sent (the initial value before the first)."""
+        return self._sequence
+
     def send_command(self, duties: Sequence[float], flags: CommandFlags) -> int:
         """Send one command frame; returns its sequence number.
 
@@ -154,7 +172,7 @@ class UdpBridge:
 
     def poll(self) -> SensorPoll:
         """Drain pending datagrams; the newest valid sensor frame, or None if none arrived."""
-        newest, invalid = None, 0
+        newest, invalid, rejected = None, 0, []
         for _ in range(self._max_per_poll):
             try:
                 data, addr = self._sock.recvfrom(MAX_DATAGRAM)
@@ -166,13 +184,15 @@ class UdpBridge:
             self._received += 1
             if addr != self._peer:
                 self._receiver.count(Reject.FOREIGN_PEER)
+                rejected.append(Reject.FOREIGN_PEER)
                 continue
             result = self._receiver.receive(data)
             if isinstance(result, Reject):
                 invalid += result in CONTENT_REJECTS
+                rejected.append(result)
             else:
                 newest = result
-        return SensorPoll(newest, invalid)
+        return SensorPoll(newest, invalid, tuple(rejected))
 
     def poll_sensors(self) -> SensorFrame | None:
         """The newest valid sensor frame since the last poll, or None."""
@@ -186,7 +206,7 @@ class UdpBridge:
             received=self._received,
             receive_errors=self._receive_errors,
             accepted=self._receiver.accepted,
-            rejected=self._receiver.counts(),
+            rejected=self._receiver.all_counts(),
         )
 
     def close(self) -> None:
