@@ -6,6 +6,7 @@ The stored artifact (tests/data/lqg-aware-artifact, written by ``synthesize emit
 --controller lqg-aware --duration 1``) also keeps old artifacts loading."""
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -19,11 +20,14 @@ SYNTHESIS_STACK = ("jax", "jaxlib", "control", "cvxpy", "casadi", "matplotlib")
 
 @pytest.mark.slow
 def test_runtime_alone_installs_and_deploys(tmp_path):
+    source = tmp_path / "source"  # a copy: the build must not write into the checkout
+    skip = (".venv", ".git", "build", "out", "*.egg-info", "__pycache__", ".*_cache", ".hypothesis")
+    shutil.copytree(ROOT, source, ignore=shutil.ignore_patterns(*skip))
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     python = venv / "bin" / "python"
     subprocess.run(
-        [str(python), "-m", "pip", "install", "-q", str(ROOT)], check=True, capture_output=True
+        [str(python), "-m", "pip", "install", "-q", str(source)], check=True, capture_output=True
     )
     present = subprocess.run(
         [
