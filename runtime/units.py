@@ -12,8 +12,11 @@ import math
 from runtime.errors import ConfigError
 
 P_ATM = 101325.0  # Pa, standard atmosphere used for gauge pressures
-BAR = 1e5  # Pa
-DEG = math.pi / 180.0
+BAR = 1e5  # Pa, one bar
+RAD_PER_DEG = math.pi / 180.0  # degrees -> radians: angle_rad = angle_deg * RAD_PER_DEG
+DEG_PER_RAD = 180.0 / math.pi  # radians -> degrees: angle_deg = angle_rad * DEG_PER_RAD
+DEG = RAD_PER_DEG  # one degree in rad; kept for runtime/supervisor.py, prefer RAD_PER_DEG
+LITRE_PER_SECOND_BAR = 1e-3 / BAR  # one l/(s*bar) (valve conductance C) in m^3/(s*Pa)
 
 # SI unit -> {accepted unit: (factor, offset)}; value_si = value * factor + offset
 _CONVERSIONS: dict[str, dict[str, tuple[float, float]]] = {
@@ -24,17 +27,17 @@ _CONVERSIONS: dict[str, dict[str, tuple[float, float]]] = {
         "bar_g": (BAR, P_ATM),
         "Pa_g": (1.0, P_ATM),
     },
-    "Pa/rad": {"Pa/rad": (1.0, 0.0), "bar/rad": (BAR, 0.0), "bar/deg": (BAR / DEG, 0.0)},
+    "Pa/rad": {"Pa/rad": (1.0, 0.0), "bar/rad": (BAR, 0.0), "bar/deg": (BAR / RAD_PER_DEG, 0.0)},
     "Pa*s/rad": {"Pa*s/rad": (1.0, 0.0), "bar*s/rad": (BAR, 0.0)},
-    "rad": {"rad": (1.0, 0.0), "deg": (DEG, 0.0)},
-    "rad/s": {"rad/s": (1.0, 0.0), "deg/s": (DEG, 0.0)},
+    "rad": {"rad": (1.0, 0.0), "deg": (RAD_PER_DEG, 0.0)},
+    "rad/s": {"rad/s": (1.0, 0.0), "deg/s": (RAD_PER_DEG, 0.0)},
     "rad/Pa": {"rad/Pa": (1.0, 0.0), "rad/bar": (1.0 / BAR, 0.0)},
     "m3": {"m3": (1.0, 0.0), "l": (1e-3, 0.0), "cm3": (1e-6, 0.0)},
     "m3/rad": {"m3/rad": (1.0, 0.0), "l/rad": (1e-3, 0.0)},
     "m3/rad2": {"m3/rad2": (1.0, 0.0), "l/rad2": (1e-3, 0.0)},
-    "m3/(s*Pa)": {"m3/(s*Pa)": (1.0, 0.0), "l/(s*bar)": (1e-3 / BAR, 0.0)},
+    "m3/(s*Pa)": {"m3/(s*Pa)": (1.0, 0.0), "l/(s*bar)": (LITRE_PER_SECOND_BAR, 0.0)},
     "s": {"s": (1.0, 0.0), "ms": (1e-3, 0.0)},
-    "Hz": {"Hz": (1.0, 0.0)},
+    "Hz": {"Hz": (1.0, 0.0), "1/s": (1.0, 0.0)},  # cycles (or flips) per second
     "1/s": {"1/s": (1.0, 0.0), "rad/s": (1.0, 0.0)},
     "s/kg": {"s/kg": (1.0, 0.0)},
     "K": {"K": (1.0, 0.0)},

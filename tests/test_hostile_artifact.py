@@ -358,3 +358,20 @@ def test_a_5000_digit_integer_is_refused(good, tmp_path):
     text = (good["lqg"] / "controller.json").read_text()
     text = text.replace('"compute_delay_ticks": 1', '"compute_delay_ticks": ' + "9" * 5000)
     assert refused(write(good["lqg"], tmp_path / "h", json_text=text)).key == "controller.json"
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda d: d["meta"]["evaluation"].update(substeps="abc"),  # was int("abc") in deploy
+        lambda d: d["meta"]["evaluation"].update(pwm=7),
+        lambda d: d["meta"].update(plant={"valve.C": "x"}),
+    ],
+)
+def test_deploy_exits_2_with_one_message(good, tmp_path, capsys, edit):
+    from runtime.cli import main as deploy_main
+
+    path = edited(good["lqg"], tmp_path / "a", edit)
+    assert deploy_main([str(path), "--lockstep", "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: meta.") and "Traceback" not in err
