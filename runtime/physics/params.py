@@ -1,8 +1,13 @@
 """Plant parameters: frozen dataclasses in SI units, loaded from TOML with provenance.
 
-Every field carries its SI unit and the interval of admissible values in its metadata.
+Every field carries its SI unit and the interval of admissible values in its metadata:
+finite physical bounds (a sonic conductance up to 100 l/(s*bar), a source up to 20 bar
+absolute, ...), so a value that overflows in SI or no plant could have is refused.
 Files give each value as ``key = { value = 3.0, unit = "bar_g", source = "paper Sec. V" }``;
 the loader converts to SI, checks the interval and keeps the source text as provenance.
+Across fields: the laminar band above every critical ratio, stiction >= Coulomb friction,
+the source above ambient. :func:`params_from_si` applies the same checks to flat SI values
+(an artifact's ``meta.plant``).
 Fields hold floats (or arrays of floats when a batch of plants is simulated), so
 synthesis can register these classes as JAX pytrees and ``vmap`` over them.
 """
