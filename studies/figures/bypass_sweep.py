@@ -20,16 +20,9 @@ import numpy as np
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams
 from runtime.physics.valve import iso6358_flow
-from runtime.units import BAR
-from studies.figures.fig8 import (
-    HIGH_BAND,
-    L_PER_S_BAR,
-    LOW_BAND,
-    band_mean,
-    number_list,
-    simulate_steps,
-    step_experiment,
-)
+from runtime.units import BAR, LITRE_PER_SECOND_BAR
+from studies.common import number_list
+from studies.figures.fig8 import HIGH_BAND, LOW_BAND, band_mean, simulate_steps, step_experiment
 from studies.figures.fig8 import validate as validate_steps
 from synthesis.config import get_number
 
@@ -51,7 +44,7 @@ def validate(settings: dict) -> dict:
     tuned = settings.get("tuned_at_bar")
     if tuned is not None:
         tuned = get_number(settings, "figure", "tuned_at_bar", lo=0.01, hi=top) * BAR
-    return {**out, "c_bypass": [v * L_PER_S_BAR for v in values], "tuned_at": tuned}
+    return {**out, "c_bypass": [v * LITRE_PER_SECOND_BAR for v in values], "tuned_at": tuned}
 
 
 def tuning_factor(plant: PlantParams, p_gauge: float) -> float:
@@ -85,7 +78,7 @@ def compute(settings: dict, *, seed: int):
     low, high = band_mean(err, levels, LOW_BAND), band_mean(err, levels, HIGH_BAND)
     n = c.size
     columns = {
-        "c_bypass_lsbar": c / L_PER_S_BAR,
+        "c_bypass_lsbar": c / LITRE_PER_SECOND_BAR,
         "abs_error_low_bar": low[:n],
         "abs_error_high_bar": high[:n],
         "air_g": 1e3 * air[:n],
@@ -97,10 +90,10 @@ def compute(settings: dict, *, seed: int):
         "low_band_bar": LOW_BAND,
         "high_band_bar": HIGH_BAND,
         "levels_bar": levels[1:] / BAR,
-        "errors_bar": {f"{v:g}": e for v, e in zip(c / L_PER_S_BAR, err[:n], strict=True)},
+        "errors_bar": {f"{v:g}": e for v, e in zip(c / LITRE_PER_SECOND_BAR, err[:n], strict=True)},
         "tuned_at_bar": None if tuned is None else tuned / BAR,
         "tuning_factor": factor,
-        "best_c_bypass_lsbar": float(c[best] / L_PER_S_BAR),
+        "best_c_bypass_lsbar": float(c[best] / LITRE_PER_SECOND_BAR),
         "improvement_low": float(1.0 - low[best] / low[0]) if c[0] == 0.0 else None,
         "improvement_high": float(1.0 - high[best] / high[0]) if c[0] == 0.0 else None,
         "duration_s": ex.gauge.size / ex.step.tick_rate,
@@ -108,7 +101,7 @@ def compute(settings: dict, *, seed: int):
         "seed": seed,
     }
     if tuned is not None:
-        tuned_err = zip(c / L_PER_S_BAR, err[n:], strict=True)
+        tuned_err = zip(c / LITRE_PER_SECOND_BAR, err[n:], strict=True)
         summary["errors_tuned_bar"] = {f"{v:g}": e for v, e in tuned_err}
     return columns, summary
 

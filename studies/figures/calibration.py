@@ -33,8 +33,8 @@ from scipy.optimize import brentq
 
 from runtime.control.pressure import default_pressure_params
 from runtime.errors import ConfigError
-from runtime.units import BAR
-from studies.figures.fig8 import L_PER_S_BAR, load_plant, number_list, pwm_setting
+from runtime.units import BAR, LITRE_PER_SECOND_BAR
+from studies.common import load_plant, number_list, pwm_setting
 from studies.figures.jitter_sweep import (
     LOG_TICKS,
     QUICK_CHUNK,
@@ -161,7 +161,7 @@ def validate(settings: dict) -> dict:
         "friction_scale": number_list(t, "aware_friction_scale", lo=0.01, hi=10.0),
         "dead_band": _pairs(t, "aware_dead_band", (0.0, 0.0), (0.5, 200.0)),
         "valve_C": [
-            v * L_PER_S_BAR for v in number_list(t, "aware_valve_C_lsbar", lo=0.05, hi=5.0)
+            v * LITRE_PER_SECOND_BAR for v in number_list(t, "aware_valve_C_lsbar", lo=0.05, hi=5.0)
         ],
         "bladder": [
             (v0 * 1e-3, v1 * 1e-3)
@@ -383,7 +383,7 @@ def run_aware(settings: dict, seed: int):
         "friction_scale": np.array([v[1] for v in sets]),
         "a0": np.array([v[2][0] for v in sets]),
         "a1_s_per_kg": np.array([v[2][1] for v in sets]),
-        "valve_C_lsbar": np.array([v[3] for v in sets]) / L_PER_S_BAR,
+        "valve_C_lsbar": np.array([v[3] for v in sets]) / LITRE_PER_SECOND_BAR,
         "V0_l": np.array([v[4][0] for v in sets]) * 1e3,
         "V1_l_per_rad": np.array([v[4][1] for v in sets]) * 1e3,
         **{f"alpha_{k}_deg" if k.startswith("p2p") else k: v for k, v in stats.items()},

@@ -4,7 +4,7 @@ The identification experiment of ``synthesis.identify`` run on the simulated pla
 (outlet at ambient, source 0.2 ... 3 bar gauge, duties 0.01 ... 0.2 in 0.01 and 0.3 ... 1
 in 0.1, resolved PWM, flow-meter and pressure-sensor noise), then the fit: ISO 6358 C and
 b from the dc = 1 samples and the dead band line dc < a0 + a1 mdot_f0 of eq. (3). The
-picture is ``synthesis.commands.identify.plot_valve``: the model over (dc, mdot_f0) with
+picture is ``synthesis.plots.identify.plot_valve``: the model over (dc, mdot_f0) with
 the dead band in red, a zoom on the dead band, and the dc = 1 samples against ISO 6358.
 """
 
@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from runtime.units import BAR
-from studies.figures.fig8 import flag, load_plant, number_list
+from studies.common import flag, load_plant, number_list
 from synthesis import identify as ident
-from synthesis.commands.identify import L_PER_S_BAR, plot_valve, valve_summary
 from synthesis.config import get_table
+from synthesis.identify.summary import valve_summary, valve_truth
 
 KEYS = {"params", "noise", "source_bar"}
 
@@ -41,7 +41,6 @@ def compute(settings: dict, *, seed: int):
         plant, source_gauge=np.asarray(settings["source"]) * BAR, noise=settings["noise"], seed=seed
     )
     fit = ident.identify_valve(data, gas=plant.gas)
-    v = plant.valve
     columns = data.columns() | {
         "mdot_f0": fit.mdot_f0,
         "flowing": fit.flowing,
@@ -49,7 +48,7 @@ def compute(settings: dict, *, seed: int):
         "mdot_model": ident.valve_model_flow(data.dc, fit.mdot_f0, fit),
     }
     summary = valve_summary(fit, data) | {
-        "truth": {"C": v.C / L_PER_S_BAR, "C_si": v.C, "b": v.b, "a0": v.a0, "a1": v.a1},
+        "truth": valve_truth(plant),
         "errors": ident.valve_errors(fit, plant),
         "params": settings["params"],
         "noise": settings["noise"],
@@ -60,6 +59,8 @@ def compute(settings: dict, *, seed: int):
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """Fig. 4 through ``plot_valve`` from the stored samples and fit."""
+    from synthesis.plots.identify import plot_valve
+
     data = ident.ValveData(**{k: columns[k] for k in ident.VALVE_COLUMNS})
     fit = ident.ValveFit(
         C=summary["C_si"],

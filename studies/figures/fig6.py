@@ -6,7 +6,7 @@ Delta p imposed (ideal actuator, pendulum detached) as a Newman-phase multisine 
 transient and ``n_average`` averaged, with sensor noise; the response at the excited lines
 is fitted with eq. (4) (k, omega0, delta, T) and, with ``model = "friction"`` (default), that
 fit refined in the time domain with eq. (5) plus joint friction (``identify_arm``). The
-picture is ``synthesis.commands.identify.plot_bode`` with the true plant's eq. (4) dashed.
+picture is ``synthesis.plots.identify.plot_bode`` with the true plant's eq. (4) dashed.
 """
 
 from __future__ import annotations
@@ -15,10 +15,10 @@ from pathlib import Path
 
 from runtime.errors import ConfigError
 from runtime.units import BAR
-from studies.figures.fig8 import flag, load_plant
+from studies.common import flag, load_plant
 from synthesis import identify as ident
-from synthesis.commands.identify import arm_summary, arm_truth_and_errors, frf_columns, plot_bode
 from synthesis.config import get_choice, get_integer, get_number, get_table
+from synthesis.identify.summary import arm_summary, arm_truth_and_errors, frf_columns
 
 KEYS = {
     "params",
@@ -97,6 +97,8 @@ def compute(settings: dict, *, seed: int):
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """Fig. 6 through ``plot_bode`` from the stored lines and fits."""
+    from synthesis.plots.identify import plot_bode
+
     est = ident.FrfEstimate(
         freqs=columns["f_hz"],
         G=(columns["G_re"] + 1j * columns["G_im"]) / BAR,

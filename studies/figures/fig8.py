@@ -6,8 +6,7 @@ in the paper. The plant's bypass throttle (``bypass.C``) is set to the controlle
 compensation ``c_bypass`` of eq. (14) when the bypass is on and closed when it is off.
 The steady error of a step is the mean of p_A - p_des over the last ``settle_s`` of it.
 
-Also holds the settings helpers the other figure studies share (``load_plant``,
-``number_list``, ``flag``, ``pwm_setting``) and the staircase simulation reused by ``bypass_sweep``.
+Also holds the staircase simulation that ``bypass_sweep`` reuses.
 """
 
 from __future__ import annotations
@@ -22,59 +21,19 @@ import numpy as np
 
 from runtime.control.pressure import default_pressure_params
 from runtime.errors import ConfigError
-from runtime.physics.params import PlantParams, load_params
-from runtime.physics.plant import M_SRC, P_A, PWM_MODES, StepConfig, initial_state
-from runtime.units import BAR
+from runtime.physics.params import PlantParams
+from runtime.physics.plant import M_SRC, P_A, StepConfig, initial_state
+from runtime.units import BAR, LITRE_PER_SECOND_BAR
+from studies.common import load_plant, pwm_setting, step_config
 from synthesis.closed_loop import simulate_pressure_schedule
-from synthesis.config import get_choice, get_integer, get_number, get_table
+from synthesis.config import get_integer, get_number, get_table
 from synthesis.evaluate import stack
 
-REPO = Path(__file__).resolve().parents[2]
-L_PER_S_BAR = 1e-3 / BAR  # 1 l/(s*bar) in m^3/(s*Pa)
 KEYS = {"params", "step_bar", "top_bar", "hold_s", "settle_s", "c_bypass_lsbar", "substeps", "pwm"}
 LOW_BAND, HIGH_BAND = (0.1, 0.3), (0.7, 1.0)  # bar gauge: the paper's "lower", "higher" pressures
 
 
 # ----------------------------------------------------------------------------- settings
-
-
-def load_plant(value) -> PlantParams:
-    """``"reference"`` or a plant TOML path (relative to the repository root)."""
-    if not isinstance(value, str) or not value:
-        raise ConfigError("figure.params", f"{value!r}: give 'reference' or a parameter file path")
-    if value == "reference":
-        return load_params(None)
-    path = Path(value) if Path(value).is_absolute() else REPO / value
-    try:
-        return load_params(path)
-    except ConfigError as exc:
-        raise ConfigError("figure.params", str(exc)) from None
-
-
-def number_list(table: dict, name: str, *, lo: float, hi: float, default=None) -> list[float]:
-    """``figure.<name>``: a non-empty list of finite numbers within [lo, hi]."""
-    values = table.get(name, default)
-    if not isinstance(values, list) or not values:
-        raise ConfigError(f"figure.{name}", f"{values!r} is not a non-empty list of numbers")
-    return [get_number({name: v}, "figure", name, lo=lo, hi=hi) for v in values]
-
-
-def flag(table: dict, name: str, default: bool) -> bool:
-    """``figure.<name>``: true or false."""
-    value = table.get(name, default)
-    if not isinstance(value, bool):
-        raise ConfigError(f"figure.{name}", f"{value!r} is not true or false")
-    return value
-
-
-def pwm_setting(table: dict) -> str:
-    """``figure.pwm``: ``"resolved"`` (default) or ``"averaged"``."""
-    return get_choice(table, "figure", "pwm", PWM_MODES, default="resolved")
-
-
-def step_config(substeps: int, pwm: str) -> StepConfig:
-    """Integration at the 200 Hz tick with a delay buffer covering 10 ms."""
-    return StepConfig(substeps=substeps, history=int(np.ceil(0.010 * 200 * substeps)) + 2, pwm=pwm)
 
 
 def validate(settings: dict) -> dict:
@@ -87,7 +46,7 @@ def validate(settings: dict) -> dict:
         "hold_s": get_number(t, "figure", "hold_s", lo=0.2, hi=10.0, default=1.0),
         "settle_s": get_number(t, "figure", "settle_s", lo=0.01, hi=5.0, default=0.25),
         "c_bypass": get_number(t, "figure", "c_bypass_lsbar", lo=0.0, hi=2.0, default=0.3)
-        * L_PER_S_BAR,
+        * LITRE_PER_SECOND_BAR,
         "substeps": get_integer(t, "figure", "substeps", lo=1, hi=100, default=10),
         "pwm": pwm_setting(t),
     }
@@ -218,7 +177,7 @@ def compute(settings: dict, *, seed: int):
         "mean_abs_error_low_bar": _off_on(band_mean(err, levels, LOW_BAND)),
         "mean_abs_error_high_bar": _off_on(band_mean(err, levels, HIGH_BAND)),
         "air_g": _off_on(1e3 * air),
-        "c_bypass_lsbar": settings["c_bypass"] / L_PER_S_BAR,
+        "c_bypass_lsbar": settings["c_bypass"] / LITRE_PER_SECOND_BAR,
         "params": settings["params"],
         "pwm": settings["pwm"],
         "substeps": settings["substeps"],

@@ -20,7 +20,7 @@ import numpy as np
 
 from runtime.errors import ConfigError
 from runtime.units import BAR
-from studies.figures.fig8 import REPO, load_plant
+from studies.common import REPO, load_plant
 from synthesis.config import get_integer, get_table
 from synthesis.evaluate import evaluate_candidate, run_set
 from synthesis.metrics import FALL_ANGLE

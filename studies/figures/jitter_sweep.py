@@ -29,7 +29,7 @@ from runtime.control.pressure import PressureLoopParams, default_pressure_params
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import initial_state
 from runtime.units import BAR
-from studies.figures.fig8 import load_plant, number_list, pwm_setting, step_config
+from studies.common import load_plant, number_list, pwm_setting, step_config
 from synthesis.candidates import outer_design
 from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, standard_noise
 from synthesis.config import get_choice, get_integer, get_number, get_table

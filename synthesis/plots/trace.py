@@ -7,9 +7,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-import synthesis.plots  # noqa: F401  (selects the Agg backend)
-
-P_ATM, DEG = 101325.0, 180.0 / np.pi
+from runtime.units import BAR, DEG_PER_RAD, P_ATM
 
 
 def plot_trace(columns: dict[str, np.ndarray], path: Path, *, title: str = "") -> None:
@@ -17,24 +15,29 @@ def plot_trace(columns: dict[str, np.ndarray], path: Path, *, title: str = "") -
     t = columns["t"]
     fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True, constrained_layout=True)
     ax = axes[0]
-    ax.plot(t, columns["alpha"] * DEG, label=r"$\alpha$ arm")
-    ax.plot(t, columns["beta"] * DEG, label=r"$\beta$ pendulum")
+    ax.plot(t, columns["alpha"] * DEG_PER_RAD, label=r"$\alpha$ arm")
+    ax.plot(t, columns["beta"] * DEG_PER_RAD, label=r"$\beta$ pendulum")
     ax.plot(
-        t, columns["alpha_meas"] * DEG, lw=0.5, alpha=0.5, color="C0", label=r"$\alpha$ measured"
+        t,
+        columns["alpha_meas"] * DEG_PER_RAD,
+        lw=0.5,
+        alpha=0.5,
+        color="C0",
+        label=r"$\alpha$ measured",
     )
     ax.set_ylabel("angle [deg]")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     ax = axes[1]
-    ax.plot(t, (columns["p_a"] - P_ATM) / 1e5, label="$p_A$")
-    ax.plot(t, (columns["p_b"] - P_ATM) / 1e5, label="$p_B$")
-    ax.plot(t, (columns["p_a"] - columns["p_b"]) / 1e5, "k--", lw=0.8, label=r"$\Delta p$")
+    ax.plot(t, (columns["p_a"] - P_ATM) / BAR, label="$p_A$")
+    ax.plot(t, (columns["p_b"] - P_ATM) / BAR, label="$p_B$")
+    ax.plot(t, (columns["p_a"] - columns["p_b"]) / BAR, "k--", lw=0.8, label=r"$\Delta p$")
     ax.set_ylabel("pressure [bar gauge]")
     ax.legend(loc="upper right", fontsize=8)
     ax.grid(alpha=0.3)
     ax = axes[2]
     if "dp_imposed" in columns:
-        ax.plot(t, columns["dp_imposed"] / 1e5, label=r"$\Delta p$ imposed")
+        ax.plot(t, columns["dp_imposed"] / BAR, label=r"$\Delta p$ imposed")
         ax.set_ylabel(r"$\Delta p$ [bar]")
     else:
         labels = ("1: src→A", "2: A→amb", "3: src→B", "4: B→amb")
