@@ -1,25 +1,37 @@
 """Figure studies (``[study] kind = "figure"``): compute numbers, then draw them.
 
-The study file names a module of ``studies.figures`` and gives its settings in a
-``[figure]`` table; ``synthesize run`` validates them before computing, then writes
+The study file names a registered figure module and gives its settings in a ``[figure]``
+table; ``synthesize run`` validates them before computing, then writes
 ``OUT/NAME.parquet`` (columns), ``OUT/NAME.json`` (summary) and ``OUT/NAME.png``.
+
+Figure modules register themselves as Python entry points of the group
+``softarm.figures`` (``[project.entry-points."softarm.figures"]`` in pyproject.toml:
+``name = "package.module"``), so this runner finds them without importing the package
+that holds them: synthesis never depends on the studies. A module has ``validate``,
+``compute`` and ``plot``, and may have ``quick`` (see ``studies/figures/__init__.py``).
 """
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
 import time
+from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 
-import studies.figures
 from runtime.errors import ConfigError
 from runtime.fileio import write_json
 from runtime.tables import write_parquet
 
+ENTRY_POINT_GROUP = "softarm.figures"
+
+
+def registered() -> dict[str, EntryPoint]:
+    """The figure modules registered in ``softarm.figures``, by name."""
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP)}
+
 
 def available() -> list[str]:
-    return sorted(m.name for m in pkgutil.iter_modules(studies.figures.__path__))
+    """The names of the registered figures, sorted."""
+    return sorted(registered())
 
 
 def prepare(data: dict):
@@ -36,12 +48,14 @@ def prepare(data: dict):
             f"study.{sorted(unknown)[0]}", "unknown key; allowed: kind, figure, name, seed"
         )
     figure = st.get("figure")
-    if figure not in available():
-        raise ConfigError("study.figure", f"{figure!r} is not one of {available()}")
+    figures = registered()
+    if not isinstance(figure, str) or figure not in figures:
+        hint = "" if figures else f" (none registered in {ENTRY_POINT_GROUP}: pip install -e .)"
+        raise ConfigError("study.figure", f"{figure!r} is not one of {sorted(figures)}{hint}")
     seed = st.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError("study.seed", f"{seed!r} is not a non-negative integer")
-    module = importlib.import_module(f"studies.figures.{figure}")
+    module = figures[figure].load()
     settings = module.validate(data.get("figure", {}))
     return module, str(st.get("name", figure)), settings, seed
 
