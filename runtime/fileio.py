@@ -34,11 +34,38 @@ def read_text(path: str | Path, *, what: str = "file") -> str:
         ) from None
 
 
+MAX_INT_DIGITS = 30  # beyond any count, seed or size a workbench file holds
+
+
+def _finite_float(origin: str):
+    def hook(token: str) -> float:
+        value = float(token)
+        if not math.isfinite(value):
+            raise ConfigError(origin, f"number {token} overflows a float")
+        return value
+
+    return hook
+
+
+def _bounded_int(origin: str):
+    def hook(token: str) -> int:
+        if len(token.lstrip("-")) > MAX_INT_DIGITS:
+            raise ConfigError(origin, f"integer of {len(token)} digits is out of range")
+        return int(token)
+
+    return hook
+
+
 def parse_toml(text: str, origin: str) -> dict:
-    """Parse TOML text (duplicate keys are refused by the TOML grammar)."""
+    """Parse TOML text (duplicate keys are refused by the TOML grammar; floats that
+    overflow, ``1e400``, are refused here)."""
     try:
-        return tomllib.loads(text)
+        return tomllib.loads(text, parse_float=_finite_float(origin))
     except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(origin, f"not valid TOML: {exc}") from None
+    except ConfigError:
+        raise
+    except ValueError as exc:  # e.g. an integer of more than 4,300 digits
         raise ConfigError(origin, f"not valid TOML: {exc}") from None
 
 
@@ -67,11 +94,16 @@ def _no_constant(origin: str):
 
 
 def parse_json(text: str, origin: str) -> Any:
-    """Parse JSON refusing duplicate object keys and NaN/Infinity; ConfigError naming
-    ``origin`` on any failure."""
+    """Parse JSON refusing duplicate object keys, NaN/Infinity, floats that overflow
+    (``1e400``) and integers of more than :data:`MAX_INT_DIGITS` digits; ConfigError
+    naming ``origin`` on any failure."""
     try:
         return json.loads(
-            text, object_pairs_hook=_no_duplicates(origin), parse_constant=_no_constant(origin)
+            text,
+            object_pairs_hook=_no_duplicates(origin),
+            parse_constant=_no_constant(origin),
+            parse_float=_finite_float(origin),
+            parse_int=_bounded_int(origin),
         )
     except json.JSONDecodeError as exc:
         raise ConfigError(origin, f"not valid JSON: {exc}") from None
