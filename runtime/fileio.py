@@ -34,7 +34,7 @@ def read_text(path: str | Path, *, what: str = "file") -> str:
         ) from None
 
 
-MAX_INT_DIGITS = 30  # beyond any count, seed or size a workbench file holds
+MAX_INT_DIGITS = 4300  # Python's int/str conversion limit; the loaders range-check the rest
 
 
 def _finite_float(origin: str):
