@@ -30,6 +30,8 @@ def _bench_one(path: Path, *, duration: float, seed: int) -> dict:
     plant = reference_params()
     step = StepConfig(substeps=2, history=6, pwm="averaged")
     n = int(round(duration * controller.inner_hz))
+    if n < 1:
+        raise ConfigError("--duration", f"{duration!r} s is shorter than one tick of {path}")
     sim = SimPlant(plant, step, noise_rows(seed, n), beta0=math.radians(5.0))
     with realtime_priority() as spin:
         _, s = run(controller, sim, n_ticks=n, realtime=True, p0=plant.gas.p0, spin=spin)

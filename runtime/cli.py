@@ -173,6 +173,11 @@ def run(args) -> int:
         raise ConfigError("--lockstep", "only the simulated plant can run in lockstep")
     controller = artifact.load(args.artifact)
     n_ticks = int(round(args.duration * controller.inner_hz))
+    if n_ticks < 1:
+        raise ConfigError(
+            "--duration",
+            f"{args.duration!r} s is shorter than one tick ({1 / controller.inner_hz} s)",
+        )
     plant, p0 = _plant(args, controller, n_ticks, realtime)
     telemetry, entered = None, False
     live = _status_line if (realtime and sys.stderr.isatty() and not args.json) else None

@@ -444,6 +444,7 @@ def test_refusing_to_arm_exits_4_with_the_reason(controller_dir, capsys):
         (["--lockstep", "--substeps", "0"], "--substeps"),
         (["--lockstep", "--substeps", "-3"], "--substeps"),
         (["--lockstep", "--beta0", "nan"], "--beta0"),
+        (["--lockstep", "--duration", "0.001"], "--duration"),  # shorter than one tick
         (["--plant", "udp", "--peer-port", "9", "--key-file", "k"], "--port"),
         (["--plant", "udp", "--port", "70000", "--peer-port", "9", "--key-file", "k"], "--port"),
     ],

@@ -301,7 +301,7 @@ def test_a_device_from_the_document_arms_follows_and_is_shut_down_cleanly(
         time.sleep(0.3)
         argv = [str(controller_dir), "--plant", "udp", "--port", str(host_port),
                 "--peer-port", str(device_port), "--key-file", str(key_file),
-                "--duration", "2", "--json"]  # fmt: skip
+                "--duration", "2", "--json", "--log", str(tmp_path / "run.mcap")]  # fmt: skip
         code = deploy_main(argv)
     finally:
         out, err = device.communicate(timeout=30)
@@ -319,6 +319,12 @@ def test_a_device_from_the_document_arms_follows_and_is_shut_down_cleanly(
     # the host counted the device's three bad datagrams, by reason, and nothing else
     rejected = {k: v for k, v in host["link"]["rejected"].items() if v}
     assert rejected == {"tag": 1, "stale_sequence": 1, "length": 1}
+    from runtime.telemetry import read_log
+
+    events = read_log(tmp_path / "run.mcap").events
+    firsts = {e["data"]["reason"] for e in events if e["kind"] == "rejection"}
+    assert firsts == {"tag", "stale_sequence", "length"}  # the log names each, when first seen
+    assert events[-1]["kind"] == "end" and events[-1]["data"]["link"]["rejected"]["tag"] == 1
     # clean shutdown: vented, CLOSED in force; the watchdog ran (stage 2) but never latched
     assert host["shutdown"]["vented"] and host["shutdown"]["closed_acknowledged"]
     assert dev["last_command"] == CLOSED and dev["stage"] == 2 and not dev["latched"]

@@ -220,6 +220,13 @@ def test_bad_fault_specs_exit_2(spec, tmp_path, capsys):
     assert "--fault" in capsys.readouterr().err
 
 
+def test_negative_seed_exits_2_naming_it(tmp_path, capsys):
+    key = write_key_file(tmp_path / "key")
+    with pytest.raises(SystemExit) as info:
+        emulator.main(["--port", "0", "--peer-port", "9", "--key-file", str(key), "--seed", "-1"])
+    assert info.value.code == 2 and "--seed" in capsys.readouterr().err
+
+
 def test_port_in_use_and_missing_key_exit_2(tmp_path, capsys):
     taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     taken.bind(("127.0.0.1", 0))

@@ -14,8 +14,10 @@ plus the time to the next tick plus 1 ms reaches its threshold (on schedule: an 
 34-39 ms and 94-99 ms; when the emulator runs behind, the time to the next tick is the
 recent tick cost, so it acts earlier): the valves are in the stage's state no later than
 40/100 ms after the last command unless the process is descheduled for more than 1 ms
-beyond that expectation (each watchdog event records this ``overshoot_ms``). Stages latch
-(status LATCHED, ARM refused) until a VENT or CLOSED command.
+beyond that expectation (each watchdog event records this ``overshoot_ms``). A stage that
+interrupts ARM latches (status LATCHED, ARM refused) until a VENT or CLOSED command; after
+the host's VENT or CLOSED (its clean shutdown) the stages run without latching. An ARM
+refused while latched is acknowledged but does not restart the watchdog (docs/protocol.md).
 
 Integration: ``StepConfig(substeps=2, pwm="averaged")``, dt = 2.5 ms. Measured on the 2-core
 workbench machine: 20 sub-steps (the synthesis default) cost 28 ms per tick in numpy, 4 cost
@@ -52,7 +54,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, print_json, run_main
+from runtime.cliutil import add_json_flag, print_json, run_main, seed
 from runtime.errors import ConfigError
 from runtime.io.protocol import (
     TAG_BYTES,
@@ -563,7 +565,7 @@ class Emulator:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="python -m runtime.io.emulator",
+        prog="deploy emulate",
         description="Simulated plant behind the UDP bridge protocol (docs/protocol.md).",
     )
     parser.add_argument("--port", type=int, required=True, help="local UDP port (the device's)")
@@ -576,7 +578,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--duration", type=float, default=10.0, help="seconds to run; 0: until SIGTERM"
     )
-    parser.add_argument("--seed", type=int, default=0, help="noise and drop seed")
+    parser.add_argument("--seed", type=seed, default=0, help="noise and drop seed (>= 0)")
     parser.add_argument("--params", help="plant parameter TOML (default: the reference plant)")
     parser.add_argument("--substeps", type=int, default=2, help="RK4 sub-steps per 5 ms tick")
     parser.add_argument(
