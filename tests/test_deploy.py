@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from runtime import artifact
+from runtime import artifact, loop
 from runtime.cli import main as deploy_main
 from runtime.control.pressure import default_pressure_params
 from runtime.io.protocol import (
@@ -218,8 +218,9 @@ def test_losing_the_device_exits_4_with_metrics_of_the_samples_that_arrived(
     ],
 )
 def test_a_device_fault_without_latched_trips_and_exits_4(
-    controller_dir, key_path, capsys, fault, reason
+    controller_dir, key_path, capsys, monkeypatch, fault, reason
 ):
+    monkeypatch.setattr(loop, "SHUTDOWN_VENT_S", 0.5)  # a frozen ack never confirms a VENT
     for _ in range(ATTEMPTS):  # a loaded machine may lose frames before the fault: repeat
         emu, device, host = start_emulator(key_path, duration=8.0, extra=("--fault", fault, *FAST))
         try:
@@ -400,13 +401,19 @@ def test_a_following_device_runs_to_the_end_and_is_shut_down_cleanly(controller_
 
 
 @pytest.mark.parametrize("fault", ["unarmed", "ack-frozen"])
-def test_a_device_that_stops_following_trips_within_the_documented_lag(controller_dir, fault):
+def test_a_device_that_stops_following_trips_within_the_documented_lag(
+    controller_dir, fault, monkeypatch
+):
     """Item 15: no ARMED bit, or no acknowledgement of recent ARM commands, for more than
     follow_lag_ticks (8 ticks, 40 ms): device_not_following, at most 9 ticks after the
     first faulty frame (tick 100), never before it."""
+    monkeypatch.setattr(loop, "SHUTDOWN_VENT_S", 0.2)  # a frozen ack never confirms a VENT
     summary = fake_run(controller_dir, fault)
     assert summary["end_reason"] == "device_not_following"
     assert 100 < summary["trip"]["tick"] <= 100 + SupervisorConfig().follow_lag_ticks + 1
+    # the shutdown believes only acknowledged frames: no CLOSED after an unconfirmed vent
+    assert summary["shutdown"]["vented"] is (fault == "unarmed")
+    assert summary["shutdown"]["closed_acknowledged"] is (fault == "unarmed")
 
 
 @pytest.mark.parametrize(
