@@ -22,7 +22,7 @@ import math
 import sys
 from pathlib import Path
 
-from runtime.cliutil import add_json_flag, print_json, run_main
+from runtime.cliutil import add_json_flag, exit_process, print_json, run_main
 from runtime.errors import ConfigError
 
 PLANTS = ("sim", "udp")
@@ -319,5 +319,10 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(build_parser(), argv)
 
 
+def console() -> None:
+    """The ``deploy`` console script: :func:`main`, then the process exit."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import sys
 
-from runtime.cliutil import run_main
+from runtime.cliutil import exit_process, run_main
 from synthesis.jaxsetup import enable_float64
 
 # Each module defines ``add_parser(subparsers)``, which registers a sub-command whose
@@ -34,5 +33,10 @@ def main(argv: list[str] | None = None) -> int:
     return run_main(build_parser(), argv)
 
 
+def console() -> None:
+    """The ``synthesize`` console script: :func:`main`, then the process exit."""
+    exit_process(main())
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console()
