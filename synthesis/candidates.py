@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from runtime.control.pressure import PressureLoopParams, default_pressure_params
+from runtime import paper
+from runtime.control.pressure import MAPPINGS, PressureLoopParams, default_pressure_params
 from runtime.physics.params import PlantParams
-from synthesis.lqg import PAPER_Q, PAPER_R, design
-from synthesis.study import MAPPINGS, Candidate
+from synthesis.lqg import design
+from synthesis.study import Candidate
 
 U_MAX = 3.0  # normalised: +-3 bar, the reachable Delta p with a 3 bar (gauge) source (eq. (15))
 # Delay the pressure-aware design accounts for: arm transport delay (eq. (4), 6 ms), one
@@ -20,11 +21,11 @@ def weights(candidate: Candidate) -> tuple[np.ndarray, np.ndarray]:
     if candidate.q_log is not None:
         q = np.diag(np.exp(np.asarray(candidate.q_log)))
     else:
-        q = PAPER_Q * candidate.q_scale
+        q = paper.Q * candidate.q_scale
     r = (
         np.array([[np.exp(candidate.r_log)]])
         if candidate.r_log is not None
-        else PAPER_R * candidate.r_scale
+        else paper.R * candidate.r_scale
     )
     return q, r
 
@@ -73,7 +74,7 @@ def du_max(plant: PlantParams, dt: float) -> float:
     by a fully open inlet at choked flow from the source, kappa R T mdot / V0, over dt."""
     gas, v = plant.gas, plant.valve
     mdot = v.C * gas.rho0 * plant.supply.p_src * np.sqrt(gas.T0 / gas.T)
-    return float(gas.kappa * gas.R * gas.T * mdot / plant.bladder.V0 * dt / 1e5)
+    return float(gas.kappa * gas.R * gas.T * mdot / plant.bladder.V0 * dt / paper.U_SCALE_PA)
 
 
 def mpc_params(candidate: Candidate, plant: PlantParams, law):

@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from runtime.paper import U_SCALE_PA
 from runtime.physics.mechanics import arm_acceleration, pendulum_acceleration
 from runtime.physics.params import PlantParams
 from synthesis.jaxsetup import require_float64
@@ -21,7 +22,6 @@ from synthesis.pytrees import register_pytrees
 register_pytrees()  # PlantParams and the law parameters as pytrees
 
 STATE_SCALE = np.array([np.pi, 10 * np.pi, np.pi, 10 * np.pi])  # Sec. III-C
-P_BAR = 1e5  # Pa, input normalisation p_bar (Sec. III-C, eq. (15))
 
 # Eq. (7) and (8) as printed in the paper.
 PAPER_A = np.array(
@@ -55,7 +55,7 @@ def linearize(params: PlantParams) -> control.StateSpace:
     jac_u = jax.jacfwd(arm_pendulum_rhs, argnums=2)(params, s0, 0.0)
     scale = jnp.asarray(STATE_SCALE)
     a = np.asarray(jac_s * scale[None, :] / scale[:, None])
-    b = np.asarray(jac_u * P_BAR / scale)[:, None]
+    b = np.asarray(jac_u * U_SCALE_PA / scale)[:, None]
     return control.ss(a, b, PAPER_C.copy(), PAPER_D.copy())
 
 

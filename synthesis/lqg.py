@@ -6,7 +6,7 @@ beta, beta') / (pi, 10 pi, pi, 10 pi), u = Delta p_des / p_bar, y = (alpha, beta
 Q = diag(20, 0.5, 100, 0.5), R = 10, V = diag(1, 1e4, 1, 1e4) (process noise, G = I),
 W = diag(1, 1), read as continuous-time cost weights and noise intensities.
 
-Designs (registry :data:`DESIGNS`, entry point :func:`design`):
+Designs (registry :data:`LQG_DESIGNS`, entry point :func:`design`):
 
 ``lqg-paper-continuous``
     ``control.lqr`` / ``control.lqe`` on the continuous model: the design the paper's
@@ -55,21 +55,15 @@ import control
 import numpy as np
 import scipy.linalg
 
+from runtime import paper
 from runtime.control.lqg import LqgParams, StateSpaceControllerParams, lqg_as_state_space
 from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
 from synthesis.config import weight_matrix
-from synthesis.linearize import P_BAR, linearize, paper_model
+from synthesis.linearize import linearize, paper_model
 
-PRESSURE_LOOP_RATE = 200.0  # Hz, inner loop (paper Sec. IV-A); the outer rate must divide it
-PAPER_Q = np.diag([20.0, 0.5, 100.0, 0.5])  # Sec. V-B
-PAPER_R = np.array([[10.0]])  # Sec. V-B
-PAPER_V = np.diag([1.0, 1e4, 1.0, 1e4])  # Sec. V-B, process noise, G = I
-PAPER_W = np.diag([1.0, 1.0])  # Sec. V-B, measurement noise on (alpha, beta)
-PAPER_TAU_P = 0.02  # s, Sec. V
-PAPER_DELAY = 0.006  # s, eq. (4)
 MODELS = ("paper", "ours")
-Y_SCALE_ANGLES = np.array([np.pi, np.pi])  # rad per normalised unit (Sec. III-C)
+Y_SCALE_ANGLES = np.array(paper.Y_SCALE_ANGLES)  # rad per normalised unit (Sec. III-C)
 
 
 @dataclass(frozen=True)
@@ -132,7 +126,7 @@ def check_rate(rate: Any) -> float:
     """
     fix = "use 200 / k Hz for an integer k, e.g. 50, 40 or 100"
     r = _finite("rate", rate, lo=0.0, open_lo=True, fix=fix)
-    ticks = PRESSURE_LOOP_RATE / r
+    ticks = paper.INNER_RATE_HZ / r
     if abs(ticks - round(ticks)) > 1e-9 * ticks:
         raise ConfigError(
             "rate", f"{r:g} Hz is not 200 Hz / integer (200 / {r:g} = {ticks:.4g}); {fix}"
@@ -142,8 +136,8 @@ def check_rate(rate: Any) -> float:
 
 def _weights(Q: Any, R: Any, V: Any, W: Any) -> tuple[np.ndarray, ...]:
     """Validated 4-state weights: Q, V PSD (4x4), R PD (1x1), W PD (2x2); None -> paper."""
-    pick = (PAPER_Q if Q is None else Q, PAPER_R if R is None else R)
-    noise = (PAPER_V if V is None else V, PAPER_W if W is None else W)
+    pick = (paper.Q if Q is None else Q, paper.R if R is None else R)
+    noise = (paper.V if V is None else V, paper.W if W is None else W)
     return (
         weight_matrix("Q", pick[0], 4, definite=False),
         weight_matrix("R", pick[1], 1, definite=True),
@@ -317,7 +311,7 @@ def _discrete_lqg(
         L=current_estimator_gain(sys_d, v_d, w / dt),
         u_max=u_max,
         y_scale=y_scale,
-        u_scale=np.array([P_BAR]),
+        u_scale=np.array([paper.U_SCALE_PA]),
         dt=dt,
     )
     return law, sys_d
@@ -419,7 +413,7 @@ def lqg_paper_tustin(
         D=np.asarray(ctrl_d.D),
         u_max=limit,
         y_scale=Y_SCALE_ANGLES,
-        u_scale=np.array([P_BAR]),
+        u_scale=np.array([paper.U_SCALE_PA]),
         dt=dt,
     )
     sys_d = control.c2d(cont.plant, dt, "zoh")
@@ -446,8 +440,8 @@ def lqg_aware(
     *,
     model: str = "paper",
     rate: float = 50.0,
-    tau_p: float = PAPER_TAU_P,
-    delay: float = PAPER_DELAY,
+    tau_p: float = paper.TAU_P,
+    delay: float = paper.TRANSPORT_DELAY,
     computation_delay: bool = False,
     q_p: float = 0.1,
     v_p: float = 1.0,
@@ -484,7 +478,7 @@ def lqg_aware(
     q_aug = scipy.linalg.block_diag(q, extra[0], *pade)
     v_aug = scipy.linalg.block_diag(v, extra[1], *pade)
     w_aug = scipy.linalg.block_diag(w, extra[2])
-    y_scale = np.append(Y_SCALE_ANGLES, P_BAR)
+    y_scale = np.append(Y_SCALE_ANGLES, paper.U_SCALE_PA)
     law, sys_d = _discrete_lqg(
         plant, q_aug, r, v_aug, w_aug, dt=dt, computation_delay=delayed, u_max=limit,
         y_scale=y_scale,
@@ -499,7 +493,7 @@ def _flag(key: str, value: Any) -> bool:
     return value
 
 
-DESIGNS: dict[str, Callable[..., DesignResult]] = {
+LQG_DESIGNS: dict[str, Callable[..., DesignResult]] = {
     "lqg-paper-continuous": lqg_paper_continuous,
     "lqg-paper": lqg_paper,
     "lqg-paper-tustin": lqg_paper_tustin,
@@ -508,15 +502,17 @@ DESIGNS: dict[str, Callable[..., DesignResult]] = {
 
 
 def design(name: str, **options: Any) -> DesignResult:
-    """Run the design ``name`` from :data:`DESIGNS` with keyword ``options``.
+    """Run the design ``name`` from :data:`LQG_DESIGNS` with keyword ``options``.
 
     Raises:
         ConfigError: unknown design or option (key ``controller`` or the option name), or
             any invalid option value; raised before any Riccati solve.
     """
-    if name not in DESIGNS:
-        raise ConfigError("controller", f"unknown design {name!r}; choose one of {list(DESIGNS)}")
-    func = DESIGNS[name]
+    if name not in LQG_DESIGNS:
+        raise ConfigError(
+            "controller", f"unknown design {name!r}; choose one of {list(LQG_DESIGNS)}"
+        )
+    func = LQG_DESIGNS[name]
     allowed = list(inspect.signature(func).parameters)
     for key in options:
         if key not in allowed:

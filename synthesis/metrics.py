@@ -13,11 +13,11 @@ from dataclasses import dataclass
 import jax.numpy as jnp
 
 from runtime.physics.plant import ALPHA, BETA, M_SRC, P_A, P_B
+from runtime.units import BAR
 
 FALL_ANGLE = jnp.pi / 2  # rad
 RECOVERED_ANGLE = jnp.radians(3.0)  # rad: recovered once |beta| stays below this
 RECOVERY_WINDOW = 2.5  # s after a disturbance in which recovery is sought
-BAR = 1e5
 # metrics defined only for a run that stayed up (NaN for one that fell): a mean of these
 # over runs is a mean over the balanced runs only
 WHEN_BALANCED = ("alpha_p2p_deg", "beta_rms_deg", "beta_peak_deg", "recovery_s")

@@ -37,17 +37,18 @@ from runtime.control.mpc import (
     hessian_scale,
     validate_mpc_params,
 )
+from runtime.control.pressure import MAPPINGS
 from runtime.errors import ConfigError
+from runtime.paper import U_SCALE_PA
 from synthesis.config import weight_matrix
 from synthesis.jaxsetup import require_float64
-from synthesis.linearize import P_BAR, STATE_SCALE
+from synthesis.linearize import STATE_SCALE
 
 DT = 0.02  # s, outer loop period (50 Hz, paper Sec. V-B)
 TAU_P = 0.02  # s, time constant of the desired pressure dynamics (paper eq. (9), Sec. V)
 DEFAULT_HORIZON = 25  # steps, 0.5 s at 50 Hz
 DEFAULT_SLACK_LINEAR = 1e4  # cost per unit of alpha / pi beyond the bound
 DEFAULT_SLACK_QUADRATIC = 1e4  # cost per squared unit of alpha / pi beyond the bound
-MAPPINGS = ("eq15", "bias")
 
 # ------------------------------------------------------------------------------ models
 
@@ -108,7 +109,7 @@ def mpc_model(a, b, *, dt: float = DT, pressure_loop: bool = False, tau_p: float
 
 
 def input_bounds(
-    mapping: str, *, p0: float, p_src: float, p_m: float | None = None, p_bar: float = P_BAR
+    mapping: str, *, p0: float, p_src: float, p_m: float | None = None, p_bar: float = U_SCALE_PA
 ) -> tuple[float, float]:
     """Reachable range of u = Delta p / p_bar given how u maps to the two set points.
 

@@ -16,8 +16,11 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from runtime import paper
+from runtime.control.pressure import MAPPINGS
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
+from runtime.units import BAR
 from synthesis.config import (
     check_number,
     get_choice,
@@ -30,9 +33,8 @@ from synthesis.config import (
     show,
 )
 
-DESIGNS = ("lqg-paper", "lqg-aware", "mpc")
+CANDIDATE_DESIGNS = ("lqg-paper", "lqg-aware", "mpc")  # a study candidate's `design`
 EMITTABLE = ("lqg-paper", "lqg-aware")  # artifact kinds the runtime loads
-MAPPINGS = {"eq15": 0.0, "bias": 1.0}
 METRICS = (
     "balanced_rate",
     "fell_time_s",
@@ -49,10 +51,10 @@ METRICS = (
 # candidate settings a sweep may vary: axis (its file unit in its name) -> (Candidate
 # attribute, factor to SI, SI range: the range the candidate key itself admits)
 SWEEPABLE = {
-    "jitter_bar": ("jitter_amp", 1e5, 0.0, 0.5e5),
+    "jitter_bar": ("jitter_amp", BAR, 0.0, 0.5 * BAR),
     "jitter_flips": ("jitter_flips", 1.0, 0.0, 200.0),  # sign flips per second
     "c_bypass_lsbar": ("c_bypass", 1e-8, 0.0, 2e-8),
-    "p_bias_bar": ("p_bias_offset", 1e5, 0.0, None),  # gauge; up to P_BIAS_MAX absolute
+    "p_bias_bar": ("p_bias_offset", BAR, 0.0, None),  # gauge; up to P_BIAS_MAX absolute
     "q_scale": ("q_scale", 1.0, 1e-3, 1e3),
     "r_scale": ("r_scale", 1.0, 1e-3, 1e3),
     "tau_p_ms": ("tau_p", 1e-3, 1e-3, 0.2),
@@ -80,8 +82,8 @@ class Candidate:
     bypass: bool = False
     c_bypass: float = 3e-9
     mapping: str = "eq15"
-    p_bias_offset: float = 1e5
-    tau_p: float = 0.02
+    p_bias_offset: float = BAR
+    tau_p: float = paper.TAU_P
     q_scale: float = 1.0
     r_scale: float = 1.0
     q_log: tuple[float, ...] | None = None
@@ -165,15 +167,15 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     if not isinstance(name, str) or not name:
         raise ConfigError(f"{key}.name", "missing or empty")
     design = entry.get("design")
-    if not isinstance(design, str) or design not in DESIGNS:
-        raise ConfigError(f"{key}.design", f"{show(design)} is not one of {DESIGNS}")
+    if not isinstance(design, str) or design not in CANDIDATE_DESIGNS:
+        raise ConfigError(f"{key}.design", f"{show(design)} is not one of {CANDIDATE_DESIGNS}")
     mapping = entry.get("mapping", "eq15")
     if not isinstance(mapping, str) or mapping not in MAPPINGS:
         raise ConfigError(f"{key}.mapping", f"{show(mapping)} is not one of {sorted(MAPPINGS)}")
     bypass = entry.get("bypass", False)
     if not isinstance(bypass, bool):
         raise ConfigError(f"{key}.bypass", f"{show(bypass)} is not true or false")
-    p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=P_BIAS_MAX, default=p0 + 1e5)
+    p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=P_BIAS_MAX, default=p0 + BAR)
     return Candidate(
         name=name,
         design=design,
@@ -183,7 +185,7 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
         c_bypass=get_quantity(entry, key, "c_bypass", "m3/(s*Pa)", lo=0.0, hi=2e-8, default=3e-9),
         mapping=mapping,
         p_bias_offset=p_bias - p0,
-        tau_p=get_quantity(entry, key, "tau_p", "s", lo=1e-3, hi=0.2, default=0.02),
+        tau_p=get_quantity(entry, key, "tau_p", "s", lo=1e-3, hi=0.2, default=paper.TAU_P),
         q_scale=get_number(entry, key, "q_scale", lo=1e-3, hi=1e3, default=1.0),
         r_scale=get_number(entry, key, "r_scale", lo=1e-3, hi=1e3, default=1.0),
     )

@@ -31,7 +31,7 @@ PACKAGES = ("runtime", "synthesis", "studies")
 STDLIB = frozenset(sys.stdlib_module_names)
 # What the physics needs besides numpy: errors, units, the array-namespace helpers, and
 # the TOML reader of params.py.
-BASE = ("runtime.errors", "runtime.units", "runtime.xputil", "runtime.fileio")
+BASE = ("runtime.errors", "runtime.units", "runtime.xputil", "runtime.fileio", "runtime.paper")
 SOLVERS = ("osqp", "daqp")
 FORBIDDEN = ("jax", "control", "cvxpy", "casadi", "synthesis")  # for the dynamic check
 

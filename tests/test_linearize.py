@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from runtime.paper import U_SCALE_PA
 from runtime.physics.params import reference_params
 from runtime.physics.plant import ALPHA, BETA, StepConfig
-from synthesis.linearize import P_BAR, STATE_SCALE, compare_with_paper, linearize
+from synthesis.linearize import STATE_SCALE, compare_with_paper, linearize
 from synthesis.simulate import initial_state_jax, rollout
 
 P = reference_params()
@@ -52,7 +53,7 @@ def test_linear_model_predicts_the_small_signal_nonlinear_response():
     t = np.arange(n + 1) / 200.0
 
     def f(tt, xn):
-        return sys.A @ xn + sys.B[:, 0] * np.interp(tt, t, dp) / P_BAR
+        return sys.A @ xn + sys.B[:, 0] * np.interp(tt, t, dp) / U_SCALE_PA
 
     ref = solve_ivp(f, (0, t[-1]), np.zeros(4), t_eval=t, rtol=1e-10, atol=1e-14, max_step=1e-3)
     ref_alpha, ref_beta = ref.y[0] * STATE_SCALE[0], ref.y[2] * STATE_SCALE[2]

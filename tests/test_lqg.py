@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import scipy.linalg
 
+from runtime import paper as seed
 from runtime.control.lqg import (
     LqgParams,
     lqg_as_state_space,
@@ -105,11 +106,11 @@ def test_our_linearisation_is_close_to_eq_7():
 def test_lqr_gain_matches_scipy_riccati(paper):
     """K from scipy's DARE with Q dt, R dt; the dt scaling leaves K unchanged."""
     a, b = paper.law.A_d, paper.law.B_d
-    q, r = S.PAPER_Q * DT, S.PAPER_R * DT
+    q, r = seed.Q * DT, seed.R * DT
     x = scipy.linalg.solve_discrete_are(a, b, q, r)
     k = np.linalg.solve(r + b.T @ x @ b, b.T @ x @ a)
     np.testing.assert_allclose(paper.K, k, rtol=1e-9)
-    k_unscaled, _, _ = control.dlqr(a, b, S.PAPER_Q, S.PAPER_R)
+    k_unscaled, _, _ = control.dlqr(a, b, seed.Q, seed.R)
     np.testing.assert_allclose(paper.K, k_unscaled, rtol=1e-9)
 
 
@@ -119,8 +120,8 @@ def test_current_estimator_gain_matches_riccati_and_dlqe(name, paper, aware):
     A_d L equals the predictor gain of an independent ``control.dlqe`` call."""
     res = {"lqg-paper": paper, "lqg-aware": aware}[name]
     law = res.law
-    v = scipy.linalg.block_diag(S.PAPER_V, *([1.0, 0.0] if name == "lqg-aware" else []))
-    w = scipy.linalg.block_diag(S.PAPER_W, *([1.0] if name == "lqg-aware" else []))
+    v = scipy.linalg.block_diag(seed.V, *([1.0, 0.0] if name == "lqg-aware" else []))
+    w = scipy.linalg.block_diag(seed.W, *([1.0] if name == "lqg-aware" else []))
     p = scipy.linalg.solve_discrete_are(law.A_d.T, law.C.T, v * DT, w / DT)
     gain = p @ law.C.T @ np.linalg.inv(law.C @ p @ law.C.T + w / DT)
     np.testing.assert_allclose(law.L, gain, rtol=1e-8, atol=1e-12)

@@ -10,7 +10,6 @@ import pytest
 from runtime import scalarxp
 from runtime.control.pressure import (
     MAPPING_BIAS,
-    P_BAR,
     _lowpass_coefficients,
     default_pressure_params,
     desired_mass_flow,
@@ -20,6 +19,7 @@ from runtime.control.pressure import (
     pressure_update,
     set_points,
 )
+from runtime.paper import U_SCALE_PA
 from runtime.physics.params import reference_params
 from runtime.physics.plant import StepConfig, initial_state
 from runtime.physics.valve import dead_band_duty, iso6358_flow
@@ -83,11 +83,11 @@ def test_desired_flow_is_eq10_plus_eq14():
 def test_set_points_follow_eq15_and_the_bias_mapping():
     u = np.array([-1.0, 0.0, 0.5])
     p = set_points(PR, u, xp=np)
-    assert np.allclose(p[0], [P0, P0, P0 + 0.5 * P_BAR])  # eq. (15): max(p0, p0 + p_bar u)
-    assert np.allclose(p[1], [P0 + P_BAR, P0, P0])
+    assert np.allclose(p[0], [P0, P0, P0 + 0.5 * U_SCALE_PA])  # eq. (15): max(p0, p0 + p_bar u)
+    assert np.allclose(p[1], [P0 + U_SCALE_PA, P0, P0])
     bias = default_pressure_params(PLANT, mapping=MAPPING_BIAS, p_bias=P0 + 1e5)
     pb = set_points(bias, u, xp=np)
-    assert np.allclose(pb[0] - pb[1], P_BAR * u)
+    assert np.allclose(pb[0] - pb[1], U_SCALE_PA * u)
     big = np.array(set_points(bias, np.array([10.0]), xp=np))
     assert np.all(big >= P0) and np.all(big <= bias.p_max)
 
@@ -96,7 +96,7 @@ def test_jitter_is_binary_with_60_flips_per_second():
     """Paper Sec. V-B: binary jitter, amplitude 0.04 bar, "switching at 60 Hz" (60 flips/s)."""
     pr = default_pressure_params(PLANT, jitter_amp=0.04e5)
     j = jitter_value(pr, np.arange(200.0), xp=np)
-    assert set(np.round(j * P_BAR, 9)) == {4000.0, -4000.0}
+    assert set(np.round(j * U_SCALE_PA, 9)) == {4000.0, -4000.0}
     assert np.count_nonzero(np.diff(np.sign(j))) == 59  # flips within one second, sampled at 200 Hz
 
 

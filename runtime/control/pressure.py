@@ -16,13 +16,16 @@ import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+from runtime import paper
+from runtime.paper import U_SCALE_PA
 from runtime.physics.chamber import bladder_volumes
 from runtime.physics.params import BladderParams, GasParams, PlantParams, ValveParams
 from runtime.physics.valve import dead_band_duty, iso6358_flow
+from runtime.units import BAR
 from runtime.xputil import clip
 
-MAPPING_EQ15, MAPPING_BIAS = 0.0, 1.0
-P_BAR = 1e5  # Pa, normalisation of u (paper Sec. III-C)
+MAPPING_EQ15, MAPPING_BIAS = 0.0, 1.0  # set-point mapping codes (numbers: jax leaves)
+MAPPINGS = {"eq15": MAPPING_EQ15, "bias": MAPPING_BIAS}  # study-file names of the codes
 NO_FLOW = 1e-7  # kg/s: below this full-open flow a valve is not pulsed (no flow possible)
 
 
@@ -63,13 +66,13 @@ class PressureLoopParams:
 def default_pressure_params(plant: PlantParams, **overrides: float) -> PressureLoopParams:
     """The paper's inner loop with the controller's models taken from ``plant``."""
     values = {
-        "rate": 200.0,
-        "tau_p": 0.02,  # paper Sec. V
-        "kappa": 1.0,  # paper Sec. V
-        "filter_hz": 32.0,  # paper Sec. IV-A
+        "rate": paper.INNER_RATE_HZ,
+        "tau_p": paper.TAU_P,
+        "kappa": paper.KAPPA,
+        "filter_hz": paper.FILTER_HZ,
         "mapping": MAPPING_EQ15,
-        "p_bias": plant.gas.p0 + 1.0e5,
-        "p_max": plant.gas.p0 + 3.0e5,
+        "p_bias": plant.gas.p0 + 1.0 * BAR,
+        "p_max": plant.gas.p0 + 3.0 * BAR,
         "bypass_on": plant.bypass.enabled,
         "c_bypass": plant.bypass.C,
         "jitter_amp": 0.0,
@@ -143,7 +146,7 @@ def jitter_value(params: PressureLoopParams, tick, *, xp: Any):
     sampled at the loop rate."""
     t = tick / params.rate
     parity = xp.floor(t * params.jitter_flips + 1e-9) % 2.0
-    return params.jitter_amp / P_BAR * (1.0 - 2.0 * parity)
+    return params.jitter_amp / U_SCALE_PA * (1.0 - 2.0 * parity)
 
 
 def set_points(params: PressureLoopParams, u, *, xp: Any):
@@ -155,9 +158,9 @@ def set_points(params: PressureLoopParams, u, *, xp: Any):
     """
     p0 = params.gas.p0
     bias = params.mapping == MAPPING_BIAS
-    half = 0.5 * P_BAR * u
-    p_a = xp.where(bias, params.p_bias + half, p0 + xp.maximum(P_BAR * u, 0.0))
-    p_b = xp.where(bias, params.p_bias - half, p0 + xp.maximum(-P_BAR * u, 0.0))
+    half = 0.5 * U_SCALE_PA * u
+    p_a = xp.where(bias, params.p_bias + half, p0 + xp.maximum(U_SCALE_PA * u, 0.0))
+    p_b = xp.where(bias, params.p_bias - half, p0 + xp.maximum(-U_SCALE_PA * u, 0.0))
     return clip(p_a, p0, params.p_max, xp=xp), clip(p_b, p0, params.p_max, xp=xp)
 
 

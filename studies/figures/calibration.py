@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import brentq
 
+from runtime import paper
 from runtime.control.pressure import default_pressure_params
 from runtime.errors import ConfigError
 from runtime.units import BAR, LITRE_PER_SECOND_BAR
@@ -55,8 +56,8 @@ from synthesis.lqg import (
     with_computation_delay,
 )
 
-PAPER_T = 0.006  # s, eq. (4)
-TICK = 0.005  # s, one 200 Hz tick (computation delay unit)
+PAPER_T = paper.TRANSPORT_DELAY  # s, eq. (4)
+TICK = 1.0 / paper.INNER_RATE_HZ  # s, one 200 Hz tick (computation delay unit)
 KEYS = {
     "plants",
     "seeds",

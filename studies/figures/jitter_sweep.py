@@ -35,7 +35,7 @@ from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, s
 from synthesis.config import get_choice, get_integer, get_number, get_table
 from synthesis.evaluate import stack
 from synthesis.metrics import MetricWindows, run_metrics
-from synthesis.study import DESIGNS, Candidate
+from synthesis.study import CANDIDATE_DESIGNS, Candidate
 
 KEYS = {
     "params",
@@ -160,7 +160,7 @@ def design_law(design: str):
 def validate(settings: dict) -> dict:
     """Grid (jitter_bar [bar], jitter_flips [1/s]), seeds, run settings; SI settings out."""
     t = get_table({"figure": settings}, "figure", KEYS)
-    design = get_choice(t, "figure", "design", DESIGNS, default="lqg-aware")
+    design = get_choice(t, "figure", "design", CANDIDATE_DESIGNS, default="lqg-aware")
     amps = number_list(t, "jitter_bar", lo=0.0, hi=0.5)
     out = {
         "params": t.get("params", "reference"),

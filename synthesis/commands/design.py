@@ -7,7 +7,7 @@ import argparse
 import numpy as np
 
 from runtime.cliutil import add_json_flag, number, print_json
-from synthesis.lqg import DESIGNS, MODELS, DesignResult, design
+from synthesis.lqg import LQG_DESIGNS, MODELS, DesignResult, design
 
 
 def add_parser(sub) -> None:
@@ -16,7 +16,9 @@ def add_parser(sub) -> None:
         help="design an outer-loop controller and print its gains and poles",
         description=__doc__,
     )
-    parser.add_argument("--controller", required=True, choices=list(DESIGNS), help="design name")
+    parser.add_argument(
+        "--controller", required=True, choices=list(LQG_DESIGNS), help="design name"
+    )
     parser.add_argument(
         "--model", choices=MODELS, help="eq. (7) as printed, or ours (default paper)"
     )
