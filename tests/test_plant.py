@@ -11,6 +11,7 @@ from scipy.integrate import solve_ivp
 
 from runtime.control.pressure import default_pressure_params, desired_mass_flow
 from runtime.physics.chamber import bladder_volumes, pressure_rate
+from runtime.physics.mechanics import end_stop_acceleration, lugre
 from runtime.physics.params import reference_params
 from runtime.physics.plant import (
     ALPHA,
@@ -234,3 +235,80 @@ def test_eq10_inverts_eq1_for_any_kappa(kappa_plant, kappa_ctrl, p, p_des, volum
     want = kappa_plant / kappa_ctrl * (p_des - p) / pr.tau_p
     scale = abs(p_des - p) / pr.tau_p + 2.0 * kappa_plant * p * abs(volume_rate) / volume
     assert abs(got - want) <= 2 * 16 * 2.0**-53 * scale
+
+
+# ------------------------------------------------------------- end stops and LuGre friction
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_end_stop_contact_is_the_damped_oscillator_of_its_parameters(side):
+    """Against a stop the penetration x = |alpha| - alpha_stop obeys x'' = -w^2 x - 2 zeta w x'
+    (natural frequency stop_omega, damping ratio stop_zeta): integrated here alone (own RK4,
+    dt = T_contact / 1000) it follows x = v/w_d e^(-zeta w t) sin(w_d t) to 1e-8 of its
+    amplitude (RK4 error ~ (w dt)^4 ~ 1e-10), on both stops."""
+    arm = P.arm
+    w, zeta = arm.stop_omega, arm.stop_zeta
+    w_d = w * np.sqrt(1.0 - zeta**2)
+    v = 2.0  # rad/s into the stop
+
+    def exact(t):
+        e = np.exp(-zeta * w * t)
+        x = v / w_d * e * np.sin(w_d * t)
+        x_dot = v * e * (np.cos(w_d * t) - zeta * w / w_d * np.sin(w_d * t))
+        return x, x_dot
+
+    def f(y):
+        return np.array([y[1], float(end_stop_acceleration(y[0], y[1], arm, xp=np))])
+
+    dt = np.pi / w_d / 1000.0
+    t = 10 * dt  # start inside the contact, off the kink at x = 0
+    x0, xd0 = exact(t)
+    y = side * np.array([arm.alpha_stop + x0, xd0])
+    worst = 0.0
+    while t < 0.95 * np.pi / w_d:
+        k1 = f(y)
+        k2 = f(y + 0.5 * dt * k1)
+        k3 = f(y + 0.5 * dt * k2)
+        k4 = f(y + dt * k3)
+        y, t = y + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), t + dt
+        x, x_dot = exact(t)
+        worst = max(worst, abs(side * y[0] - arm.alpha_stop - x), abs(side * y[1] - x_dot) / w_d)
+    assert worst <= 1e-8 * v / w_d
+    assert end_stop_acceleration(0.9 * arm.alpha_stop, 50.0, arm, xp=np) == 0.0  # free inside
+
+
+STRIBECK = [0.3, 1.0, 3.0, -1.0]  # sliding speeds in units of vs
+
+
+@pytest.mark.parametrize("speed", STRIBECK)
+def test_lugre_steady_sliding_friction_is_the_stribeck_curve(speed):
+    """LuGre (Canudas de Wit et al. 1995): at constant velocity the bristles settle and the
+    friction is sign(v) (Fc + (Fs - Fc) exp(-(v/vs)^2)), Fs at rest, Fc when sliding fast.
+    One step of the exact-relaxation rate over a long dt (1000 s: at the slowest speed here,
+    lam dt > 2000, no transient left) lands on the steady state."""
+    fr = P.friction
+    v = speed * fr.vs
+    _, rate0 = lugre(v, 0.0, fr, xp=np, dt=1e3)
+    z_ss = 0.0 + 1e3 * rate0
+    force, rate = lugre(v, z_ss, fr, xp=np, dt=1e3)
+    stribeck = np.sign(v) * (fr.Fc + (fr.Fs - fr.Fc) * np.exp(-(speed**2)))
+    assert abs(rate) <= 1e-12 * abs(v)  # at rest relative to the bristle steady state
+    assert force == pytest.approx(stribeck, rel=1e-12)
+
+
+def test_lugre_bristles_relax_exponentially_at_the_lugre_rate():
+    """dz/dt = v - sigma0 |v| / g(v) z (LuGre), so at constant v, z relaxes to its steady
+    state at the rate lam = sigma0 |v| / g(v); force = sigma0 z + sigma1 dz/dt. With dt = 0
+    the rate is lam itself; with a step dt one Euler step of the returned rate is the exact
+    exponential relaxation over dt (the plant's integrator guard, ``mechanics.lugre``)."""
+    fr = P.friction
+    v, z = 0.5 * fr.vs, -1e-4
+    g = fr.Fc + (fr.Fs - fr.Fc) * np.exp(-0.25)
+    lam, z_ss = fr.sigma0 * v / g, g / fr.sigma0
+    force, rate = lugre(v, z, fr, xp=np, dt=0.0)
+    assert rate == pytest.approx(v - lam * z, rel=1e-12)
+    assert force == pytest.approx(fr.sigma0 * z + fr.sigma1 * rate, rel=1e-12)
+    for dt in (1e-5, 2.5e-4, 1e-2):
+        _, rate_dt = lugre(v, z, fr, xp=np, dt=dt)
+        exact = z_ss + (z - z_ss) * np.exp(-lam * dt)
+        assert z + dt * rate_dt == pytest.approx(exact, rel=1e-12)

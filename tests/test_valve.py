@@ -1,5 +1,7 @@
 """ISO 6358 flow and the PWM valve models (paper eq. (2), (3), Fig. 4)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -105,3 +107,49 @@ def test_resolved_fraction_is_continuous_in_duty_outside_the_dead_band():
     )
     step = dcs[1] - dcs[0]
     assert np.max(np.abs(np.diff(fr, axis=0))) <= 20 * step * 1.0001  # Lipschitz: no jumps
+
+
+def test_flow_scales_with_the_iso6358_temperature_factor():
+    """ISO 6358: mdot = C rho0 p_up sqrt(T0 / T_up) phi(r); the reference plant has T = T0, so
+    the factor is checked with a warmer supply (330 K) in both regimes."""
+    warm = dataclasses.replace(GAS, T=330.0)
+    factor = np.sqrt(GAS.T0 / 330.0)
+    for p_down in (0.5e5, 2.5e5):  # choked, subsonic
+        got = iso6358_flow(3e5, p_down, V.C, V.b, V.r_lam, warm, xp=np)
+        assert got == pytest.approx(factor * flow(3e5, p_down), rel=1e-14)
+
+
+def test_dead_band_line_of_the_reference_valve():
+    """PLANT.md sec. 2 (assumed): dc < a0 + a1 |mdot_f0| with a0 = 0.04, a1 = 15 s/kg (the
+    straight line of paper Fig. 4): at no flow the threshold is a0, at 2 g/s it is 0.07."""
+    assert (V.a0, V.a1) == (0.04, 15.0)
+    assert dead_band_duty(0.0, V) == 0.04
+    assert dead_band_duty(-2e-3, V) == pytest.approx(0.07, rel=1e-14)
+    frac = averaged_open_fraction(
+        np.array([0.069, 0.071, 0.039, 0.041]), np.array([2e-3, 2e-3, 0.0, 0.0]), V, xp=np
+    )
+    assert frac.tolist() == [0.0, 0.071, 0.0, 0.041]
+
+
+def _mean_open_fraction(model, dc, dc_prev, mdot_f0=3e-3):
+    if model == "averaged":
+        return averaged_open_fraction(dc, mdot_f0, V, xp=np)
+    edges = np.linspace(0.0, 1.0 / V.f_pwm, 41)
+    return resolved_open_fraction(dc, dc_prev, mdot_f0, edges[:-1], edges[1:], V, xp=np).mean()
+
+
+@pytest.mark.parametrize("model", ["averaged", "resolved"])
+def test_duties_beyond_one_saturate(model):
+    """A duty above 1 is a valve held open (clipped to 1), below 0 one held shut."""
+    full = _mean_open_fraction(model, 1.0, 1.0)
+    assert _mean_open_fraction(model, 1.7, 1.7) == pytest.approx(full, abs=1e-15)
+    assert _mean_open_fraction(model, 1.0, 1.7) == pytest.approx(full, abs=1e-15)
+    assert _mean_open_fraction(model, -0.5, -0.5) == 0.0
+
+
+def test_flow_at_zero_pressures_is_zero_with_a_finite_gradient():
+    """The guard of the pressure ratio: with no pressure on either side nothing flows, without
+    a 0/0 (numpy would warn, which this suite turns into an error) and with a finite slope."""
+    assert flow(0.0, 0.0) == 0.0
+    grad = jax.grad(lambda p: iso6358_flow(p, 0.0, V.C, V.b, V.r_lam, GAS, xp=jnp))(0.0)
+    assert np.isfinite(float(grad))
