@@ -139,7 +139,7 @@ def test_deploy_over_udp_balances_logs_and_shuts_down_cleanly(
         summary = json.loads(out)
         if summary["end_reason"] != "sensor_timeout":
             break
-        print(f"the link lost frames, repeating: {summary['end_detail']}")
+        print(f"the link lost frames, repeating: {summary['end_detail']}", file=sys.__stderr__)
     assert code == 0 and summary["end_reason"] == "completed" and summary["completed"]
     assert summary["balanced"] and summary["ticks"] == 400 == summary["ticks_planned"]
     assert f"deploy: bridge 127.0.0.1:{host} -> 127.0.0.1:{device}" in err  # item 18
@@ -176,11 +176,11 @@ def test_losing_the_device_exits_4_with_metrics_of_the_samples_that_arrived(
     log = tmp_path / "lost.mcap"
     for _ in range(ATTEMPTS):  # a loaded machine may lose frames before the kill: repeat
         emu, device, host = start_emulator(key_path, duration=30.0, extra=FAST)
-        killer = threading.Timer(2.5, emu.kill)
+        killer = threading.Timer(4.0, emu.kill)  # the emulator starts in 1-2 s, deploy arms
         killer.start()
         try:
             code = deploy_main(
-                udp_args(controller_dir, key_path, device, host, "--duration", "6", "--log",
+                udp_args(controller_dir, key_path, device, host, "--duration", "8", "--log",
                          str(log))
             )  # fmt: skip
         finally:
@@ -188,16 +188,20 @@ def test_losing_the_device_exits_4_with_metrics_of_the_samples_that_arrived(
             emu.kill()
             emu.communicate(timeout=30)
         out, err = capsys.readouterr()
+        assert out, err
         summary = json.loads(out)
-        if summary["shutdown"].get("device_lost"):
+        if summary["shutdown"].get("device_lost") and summary["ticks"] > 100:
             break
-        print(f"the link lost frames before the kill, repeating: {summary['end_detail']}")
+        print(
+            f"the link lost frames before the kill, repeating: {summary['end_detail']}",
+            file=sys.__stderr__,
+        )
     assert code == 4
     safe = [line for line in err.splitlines() if line.startswith("deploy: safe stop")]
     assert len(safe) == 1 and "sensor_timeout" in safe[0] and "device lost" in safe[0]
     assert summary["end_reason"] == "sensor_timeout" and not summary["completed"]
     assert summary["balanced"] is False and summary["trips"] == ["sensor_timeout"]
-    assert 100 < summary["ticks"] < summary["ticks_planned"] == 1200
+    assert 100 < summary["ticks"] < summary["ticks_planned"] == 1600
     assert summary["fresh_samples"] <= summary["ticks"] - 5  # the five missing periods
     assert summary["alpha_p2p_deg"] > 0.0  # from arrived samples, not stale repeats
     assert summary["shutdown"]["device_lost"] and summary["shutdown"]["duration_ms"] < 200
@@ -231,7 +235,10 @@ def test_a_device_fault_without_latched_trips_and_exits_4(
         summary = json.loads(out)
         if summary["end_reason"] != "sensor_timeout":
             break
-        print(f"the link lost frames before the fault, repeating: {summary['end_detail']}")
+        print(
+            f"the link lost frames before the fault, repeating: {summary['end_detail']}",
+            file=sys.__stderr__,
+        )
     assert code == 4 and summary["end_reason"] == reason, summary["end_detail"]
     assert f"deploy: safe stop: {reason}" in err
     if reason == "device_not_following":  # it did follow until the fault (its bit seen)
