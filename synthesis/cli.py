@@ -14,7 +14,16 @@ from synthesis.jaxsetup import enable_float64
 
 # Each module defines ``add_parser(subparsers)``, which registers a sub-command whose
 # ``func(args) -> int`` does the work.
-COMMAND_MODULES = ("simulate", "linearize", "identify", "design", "emit", "run", "bench")
+COMMAND_MODULES = (
+    "simulate",
+    "linearize",
+    "identify",
+    "design",
+    "emit",
+    "run",
+    "bench",
+    "calibrate",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -5,6 +5,8 @@ finite physical bounds (a sonic conductance up to 100 l/(s*bar), a source up to 
 absolute, ...), so a value that overflows in SI or no plant could have is refused.
 Files give each value as ``key = { value = 3.0, unit = "bar_g", source = "paper Sec. V" }``;
 the loader converts to SI, checks the interval and keeps the source text as provenance.
+An entry may add ``ci95 = [lo, hi]`` (its 95 % interval, in the entry's unit, lo <= value
+<= hi): kept in SI in the provenance under ``"<group>.<key>.ci95"`` (:func:`ci95_of`).
 Across fields: the laminar band above every critical ratio, stiction >= Coulomb friction,
 the source above ambient. :func:`params_from_si` applies the same checks to flat SI values
 (an artifact's ``meta.plant``).
@@ -147,7 +149,9 @@ _GROUPS: dict[str, type] = {
 
 @dataclass(frozen=True)
 class PlantParams:
-    """The whole plant. ``provenance`` maps ``"group.key"`` to where the value came from."""
+    """The whole plant. ``provenance`` maps ``"group.key"`` to where the value came from,
+    and ``"group.key.ci95"`` to its 95 % interval where the file gave one (``"lo hi"`` in SI,
+    read by :func:`ci95_of`)."""
 
     gas: GasParams
     valve: ValveParams
@@ -246,14 +250,41 @@ def _short(value: Any, limit: int = 60) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def _parse_entry(key: str, entry: Any, meta: dict[str, Any]) -> tuple[float, str]:
+def _parse_ci95(key: str, entry: dict, unit: str, si_unit: str, si: float) -> tuple[float, float]:
+    """The entry's ``ci95 = [lo, hi]`` (entry's unit) in SI, finite, with lo <= value <= hi."""
+    ci = entry["ci95"]
+    if not isinstance(ci, list) or len(ci) != 2:
+        raise ConfigError(f"{key}.ci95", f"expected [lo, hi] in {unit}, got {_short(ci)}")
+    lo, hi = (to_si(f"{key}.ci95", _finite_float(f"{key}.ci95", v), unit, si_unit) for v in ci)
+    if not lo <= si <= hi:
+        raise ConfigError(
+            f"{key}.ci95", f"{_short(ci)} {unit} must satisfy lo <= value <= hi (value in it)"
+        )
+    return lo, hi
+
+
+def ci95_of(plant: PlantParams) -> dict[str, tuple[float, float]]:
+    """``{"group.key": (lo, hi)}`` [SI]: the 95 % intervals the plant file gave."""
+    suffix = ".ci95"
+    return {
+        key[: -len(suffix)]: tuple(float(v) for v in text.split())
+        for key, text in plant.provenance
+        if key.endswith(suffix)
+    }
+
+
+def _parse_entry(
+    key: str, entry: Any, meta: dict[str, Any]
+) -> tuple[float, str, tuple[float, float] | None]:
     if not isinstance(entry, dict):
         raise ConfigError(
             key, f'expected {{ value = ..., unit = "{meta["unit"]}" }}, got {_short(entry)}'
         )
-    unknown = set(entry) - {"value", "unit", "source"}
+    unknown = set(entry) - {"value", "unit", "source", "ci95"}
     if unknown:
-        raise ConfigError(key, f"unknown field(s) {sorted(unknown)}; allowed: value, unit, source")
+        raise ConfigError(
+            key, f"unknown field(s) {sorted(unknown)}; allowed: value, unit, source, ci95"
+        )
     for required in ("value", "unit"):
         if required not in entry:
             raise ConfigError(key, f"missing '{required}'")
@@ -267,7 +298,8 @@ def _parse_entry(key: str, entry: Any, meta: dict[str, Any]) -> tuple[float, str
         raise ConfigError(key, f"source must be a string, got {_short(source)}")
     si = to_si(key, value, unit, meta["unit"])
     _check_range(key, si, meta)
-    return si, source
+    ci = _parse_ci95(key, entry, unit, meta["unit"], si) if "ci95" in entry else None
+    return si, source, ci
 
 
 def params_from_mapping(data: dict[str, Any]) -> PlantParams:
@@ -298,8 +330,10 @@ def params_from_mapping(data: dict[str, Any]) -> PlantParams:
             key = f"{gname}.{f.name}"
             if f.name not in table:
                 raise ConfigError(key, f"missing key (unit {f.metadata['unit']})")
-            values[f.name], source = _parse_entry(key, table[f.name], f.metadata)
+            values[f.name], source, ci = _parse_entry(key, table[f.name], f.metadata)
             provenance.append((key, source))
+            if ci is not None:
+                provenance.append((f"{key}.ci95", f"{ci[0]!r} {ci[1]!r}"))
         groups[gname] = cls(**values)
     plant = PlantParams(**groups, provenance=tuple(provenance))
     check_consistency(plant)

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 from runtime.cliutil import EXIT_NO_CANDIDATE, add_json_flag, output_stage, print_json, seed
+from runtime.errors import ConfigError
 
 
 def add_parser(sub) -> None:
@@ -29,6 +30,13 @@ def add_parser(sub) -> None:
         "--quick", action="store_true", help="reduced study for CI (well under a minute)"
     )
     p.add_argument("--seed", type=seed, default=None, help="study seed (overrides the file)")
+    p.add_argument(
+        "--params",
+        type=Path,
+        default=None,
+        help="plant TOML or 'reference' (overrides the study's [study] params), e.g. the "
+        "plant.toml of `synthesize calibrate`",
+    )
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -38,8 +46,10 @@ def run(args) -> int:
 
     data = read_toml(args.study)
     if data.get("study", {}).get("kind", "compare") == "figure":
+        if args.params is not None:
+            raise ConfigError("--params", "applies to comparison studies; figures: [figure] params")
         return _run_figure(args, data)
-    return _run_comparison(args)
+    return _run_comparison(args, data)
 
 
 def _run_figure(args, data) -> int:
@@ -59,14 +69,19 @@ def _run_figure(args, data) -> int:
     return 0
 
 
-def _run_comparison(args) -> int:
+def _run_comparison(args, data: dict) -> int:
     import math
     import sys
 
     from synthesis.run import run_study
-    from synthesis.study import load_study
+    from synthesis.study import study_from_mapping
 
-    study = load_study(args.study, quick=args.quick)
+    if args.params is not None:  # as [study] params, but relative to the working directory
+        given = str(args.params)
+        ref = given if given == "reference" else str(args.params.resolve())
+        table = data.get("study", {})
+        data = {**data, "study": {**(table if isinstance(table, dict) else {}), "params": ref}}
+    study = study_from_mapping(data, base_dir=args.study.parent, quick=args.quick)
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
     with output_stage(args) as stage:

@@ -1,0 +1,109 @@
+"""Calibrate from data files (``calibrate``), or run the open-loop experiments on a plant
+that plays the hidden robot, write their data and calibrate from those alone
+(``simulate_and_calibrate``). Everything is written under one output directory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from runtime.physics.params import PlantParams, load_params
+from synthesis import identify as ident
+from synthesis.calibrate.arm import ArmSettings
+from synthesis.calibrate.estimate import Estimate
+from synthesis.calibrate.experiments import StepSettings, simulate_arm, simulate_steps
+from synthesis.calibrate.plantfile import calibrated_mapping, from_si, write_plant
+from synthesis.calibrate.report import write_report
+from synthesis.calibrate.sources import Settings, run_sources
+
+QUICK_ARM = ArmSettings(period=5.0, n_average=6, n_discard=1, f_min=0.2, f_max=4.0)
+QUICK_STEPS = StepSettings(hold_s=0.5)
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """results: per source kind; estimates: by dotted key; plant: the written plant file
+    loaded back; mapping: its entries (file units); plant_path: where it is."""
+
+    results: dict[str, Any]
+    estimates: dict[str, Estimate]
+    plant: PlantParams
+    mapping: dict
+    plant_path: Path
+
+
+def calibrate(
+    paths: dict[str, Path],
+    out: Path,
+    *,
+    prior_path: Path | None = None,
+    settings: Settings | None = None,
+    truth: PlantParams | None = None,
+    header: str = "",
+) -> Calibration:
+    """Run the sources (kind -> file), write ``out/plant.toml`` and ``out/report.html``
+    (with ``truth`` shown beside the values where given)."""
+    prior = load_params(prior_path)
+    results, estimates = run_sources(paths, prior, settings or Settings())
+    mapping, _ = calibrated_mapping(prior_path, estimates)
+    files = ", ".join(f"--{k} {p.name}" for k, p in paths.items())
+    text = (
+        f"Calibrated plant written by `synthesize calibrate` from {files}.\n"
+        f"Prior: {'the reference plant' if prior_path is None else prior_path.name}. "
+        "Identified entries carry ci95 = [lo, hi] (95% interval, the entry's unit)."
+    )
+    plant_path = out / "plant.toml"
+    plant = write_plant(plant_path, mapping, text + (f"\n{header}" if header else ""))
+    write_report(out, results, mapping, _truth_mapping(truth, mapping) if truth else None)
+    return Calibration(results, estimates, plant, mapping, plant_path)
+
+
+def _truth_mapping(truth: PlantParams, mapping: dict) -> dict:
+    """The truth's values in the units of ``mapping``."""
+    import dataclasses
+
+    si = truth.as_dict()
+    units = {
+        f"{g.name}.{f.name}": f.metadata["unit"]
+        for g in dataclasses.fields(truth)
+        if g.name != "provenance"
+        for f in dataclasses.fields(getattr(truth, g.name))
+    }
+    return {
+        group: {
+            key: {
+                "value": from_si(
+                    f"{group}.{key}", si[f"{group}.{key}"], e["unit"], units[f"{group}.{key}"]
+                )
+            }
+            for key, e in table.items()
+        }
+        for group, table in mapping.items()
+    }
+
+
+def simulate_and_calibrate(
+    hidden_path: Path, out: Path, *, seed: int = 0, quick: bool = False
+) -> Calibration:
+    """The hidden plant at ``hidden_path`` runs the three open-loop experiments (sensor
+    noise from ``seed``); their data go to ``out/data/`` and are calibrated from alone,
+    with the reference plant as prior."""
+    hidden = load_params(hidden_path)
+    prior = load_params(None)
+    arm = QUICK_ARM if quick else ArmSettings()
+    steps = QUICK_STEPS if quick else StepSettings()
+    data = out / "data"
+    data.mkdir(parents=True, exist_ok=True)
+    paths = {"valve": data / "valve.csv", "arm": data / "arm.csv", "steps": data / "steps.csv"}
+    ident.write_csv(paths["valve"], ident.simulate_valve_experiment(hidden, seed=seed).columns())
+    ident.write_csv(paths["arm"], simulate_arm(hidden, arm, seed=seed + 1).columns())
+    ident.write_csv(paths["steps"], simulate_steps(hidden, prior, steps, seed=seed + 2).columns())
+    return calibrate(
+        paths,
+        out,
+        settings=Settings(arm=arm),
+        truth=hidden,
+        header=f"Data simulated on the hidden plant {hidden_path.name} (seed {seed}).",
+    )

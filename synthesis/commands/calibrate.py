@@ -1,0 +1,148 @@
+"""``synthesize calibrate``: the robot's identification experiments to a plant file.
+
+Give each source with its kind's flag (no kind is guessed from a name), or ``--simulate
+PLANT.toml`` to run the experiments on PLANT.toml as the hidden robot and calibrate from
+the data they write. Writes ``--out DIR``: plant.toml, report.html, one PNG per fit (and
+with --simulate, data/valve.csv, data/arm.csv, data/steps.csv).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
+from runtime.errors import ConfigError
+
+HELP = """\
+Identify the plant from its experiments and write a complete plant file.
+
+Sources (any subset, each at most once):
+  --valve FILE  static valve data (paper Fig. 4): valve.C, b (ISO 6358) and the dead
+                band line a0, a1 of eq. (3);
+  --arm FILE    arm multisine (Fig. 6): arm.k, omega0, delta, delay (T of eq. (4) minus
+                the prior capture latency) and friction.Fc, sigma0, sigma1 (Fs: prior
+                ratio Fs/Fc);
+  --steps FILE  pressure-step log (Fig. 8): bladder.V0 (kappa/V0), bypass.C (rows with
+                the bypass open), supply.p_src, sensors.pressure_sigma. Columns: t,
+                p_src, p_a, p_b [Pa abs], alpha [rad], dc_1..dc_4 (valves source->A,
+                A->ambient, source->B, B->ambient), bypass (0/1); one row per PWM period.
+Every other entry keeps the prior's value (--prior, default the reference plant), and
+its source says so. Identified entries carry ci95 = [lo, hi] (95% interval).
+
+--simulate PLANT.toml: PLANT.toml plays the hidden robot: the three experiments run on it
+with sensor noise (--seed), their data are written under --out DIR/data and calibrated
+from alone; --json adds each parameter's truth. --quick: shorter experiments (5 s
+multisine period, 6 periods averaged; 0.5 s pressure steps).
+Exit 0 done, 2 bad input (the file and the field named; nothing written)."""
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="identify a plant file from valve, arm and pressure-step data",
+        description=HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    from synthesis.calibrate import SOURCE_KINDS
+
+    for kind in SOURCE_KINDS:
+        p.add_argument(f"--{kind.name}", type=Path, default=None, metavar="FILE", help=kind.help)
+    p.add_argument("--prior", type=Path, default=None, help="prior plant TOML (reference)")
+    p.add_argument("--simulate", type=Path, default=None, metavar="PLANT.toml")
+    p.add_argument("--quick", action="store_true", help="--simulate: shorter experiments")
+    p.add_argument("--seed", type=seed, default=None, help="--simulate: noise seed (0)")
+    hertz = number(0.0, 100.0, "Hz", open_lo=True)
+    p.add_argument(
+        "--period",
+        type=number(0.0, 3600.0, "s", open_lo=True),
+        default=10.0,
+        help="--arm: multisine period [s] (%(default)s)",
+    )
+    p.add_argument(
+        "--average", type=integer(3, 1000), default=12, help="--arm: periods averaged (%(default)s)"
+    )
+    p.add_argument(
+        "--discard",
+        type=integer(0, 1000),
+        default=1,
+        help="--arm: leading periods dropped (%(default)s)",
+    )
+    p.add_argument("--fmin", type=hertz, default=0.1, help="--arm: lowest line [Hz] (%(default)s)")
+    p.add_argument("--fmax", type=hertz, default=4.0, help="--arm: highest line [Hz] (%(default)s)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help="output directory (replaced only if the workbench wrote it)",
+    )
+    add_json_flag(p)
+    p.set_defaults(func=run)
+
+
+def _summary(cal, truth, elapsed: float) -> dict:
+    """JSON: parameters (identified, SI: value, ci_low, ci_high, truth, source), the
+    entries left at the prior, the plant file."""
+    si_truth = truth.as_dict() if truth is not None else {}
+    params = {}
+    for key, e in cal.estimates.items():
+        params[key] = {
+            "value": e.value,
+            "ci_low": e.ci[0],
+            "ci_high": e.ci[1],
+            "truth": si_truth.get(key, math.nan),
+            "source": e.source,
+        }
+        if truth is None:
+            del params[key]["truth"]
+    prior_kept = [
+        f"{g}.{k}" for g, t in cal.mapping.items() for k in t if f"{g}.{k}" not in cal.estimates
+    ]
+    return {
+        "parameters": params,
+        "prior_kept": prior_kept,
+        "sources": {k: r.path.name for k, r in cal.results.items()},
+        "run_s": elapsed,
+    }
+
+
+def run(args: argparse.Namespace) -> int:
+    from runtime.physics.params import load_params
+    from synthesis.calibrate import SOURCE_KINDS, calibrate, simulate_and_calibrate
+    from synthesis.calibrate.arm import ArmSettings
+    from synthesis.calibrate.sources import Settings
+
+    paths = {k.name: getattr(args, k.name) for k in SOURCE_KINDS if getattr(args, k.name)}
+    began = time.perf_counter()
+    if args.simulate is not None:
+        if paths or args.prior is not None:
+            given = next(iter(paths), "prior")
+            raise ConfigError(f"--{given}", "--simulate writes its own data: give no sources")
+        truth = load_params(args.simulate)
+        with output_stage(args) as stage:
+            cal = simulate_and_calibrate(
+                args.simulate, stage, seed=args.seed or 0, quick=args.quick
+            )
+    else:
+        if not paths:
+            names = ", ".join(f"--{k.name}" for k in SOURCE_KINDS)
+            raise ConfigError("sources", f"none given: give one or more of {names}, or --simulate")
+        for flag in ("seed", "quick"):
+            if getattr(args, flag) not in (None, False):
+                raise ConfigError(
+                    f"--{flag}", "only applies with --simulate (fits are deterministic)"
+                )
+        truth = None
+        arm = ArmSettings(args.period, args.average, args.discard, args.fmin, args.fmax)
+        with output_stage(args) as stage:
+            cal = calibrate(paths, stage, prior_path=args.prior, settings=Settings(arm=arm))
+    summary = _summary(cal, truth, time.perf_counter() - began) | {"out": str(args.out)}
+    if args.json:
+        print_json(summary)
+    else:
+        for key, p in summary["parameters"].items():
+            print(f"{key:24s} {p['value']:.6g}  [{p['ci_low']:.6g}, {p['ci_high']:.6g}] (SI)")
+        print(f"{len(summary['prior_kept'])} entries kept at the prior -> {args.out}/plant.toml")
+    return 0
