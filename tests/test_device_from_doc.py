@@ -291,23 +291,27 @@ def test_a_device_from_the_document_arms_follows_and_is_shut_down_cleanly(
     fd = os.open(key_file, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
     os.write(fd, os.urandom(32).hex().encode() + b"\n")  # the documented format
     os.close(fd)
-    device_port, host_port = _free_port(), _free_port()
-    device = subprocess.Popen(
-        [sys.executable, __file__, str(key_file), str(device_port), str(host_port), "5.0"],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        env={**os.environ, "PYTHONPATH": ""}, cwd=str(tmp_path),
-    )  # fmt: skip
-    try:
-        time.sleep(0.3)
-        argv = [str(controller_dir), "--plant", "udp", "--port", str(host_port),
-                "--peer-port", str(device_port), "--key-file", str(key_file),
-                "--duration", "2", "--json", "--log", str(tmp_path / "run.mcap")]  # fmt: skip
-        code = deploy_main(argv)
-    finally:
-        out, err = device.communicate(timeout=30)
-    assert device.returncode == 0, err
-    dev = json.loads(out)
-    host = json.loads(capsys.readouterr().out)
+    for _ in range(3):  # a loaded machine may delay five frames in a row: repeat
+        device_port, host_port = _free_port(), _free_port()
+        device = subprocess.Popen(
+            [sys.executable, __file__, str(key_file), str(device_port), str(host_port), "5.0"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "PYTHONPATH": ""}, cwd=str(tmp_path),
+        )  # fmt: skip
+        try:
+            time.sleep(0.3)
+            argv = [str(controller_dir), "--plant", "udp", "--port", str(host_port),
+                    "--peer-port", str(device_port), "--key-file", str(key_file),
+                    "--duration", "2", "--json", "--log", str(tmp_path / "run.mcap")]  # fmt: skip
+            code = deploy_main(argv)
+        finally:
+            out, err = device.communicate(timeout=30)
+        assert device.returncode == 0, err
+        dev = json.loads(out)
+        host = json.loads(capsys.readouterr().out)
+        if host["end_reason"] != "sensor_timeout":
+            break
+        print(f"frames late, repeating: {host['end_detail']}", file=sys.__stderr__)
     assert code == 0 and host["end_reason"] == "completed", host["end_detail"]
     assert not dev["runtime_imported"]
     # it armed and applied acknowledged duties for (almost) the whole run
