@@ -33,6 +33,8 @@ Interval: Gauss-Newton covariance scaled by the residual variance (white sensor 
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,13 +123,29 @@ def _windows(data: StepData) -> np.ndarray:
     return np.array([np.arange(s, s + WINDOW) for s in starts], dtype=int).reshape(-1, WINDOW)
 
 
-def _model(prior: PlantParams, valve, data: StepData, rows: np.ndarray, fit_bypass: bool):
-    """(simulate, jacobian, n_main): theta -> simulated pressures (W, L, 2) [Pa] (jitted)
-    and its Jacobian (W*L*2, n_theta); n_main: parameters before the initial pressures.
+def _inputs(data: StepData, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """The model's inputs per window, tick and bladder (W, L, 2): inlet and outlet duty,
+    the previous tick's (the PWM tail), alpha as seen by each bladder (V_B(alpha) =
+    V_A(-alpha)), the bypass flag; the first measured pressures (W, 2) [Pa] and the mean
+    source pressure [Pa]."""
+    duty = data.duty[rows]  # (W, L, 4)
+    prev = np.concatenate([np.zeros((1, 4)), data.duty[:-1]])[rows]
+    return {
+        "d_in": duty[..., [0, 2]],
+        "d_out": duty[..., [1, 3]],
+        "prev_in": prev[..., [0, 2]],
+        "prev_out": prev[..., [1, 3]],
+        "alpha": data.alpha[rows][..., None] * np.array([1.0, -1.0]),
+        "bypass": data.bypass[rows][..., None] * np.ones(2),
+        "p_first": np.stack([data.p_a[rows[:, 0]], data.p_b[rows[:, 0]]], axis=-1),
+        "p_src": np.mean(data.p_src),
+    }
 
-    theta: V0 [l], (bypass C [l/(s bar)] if ``fit_bypass``), then (W, 2) initial
-    pressures [mbar] relative to the first measured pressure of each window.
-    """
+
+def _simulate(theta, inputs, plant: PlantParams, fit_bypass: bool):
+    """Simulated pressures (W, L, 2) [Pa] for theta: V0 [l], (bypass C [l/(s bar)] if
+    ``fit_bypass``), then (W, 2) initial pressures [mbar] relative to the first measured
+    pressure of each window. ``plant`` supplies the valve, gas, bladder and bypass b."""
     import jax
     import jax.numpy as jnp
 
@@ -135,74 +153,103 @@ def _model(prior: PlantParams, valve, data: StepData, rows: np.ndarray, fit_bypa
     from runtime.physics.integrate import rk4_step
     from runtime.physics.valve import iso6358_flow, resolved_open_fraction
 
-    gas, bl = prior.gas, prior.bladder
-    period = 1.0 / valve.f_pwm
-    h = period / SUBSTEPS
-    p_src = float(np.mean(data.p_src))
-    duty = data.duty[rows]  # (W, L, 4)
-    prev = np.concatenate([np.zeros((1, 4)), data.duty[:-1]])[rows]
-    # per bladder: inlet, outlet duty (W, L, 2 bladders)
-    d_in, d_out = duty[..., [0, 2]], duty[..., [1, 3]]
-    p_in, p_out = prev[..., [0, 2]], prev[..., [1, 3]]
-    alpha = data.alpha[rows][..., None] * np.array([1.0, -1.0])  # V_B(alpha) = V_A(-alpha)
-    open_bp = data.bypass[rows][..., None] * np.ones(2)
-    p_first = np.stack([data.p_a[rows[:, 0]], data.p_b[rows[:, 0]]], axis=-1)
+    gas, bl, valve = plant.gas, plant.bladder, plant.valve
+    h = 1.0 / (valve.f_pwm * SUBSTEPS)
     n_main = 2 if fit_bypass else 1
+    v0 = theta[0] * 1e-3
+    c_bp = theta[1] * LITRE_PER_SECOND_BAR if fit_bypass else plant.bypass.C
+    p_src = inputs["p_src"]
+    p0 = inputs["p_first"] + 100.0 * theta[n_main:].reshape(-1, 2)
+    alpha = inputs["alpha"]
+    volume = jnp.maximum(v0 + bl.V1 * alpha + bl.V2 * alpha**2, bl.V_min)
 
-    def simulate(theta):
-        v0 = theta[0] * 1e-3
-        c_bp = theta[1] * LITRE_PER_SECOND_BAR if fit_bypass else prior.bypass.C
-        p0 = jnp.asarray(p_first) + 100.0 * theta[n_main:].reshape(-1, 2)
-        volume = jnp.maximum(v0 + bl.V1 * alpha + bl.V2 * alpha**2, bl.V_min)
+    def flows(q, c_bypass):
+        f_in = iso6358_flow(p_src, q, valve.C, valve.b, valve.r_lam, gas, xp=jnp)
+        f_out = iso6358_flow(q, gas.p0, valve.C, valve.b, valve.r_lam, gas, xp=jnp)
+        f_bp = iso6358_flow(q, gas.p0, c_bypass, plant.bypass.b, valve.r_lam, gas, xp=jnp)
+        return f_in, f_out, f_bp
 
-        def tick(p, inputs):
-            di, do, pi, po, vol, bp = inputs
+    def tick(p, x):
+        def sub(p, k):
+            f_in, f_out, _ = flows(p, c_bp)
+            t0 = k * h
+            o_in = resolved_open_fraction(
+                x["d_in"], x["prev_in"], jnp.abs(f_in), t0, t0 + h, valve, xp=jnp
+            )
+            o_out = resolved_open_fraction(
+                x["d_out"], x["prev_out"], jnp.abs(f_out), t0, t0 + h, valve, xp=jnp
+            )
 
-            def sub(p, k):
-                f_in = iso6358_flow(p_src, p, valve.C, valve.b, valve.r_lam, gas, xp=jnp)
-                f_out = iso6358_flow(p, gas.p0, valve.C, valve.b, valve.r_lam, gas, xp=jnp)
-                t0 = k * h
-                o_in = resolved_open_fraction(di, pi, jnp.abs(f_in), t0, t0 + h, valve, xp=jnp)
-                o_out = resolved_open_fraction(do, po, jnp.abs(f_out), t0, t0 + h, valve, xp=jnp)
+            def rhs(q, _):
+                f_i, f_o, f_b = flows(q, c_bp)
+                mdot = o_in * f_i - o_out * f_o - x["bypass"] * f_b
+                return pressure_rate(q, x["volume"], 0.0, mdot, gas)
 
-                def rhs(q, _):
-                    f_i = iso6358_flow(p_src, q, valve.C, valve.b, valve.r_lam, gas, xp=jnp)
-                    f_o = iso6358_flow(q, gas.p0, valve.C, valve.b, valve.r_lam, gas, xp=jnp)
-                    f_b = iso6358_flow(q, gas.p0, c_bp, prior.bypass.b, valve.r_lam, gas, xp=jnp)
-                    mdot = o_in * f_i - o_out * f_o - bp * f_b
-                    return pressure_rate(q, vol, 0.0, mdot, gas)
+            return rk4_step(rhs, p, h), None
 
-                return rk4_step(rhs, p, h), None
+        p_next, _ = jax.lax.scan(sub, p, jnp.arange(SUBSTEPS, dtype=float))
+        return p_next, p
 
-            p_next, _ = jax.lax.scan(sub, p, jnp.arange(SUBSTEPS, dtype=float))
-            return p_next, p
+    names = ("d_in", "d_out", "prev_in", "prev_out", "bypass")
+    seq = {k: jnp.moveaxis(inputs[k], 1, 0) for k in names} | {"volume": jnp.moveaxis(volume, 1, 0)}
+    _, p = jax.lax.scan(tick, p0, seq)
+    return jnp.moveaxis(p, 0, 1)
 
-        seq = [np.moveaxis(a, 1, 0) for a in (d_in, d_out, p_in, p_out)]
-        _, p = jax.lax.scan(
-            tick, p0, (*seq, jnp.moveaxis(volume, 1, 0), np.moveaxis(open_bp, 1, 0))
-        )
-        return jnp.moveaxis(p, 0, 1)  # (W, L, 2)
 
-    def reduced(z, theta):
-        """simulate at theta + (main shift, one shift for all A, one for all B initials)."""
-        shift = jnp.concatenate([z[:n_main], jnp.tile(z[n_main:], rows.shape[0])])
-        return simulate(theta + shift)
+@functools.cache
+def _compiled():
+    """The simulation, jitted once per process (then cached per data shape)."""
+    import jax
 
-    reduced_jac = jax.jit(jax.jacfwd(reduced))
+    from synthesis.pytrees import register_pytrees
+
+    register_pytrees()
+    return jax.jit(_simulate, static_argnames=("fit_bypass",))
+
+
+# Central-difference steps of theta: V0 [l], bypass C [l/(s bar)], initial pressures
+# [mbar]. Differences, not jax forward mode: its compilation costs ~15 s on 2 cores, the
+# n_main + 2 pairs of simulations 0.05 s (float64: ~1e-9 relative accuracy).
+DIFF_STEPS = (1e-6, 1e-6, 1e-4)
+
+
+def _model(plant: PlantParams, data: StepData, rows: np.ndarray, fit_bypass: bool):
+    """(simulate, jacobian, n_main): theta -> simulated pressures (W, L, 2) [Pa] and its
+    Jacobian (W*L*2, n_theta); n_main: parameters before the initial pressures."""
+    import jax.numpy as jnp
+
+    simulate = _compiled()
+    inputs = {k: jnp.asarray(v) for k, v in _inputs(data, rows).items()}
+    plant = dataclasses.replace(plant, provenance=())  # jit metadata: one compilation
+    n_main = 2 if fit_bypass else 1
+    n_w = rows.shape[0]
+
+    def run(theta):
+        return np.asarray(simulate(jnp.asarray(theta), inputs, plant, fit_bypass))
 
     def jacobian(theta):
-        """(W*L*2, n_main + 2W): the windows are independent, so each initial pressure's
-        column is its window's block of the shared column (n_main + 2 tangents)."""
-        j = np.asarray(reduced_jac(jnp.zeros(n_main + 2), theta))  # (W, L, 2, n_main + 2)
-        n_w = rows.shape[0]
-        full = np.zeros(j.shape[:3] + (n_main + 2 * n_w,))
-        full[..., :n_main] = j[..., :n_main]
-        for w in range(n_w):
-            for i in range(2):
-                full[w, :, i, n_main + 2 * w + i] = j[w, :, i, n_main + i]
+        """The windows are independent, so every window's initial pressure of bladder A
+        (B) is perturbed at once: one difference gives all their columns (n_main + 2
+        differences, not n_main + 2W)."""
+        theta = np.asarray(theta, dtype=float)
+        full = np.zeros((n_w, rows.shape[1], 2, n_main + 2 * n_w))
+        shifts = [np.eye(theta.size)[i] * DIFF_STEPS[i] for i in range(n_main)]
+        for i in range(2):
+            shift = np.zeros(theta.size)
+            shift[n_main + i :: 2] = DIFF_STEPS[2]
+            shifts.append(shift)
+        for c, shift in enumerate(shifts):
+            step = float(np.max(shift))
+            column = (run(theta + shift) - run(theta - shift)) / (2.0 * step)
+            if c < n_main:
+                full[..., c] = column
+            else:
+                i = c - n_main
+                for w in range(n_w):
+                    full[w, :, i, n_main + 2 * w + i] = column[w, :, i]
         return full.reshape(-1, full.shape[-1])
 
-    return jax.jit(simulate), jacobian, n_main
+    return run, jacobian, n_main
 
 
 def calibrate_steps(
@@ -222,10 +269,9 @@ def calibrate_steps(
         raise ConfigError(
             f"{path}:t", f"{data.t.size} rows give {rows.shape[0]} window(s) of {WINDOW}: too short"
         )
-    values = {k: e.value for k, e in valve_estimates.items()}
-    valve = prior.replace(**values).valve
+    plant = prior.replace(**{k: e.value for k, e in valve_estimates.items()})
     fit_bypass = bool(np.any(data.bypass[rows] == 1.0))
-    simulate, jacobian, n_main = _model(prior, valve, data, rows, fit_bypass)
+    simulate, jacobian, n_main = _model(plant, data, rows, fit_bypass)
     measured = np.stack([data.p_a[rows], data.p_b[rows]], axis=-1)
     theta0 = [prior.bladder.V0 * 1e3] + (
         [prior.bypass.C / LITRE_PER_SECOND_BAR] if fit_bypass else []
