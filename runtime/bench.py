@@ -28,7 +28,7 @@ def _bench_one(path: Path, *, duration: float, seed: int) -> dict:
 
     controller = artifact.load(path)
     plant = reference_params()
-    step = StepConfig(substeps=2, history=6, pwm="averaged")
+    step = StepConfig.covering(2)
     n = int(round(duration * controller.inner_hz))
     if n < 1:
         raise ConfigError("--duration", f"{duration!r} s is shorter than one tick of {path}")

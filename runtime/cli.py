@@ -22,7 +22,7 @@ import math
 import sys
 from pathlib import Path
 
-from runtime.cliutil import add_json_flag, exit_process, print_json, run_main
+from runtime.cliutil import add_json_flag, console_main, print_json, run_main
 from runtime.errors import ConfigError
 
 PLANTS = ("sim", "udp")
@@ -122,11 +122,7 @@ def _plant(args, controller, n_ticks: int, realtime: bool):
             substeps = 2 if realtime else int(evaluation.get("substeps", 20))
         elif not 1 <= substeps <= 1000:
             raise ConfigError("--substeps", f"{substeps} is not in [1, 1000]; give 1 to 1000")
-        step = StepConfig(
-            substeps=substeps,
-            history=int(math.ceil(0.01 * 200 * substeps)) + 2,
-            pwm=evaluation.get("pwm", "averaged"),
-        )
+        step = StepConfig.covering(substeps, pwm=evaluation.get("pwm", "averaged"))
         plant = _artifact_plant(controller)
         return SimPlant(
             plant, step, noise_rows(args.seed, n_ticks), beta0=math.radians(args.beta0)
@@ -321,7 +317,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def console() -> None:
     """The ``deploy`` console script: :func:`main`, then the process exit."""
-    exit_process(main())
+    console_main(main)
 
 
 if __name__ == "__main__":

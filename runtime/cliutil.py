@@ -122,6 +122,20 @@ def _run(args: argparse.Namespace) -> int:
         return _interrupted("SIGTERM", EXIT_SIGTERM)
 
 
+def console_main(main) -> None:
+    """Run a console script's ``main() -> int`` with the interrupt handlers installed
+    from the start (parser construction and the command modules' imports included), then
+    end the process with its code (:func:`exit_process`)."""
+    with interrupts.handled():
+        try:
+            code = main()
+        except KeyboardInterrupt:
+            code = _interrupted("SIGINT", EXIT_SIGINT)
+        except interrupts.Terminated:
+            code = _interrupted("SIGTERM", EXIT_SIGTERM)
+    exit_process(code)
+
+
 def exit_process(code: int) -> None:
     """End a command-line process with ``code``. After an interrupt the interpreter's
     normal shutdown is skipped (``os._exit``, streams flushed first): with jax's compiler

@@ -19,6 +19,7 @@ class Terminated(BaseException):
 
 
 _pending: list[int] = []
+_depth = [0]  # nesting of handled(): the outermost installs and clears
 
 
 def _handler(signum, frame) -> None:
@@ -39,14 +40,21 @@ def received() -> int | None:
 
 @contextlib.contextmanager
 def handled() -> Iterator[None]:
-    """Install the handlers for the block (main thread only; elsewhere a no-op)."""
-    _pending.clear()
-    try:
-        previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    except ValueError:  # not the main thread (a test calling main() from a thread)
-        previous = {}
+    """Install the handlers for the block (main thread only; elsewhere a no-op). Nested
+    blocks share the outermost one's handlers and record."""
+    previous = {}
+    if _depth[0] == 0:
+        _pending.clear()
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                if signal.getsignal(s) is not signal.SIG_IGN:  # ignored by the parent: stays
+                    previous[s] = signal.signal(s, _handler)
+            except ValueError:  # not the main thread (a test calling main() from a thread)
+                break
+    _depth[0] += 1
     try:
         yield
     finally:
+        _depth[0] -= 1
         for s, h in previous.items():
             signal.signal(s, h)

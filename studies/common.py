@@ -6,8 +6,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from runtime.errors import ConfigError
 from runtime.physics.params import PlantParams, load_params
 from runtime.physics.plant import PWM_MODES, StepConfig
@@ -52,4 +50,4 @@ def pwm_setting(table: dict) -> str:
 
 def step_config(substeps: int, pwm: str) -> StepConfig:
     """Integration at the 200 Hz tick with a delay buffer covering 10 ms."""
-    return StepConfig(substeps=substeps, history=int(np.ceil(0.010 * 200 * substeps)) + 2, pwm=pwm)
+    return StepConfig.covering(substeps, pwm=pwm)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from runtime.cliutil import exit_process, run_main
+from runtime.cliutil import console_main, run_main
 from synthesis.jaxsetup import enable_float64
 
 # Each module defines ``add_parser(subparsers)``, which registers a sub-command whose
@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def console() -> None:
     """The ``synthesize`` console script: :func:`main`, then the process exit."""
-    exit_process(main())
+    console_main(main)
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ uncertain parameters drawn uniformly within +-(relative half-width).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import partial
 
@@ -16,6 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from runtime import paper
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import ALPHA, BETA, P_A, P_B, StepConfig, initial_state
 from synthesis.candidates import outer_controller, plant_for, pressure_loop
@@ -40,13 +40,13 @@ class RunSet:
 
 
 def step_config(study: Study) -> StepConfig:
-    s = study.substeps
-    return StepConfig(substeps=s, history=int(math.ceil(0.010 * 200 * s)) + 2, pwm=study.pwm)
+    return StepConfig.covering(study.substeps, pwm=study.pwm, delay=study.plant.arm.delay)
 
 
 def loop_config(study: Study, duration: float | None = None) -> LoopConfig:
     return LoopConfig(
-        step=step_config(study), n_outer=int(round((duration or study.duration) * 50))
+        step=step_config(study),
+        n_outer=int(round((duration or study.duration) * paper.OUTER_RATE_HZ)),
     )
 
 

@@ -11,16 +11,18 @@ giving different numbers.
 
 from __future__ import annotations
 
-import jax
-
 
 def enable_float64() -> None:
     """Switch jax to float64 (process-wide; call before creating jax arrays)."""
+    import jax  # here, not at import: the CLI installs its signal handlers before jax loads
+
     jax.config.update("jax_enable_x64", True)
 
 
 def require_float64() -> None:
     """Raise RuntimeError unless :func:`enable_float64` was called."""
+    import jax
+
     if not jax.config.jax_enable_x64:
         raise RuntimeError(
             "synthesis computes in float64: call synthesis.jaxsetup.enable_float64() "

@@ -88,8 +88,7 @@ def scenario_from_mapping(data: dict, *, base_dir: Path) -> Scenario:
     substeps = get_integer(sc, "scenario", "substeps", lo=1, hi=1000, default=StepConfig.substeps)
     seed = get_integer(sc, "scenario", "seed", lo=0, hi=2**31 - 1, default=0)
     pwm = get_choice(sc, "scenario", "pwm", PWM_MODES, "averaged")
-    history = int(math.ceil(max(params.arm.delay, 0.010) * 200.0 * substeps)) + 2
-    config = StepConfig(substeps=substeps, history=max(history, 2), pwm=pwm)
+    config = StepConfig.covering(substeps, pwm=pwm, delay=params.arm.delay)
     init = get_table(data, "initial", {"alpha", "beta", "p_a", "p_b"})
     p0, p_src, stop = params.gas.p0, params.supply.p_src, params.arm.alpha_stop
     pressures = {}

@@ -23,11 +23,13 @@ held over one PWM period (= one 200 Hz tick), which is split into ``substeps`` R
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from runtime.paper import INNER_RATE_HZ
 from runtime.physics.chamber import bladder_volumes, pressure_rate
 from runtime.physics.integrate import rk4_step
 from runtime.physics.mechanics import (
@@ -44,6 +46,7 @@ NX = 10
 P_A, P_B, ALPHA, ALPHA_RATE, BETA, BETA_RATE, Z, M_A, M_B, M_SRC = range(NX)
 STATE_NAMES = ("p_a", "p_b", "alpha", "alpha_rate", "beta", "beta_rate", "z", "m_a", "m_b", "m_src")
 PWM_MODES = ("averaged", "resolved")
+MIN_COVERED_DELAY = 0.010  # s, transport delay every StepConfig.covering buffers
 # column masks of restriction_flows: four valves, then the two bypass throttles
 _BYPASS_COLUMNS = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
 _VALVE_COLUMNS = 1.0 - _BYPASS_COLUMNS
@@ -60,10 +63,19 @@ class StepConfig:
         pwm: ``"averaged"`` (eq. (3)) or ``"resolved"`` (each pulse with switching delay).
     """
 
-    tick_rate: float = 200.0
+    tick_rate: float = INNER_RATE_HZ
     substeps: int = 20
     history: int = 64
     pwm: str = "averaged"
+
+    @classmethod
+    def covering(cls, substeps: int, *, pwm: str = "averaged", delay: float = 0.0) -> StepConfig:
+        """``substeps`` per 200 Hz tick with a Delta-p history covering ``delay`` [s], and
+        at least :data:`MIN_COVERED_DELAY` (the plant files' delays stay below it)."""
+        covered = max(delay, MIN_COVERED_DELAY)
+        return cls(
+            substeps=substeps, history=math.ceil(covered * INNER_RATE_HZ * substeps) + 2, pwm=pwm
+        )
 
     def __post_init__(self):
         if self.pwm not in PWM_MODES:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
@@ -63,9 +62,7 @@ def run(args) -> int:
     law = outer_design(candidate).law
     mpc = mpc_params(candidate, plant, law) if candidate.design == "mpc" else None
     pressure = pressure_loop(candidate, plant)
-    step = StepConfig(
-        substeps=args.substeps, history=int(math.ceil(0.01 * 200 * args.substeps)) + 2
-    )
+    step = StepConfig.covering(args.substeps)
     with output_stage(args) as stage:
         controller, replay = emit(
             stage,
