@@ -107,7 +107,8 @@ def test_simulate_meets_the_targets(simulated, capsys):
     assert p["bypass.C"] == pytest.approx(h["bypass.C"], rel=0.05)
     intervals = ci95_of(plant)
     covered = [lo <= h[k] <= hi for k, (lo, hi) in intervals.items()]
-    assert len(intervals) == 16 and sum(covered) >= 14, intervals
+    assert len(intervals) == 15 and sum(covered) >= 13, intervals
+    assert "friction.Fs" not in intervals  # derived from the prior ratio: no interval
     prov = dict(plant.provenance)
     assert prov["arm.k"].startswith("identified from arm.csv by")
     assert prov["pendulum.J2"] == "prior (reference plant): not identified by the given data"

@@ -15,7 +15,7 @@ What it does not pin down, left to the prior:
 - the capture latency: the measured T of eq. (4) is transport delay plus motion-capture
   latency, so arm.delay = T - sensors.mocap_latency (prior); the closed loop separates them;
 - friction.Fs and vs: the multisine does not excite the Stribeck term; Fs keeps the
-  prior's ratio Fs/Fc (so that Fs >= Fc holds);
+  prior's ratio Fs/Fc (so that Fs >= Fc holds), with no interval;
 - the end stops (never reached by design).
 """
 
@@ -160,9 +160,9 @@ def calibrate_arm(path: Path, prior: PlantParams, settings: ArmSettings) -> ArmC
         Estimate(
             "friction.Fs",
             ratio * fc,
-            (ratio * estimates[4].ci[0], ratio * estimates[4].ci[1]),
-            f"prior ratio Fs/Fc = {ratio:.3g} (reference plant) times friction.Fc identified "
-            f"from {path.name}: the multisine does not pin the stiction level",
+            None,
+            f"prior ratio Fs/Fc = {ratio:.3g} times friction.Fc identified from {path.name}"
+            ": not identified (the multisine does not pin the stiction level), no interval",
         )
     )
     return ArmCalibration(path, result, tuple(replicates), tuple(estimates))

@@ -26,11 +26,12 @@ LEVEL = 0.95  # two-sided coverage of every interval
 @dataclass(frozen=True)
 class Estimate:
     """An identified parameter: ``key`` the plant file's dotted name; ``value`` [SI];
-    ``ci`` (lo, hi) its 95 % interval [SI]; ``source`` the provenance text."""
+    ``ci`` (lo, hi) its 95 % interval [SI], None for a value derived from the prior (no
+    interval claimed); ``source`` the provenance text."""
 
     key: str
     value: float
-    ci: tuple[float, float]
+    ci: tuple[float, float] | None
     source: str
 
 

@@ -57,15 +57,11 @@ def calibrated_mapping(
             unit = entry["unit"]
             if dotted in estimates:
                 e = estimates[dotted]
-                lo, hi = (from_si(dotted, v, unit, si_units[dotted]) for v in e.ci)
                 value = from_si(dotted, e.value, unit, si_units[dotted])
-                lo, hi = min(lo, hi, value), max(lo, hi, value)
-                out[group][key] = {
-                    "value": value,
-                    "unit": unit,
-                    "source": e.source,
-                    "ci95": [lo, hi],
-                }
+                out[group][key] = {"value": value, "unit": unit, "source": e.source}
+                if e.ci is not None:
+                    lo, hi = (from_si(dotted, v, unit, si_units[dotted]) for v in e.ci)
+                    out[group][key]["ci95"] = [min(lo, hi, value), max(lo, hi, value)]
             else:
                 out[group][key] = {
                     "value": entry["value"],

@@ -58,7 +58,7 @@ from synthesis.calibrate.estimate import (
 
 STEP_COLUMNS = ("t", "p_src", "p_a", "p_b", "alpha", "dc_1", "dc_2", "dc_3", "dc_4", "bypass")
 WINDOW = 200  # ticks per simulated window (1 s at 200 Hz)
-SUBSTEPS = 5  # RK4 steps per tick
+SUBSTEPS = 10  # RK4 steps per tick (as the plant's pressure-step runs)
 METHOD = (
     "output-error fit of eq. (1) driven by the logged duties "
     "(Gauss-Newton 95% interval, valve C interval propagated)"

@@ -90,8 +90,8 @@ def _summary(cal, truth, elapsed: float) -> dict:
     for key, e in cal.estimates.items():
         params[key] = {
             "value": e.value,
-            "ci_low": e.ci[0],
-            "ci_high": e.ci[1],
+            "ci_low": None if e.ci is None else e.ci[0],  # None: derived, no interval
+            "ci_high": None if e.ci is None else e.ci[1],
             "truth": si_truth.get(key, math.nan),
             "source": e.source,
         }
@@ -143,6 +143,7 @@ def run(args: argparse.Namespace) -> int:
         print_json(summary)
     else:
         for key, p in summary["parameters"].items():
-            print(f"{key:24s} {p['value']:.6g}  [{p['ci_low']:.6g}, {p['ci_high']:.6g}] (SI)")
+            ci = "" if p["ci_low"] is None else f"  [{p['ci_low']:.6g}, {p['ci_high']:.6g}]"
+            print(f"{key:24s} {p['value']:.6g}{ci} (SI)")
         print(f"{len(summary['prior_kept'])} entries kept at the prior -> {args.out}/plant.toml")
     return 0
