@@ -144,6 +144,9 @@ def test_duties_beyond_one_saturate(model):
     full = _mean_open_fraction(model, 1.0, 1.0)
     assert _mean_open_fraction(model, 1.7, 1.7) == pytest.approx(full, abs=1e-15)
     assert _mean_open_fraction(model, 1.0, 1.7) == pytest.approx(full, abs=1e-15)
+    # a previous pulse held open runs into this period by at most the switching delay
+    tail = _mean_open_fraction(model, 0.0, 1.0)
+    assert _mean_open_fraction(model, 0.0, 1.7) == pytest.approx(tail, abs=1e-15)
     assert _mean_open_fraction(model, -0.5, -0.5) == 0.0
 
 
