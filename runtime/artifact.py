@@ -38,6 +38,7 @@ from runtime.physics.plant import PWM_MODES
 
 SCHEMA_VERSION = 1
 KINDS = ("lqg", "mpc")  # mpc: the MPC on the LQG estimate, LQG as its fallback
+SOLVERS = ("daqp", "osqp")  # QP solvers of an mpc artifact; without the field: osqp (older)
 LQG_FIELDS = ("A_d", "B_d", "C", "K", "L", "u_max", "y_scale", "u_scale")
 NESTED = {"gas": GasParams, "valve": ValveParams, "bladder": BladderParams}
 # admissible ranges of the scalar pressure-loop settings (SI units)
@@ -57,7 +58,7 @@ PRESSURE_RANGES = {
 # the fields of controller.json, and the arrays of controller.npz with their ranks
 TOP_KEYS = {
     "schema_version", "kind", "name", "rates", "timing", "signals", "limits", "pressure_loop",
-    "meta", "osqp",
+    "meta", "solver", "osqp",
 }  # fmt: skip
 ARRAY_RANKS = {
     "A_d": 2, "B_d": 2, "C": 2, "K": 2, "L": 2, "u_max": 1, "y_scale": 1, "u_scale": 1,
@@ -90,7 +91,12 @@ class Controller:
             outer measurement and the application of its input.
         limits: supervisor limits in SI (e.g. ``p_trip`` [Pa], ``alpha_max`` [rad]).
         meta: provenance (plant digest, study, source commit) and evaluation metrics.
-        mpc, osqp: the MPC problem and OSQP settings (kind ``"mpc"`` only).
+        mpc: the MPC problem (kind ``"mpc"`` only).
+        solver: its QP solver, ``"daqp"`` or ``"osqp"`` (kind ``"mpc"`` only; an artifact
+            without the field is ``"osqp"``). DAQP runs with the runtime's own limits
+            (``runtime.control.mpc.DaqpSettings``), so ``osqp`` is None for it and
+            ``MpcSolver(mpc, settings=osqp)`` picks the artifact's solver.
+        osqp: the OSQP settings (solver ``"osqp"`` only).
     """
 
     name: str
@@ -103,6 +109,7 @@ class Controller:
     limits: dict[str, float]
     meta: dict[str, Any]
     mpc: MpcParams | None = None
+    solver: str | None = None
     osqp: OsqpSettings | None = None
 
     @property
@@ -149,6 +156,7 @@ def save(
     meta: dict[str, Any],
     known_y: np.ndarray,
     mpc: MpcParams | None = None,
+    solver: str | None = None,
     osqp: OsqpSettings | None = None,
 ) -> Path:
     """Write ``controller.json`` and ``controller.npz`` into ``directory`` (created if
@@ -158,8 +166,26 @@ def save(
 
     The known-answer inputs are computed here from ``known_y`` (n, p) with the law itself
     and stored, so :func:`load` can check that whoever loads it reproduces them.
+
+    With ``mpc``, ``solver`` names its QP solver: ``"daqp"`` (written as ``"solver":
+    "daqp"``), or ``"osqp"`` with ``osqp`` settings (defaults if None), written as the
+    ``"osqp"`` table alone, the form older artifacts have, in which the table names the
+    solver (so every field an artifact holds is one :func:`load` requires). ``solver``
+    None means ``"osqp"`` when ``osqp`` is given, else ``"daqp"``.
+
+    Raises:
+        ArtifactError: ``solver`` unknown, given without ``mpc``, or ``osqp`` settings
+            given for DAQP.
     """
     directory = Path(directory)
+    if solver is None and mpc is not None:
+        solver = "osqp" if osqp is not None else "daqp"
+    if mpc is None and (solver is not None or osqp is not None):
+        raise ArtifactError("solver", "a solver and its settings belong to an MPC only")
+    if solver is not None and solver not in SOLVERS:
+        raise ArtifactError("solver", f"{_short(solver)} is not one of {SOLVERS}")
+    if solver == "daqp" and osqp is not None:
+        raise ArtifactError("osqp", "OSQP settings given for solver 'daqp'")
     doc = {
         "schema_version": SCHEMA_VERSION,
         "kind": "lqg" if mpc is None else "mpc",
@@ -174,7 +200,9 @@ def save(
         "pressure_loop": _pressure_to_json(pressure),
         "meta": meta,
     }
-    if mpc is not None:
+    if solver == "daqp":
+        doc["solver"] = solver
+    elif solver == "osqp":
         doc["osqp"] = (osqp or OsqpSettings()).to_dict()
     arrays = {f: np.asarray(getattr(law, f), dtype=float) for f in LQG_FIELDS}
     if mpc is not None:
@@ -437,8 +465,31 @@ def _mpc_ranges(mpc: MpcParams, u_max: float) -> None:
             raise ArtifactError(f"controller.npz:mpc_{name}", f"{getattr(mpc, name)!r} {rule}")
 
 
-def _load_mpc(doc: dict, path: Path, law: LqgParams) -> tuple[MpcParams, OsqpSettings]:
-    """The MPC problem (from ``mpc_*`` arrays, integers kept) and its OSQP settings."""
+def _solver(doc: dict, kind: str) -> str | None:
+    """The QP solver of an mpc artifact (None for lqg): ``doc["solver"]``, or ``"osqp"``
+    where the field is absent (artifacts older than DAQP); ``"osqp"`` settings go with the
+    OSQP solver and nothing else."""
+    if kind != "mpc":
+        for key in ("solver", "osqp"):
+            if key in doc:
+                raise ArtifactError(key, f"belongs to kind 'mpc' only (kind is {kind!r})")
+        return None
+    solver = _get(doc, "solver", str) if "solver" in doc else "osqp"
+    if solver not in SOLVERS:
+        raise ArtifactError("solver", f"{_short(solver)} is not one of {SOLVERS}")
+    if (solver == "osqp") != ("osqp" in doc):
+        raise ArtifactError(
+            "osqp", f"required for solver 'osqp' only (solver is {solver!r}; without a "
+            "solver field an artifact is 'osqp')",
+        )  # fmt: skip
+    return solver
+
+
+def _load_mpc(
+    doc: dict, path: Path, law: LqgParams, solver: str
+) -> tuple[MpcParams, OsqpSettings | None]:
+    """The MPC problem (from ``mpc_*`` arrays, integers kept) and its OSQP settings (None
+    for DAQP)."""
     with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
         raw = {k[4:]: np.asarray(data[k]) for k in data.files if k.startswith("mpc_")}
     horizon = raw.get("horizon")
@@ -464,7 +515,7 @@ def _load_mpc(doc: dict, path: Path, law: LqgParams) -> tuple[MpcParams, OsqpSet
     except ConfigError as exc:
         raise ArtifactError(exc.key, str(exc)) from None
     _mpc_ranges(mpc, float(np.max(law.u_max)))
-    settings = _osqp_settings(doc)
+    settings = _osqp_settings(doc) if solver == "osqp" else None
     if mpc.A_d.shape != law.A_d.shape or not np.allclose(mpc.A_d, law.A_d, rtol=1e-12, atol=0):
         raise ArtifactError("controller.npz:mpc_A_d", "the MPC model differs from the estimator's")
     return mpc, settings
@@ -497,8 +548,7 @@ def load(directory: str | Path) -> Controller:
     kind = _get(doc, "kind", str)
     if kind not in KINDS:
         raise ArtifactError("kind", f"{_short(kind)} is not one of {KINDS}")
-    if (kind == "mpc") != ("osqp" in doc):
-        raise ArtifactError("osqp", f"required for kind 'mpc' only (kind is {kind!r})")
+    solver = _solver(doc, kind)
     inner = _finite_number(doc, "rates.inner_hz", lo=1.0, hi=10_000.0)
     outer = _finite_number(doc, "rates.outer_hz", lo=1.0, hi=inner)
     ratio = inner / outer
@@ -558,7 +608,7 @@ def load(directory: str | Path) -> Controller:
         raise ArtifactError(
             "controller.npz:known_u", "the law does not reproduce its known answers"
         )
-    mpc, osqp_settings = _load_mpc(doc, npz_path, law) if kind == "mpc" else (None, None)
+    mpc, osqp_settings = _load_mpc(doc, npz_path, law, solver) if kind == "mpc" else (None, None)
     return Controller(
         name=name,
         kind=kind,
@@ -570,5 +620,6 @@ def load(directory: str | Path) -> Controller:
         limits=limits,
         meta=meta,
         mpc=mpc,
+        solver=solver,
         osqp=osqp_settings,
     )

@@ -95,19 +95,23 @@ def emit(
     options: RunOptions,
     metrics: dict,
     mpc=None,
+    solver: str | None = None,
 ) -> tuple[artifact.Controller, Replay]:
     """Write ``out`` (artifact directory) and check the two-engine replay; returns both.
 
     For an LQG law both engines do the same arithmetic and must agree within
     EQUIVALENCE_TOL. With ``mpc`` (runtime.control.mpc.MpcParams) the runtime solves the QP
-    with OSQP (eps 1e-5, time limit) and jax with its interior-point solver, so their inputs
-    differ by up to ~1e-5 of u_max; the replay's difference is reported, not gated.
+    with ``solver`` (``"daqp"``, the default, or ``"osqp"``: ``runtime.artifact.save``)
+    and jax with its interior-point solver. DAQP's input is the exact QP solution and the
+    jax one is converged to scaled residuals of 1e-8 (input within 1e-6 of u_max), so a
+    DAQP replay is gated at EQUIVALENCE_TOL like an LQG one; OSQP's input differs by up
+    to ~1e-5 of u_max (eps 1e-5), so an OSQP replay's difference is reported, not gated.
 
     ``out`` is a new directory inside the caller's stage (runtime.outdir.staged_output),
     which discards it if this raises.
 
     Raises:
-        RuntimeError: an LQG replay does not match within EQUIVALENCE_TOL.
+        RuntimeError: an LQG or DAQP replay does not match within EQUIVALENCE_TOL.
     """
     rng = np.random.default_rng(seed)
     known_y = 0.01 * rng.standard_normal((20, law.C.shape[0]))
@@ -139,12 +143,21 @@ def emit(
         meta=meta,
         known_y=known_y,
         mpc=mpc,
+        solver=solver,
     )
     controller = artifact.load(out)
     result = replay(controller, plant, step, seed=seed, options=options)
-    if mpc is None and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
+    gated = controller.mpc is None or controller.solver == "daqp"
+    if gated and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
+        fallbacks = result.summary.get("mpc_fallbacks", 0)
         raise RuntimeError(
             f"runtime replay differs from the jax evaluation: max |dbeta| = "
             f"{result.max_abs_dbeta:.3e} rad > {EQUIVALENCE_TOL:g} rad"
+            + (
+                f"; the runtime MPC fell back to the LQG on {fallbacks} ticks (solver "
+                "failure or time limit: a loaded machine can overrun it)"
+                if fallbacks
+                else ""
+            )
         )
     return controller, result

@@ -1,5 +1,8 @@
 """Pressure-limited MPC: runtime OSQP problem, cvxpy/CLARABEL reference, jax QP, benchmark.
 
+The runtime's default solver, DAQP, has its own tests in tests/test_daqp.py; here the
+runtime problem is OSQP's unless a test says otherwise.
+
 Paper anchors: the model is eq. (7) (normalisation Sec. III-C), the weights
 Q = diag(20, 0.5, 100, 0.5), R = 10 are from Sec. V-B, the 3 bar source from Sec. V, the
 set-point mapping from eq. (15), the pressure-loop time constant tau_p = 1/50 s from
@@ -256,7 +259,8 @@ def test_settings_reject_unknown_and_bad_values():
 
 @pytest.mark.parametrize("pressure_loop", [False, True], ids=["eq7", "eq7+pressure-loop"])
 def test_unconstrained_mpc_is_the_lqr(pressure_loop):
-    """No active constraint: all three faces give u = -K x with K = control.dlqr (1e-6)."""
+    """No active constraint: the runtime on DAQP (its default) and on OSQP, cvxpy and jax
+    all give u = -K x with K = control.dlqr (1e-6)."""
     a_d, b_d = M.mpc_model(PAPER_A, PAPER_B, pressure_loop=pressure_loop)
     n = a_d.shape[0]
     q = np.zeros((n, n))
@@ -266,12 +270,13 @@ def test_unconstrained_mpc_is_the_lqr(pressure_loop):
     rng = np.random.default_rng(3)
     x = rng.normal(size=(20, n)) * 1e-3
     u_lqr = -x @ k[0]
-    solver, ref, qp = MpcSolver(params), M.CvxpyMpc(params), M.jax_qp(params)
-    u_osqp = [solver.solve(xi, ui) for xi, ui in zip(x, u_lqr, strict=True)]
-    assert all(ok for _, ok, _ in u_osqp)
+    ref, qp = M.CvxpyMpc(params), M.jax_qp(params)
+    for solver in (MpcSolver(params), MpcSolver(params, settings=OsqpSettings())):
+        u_runtime = [solver.solve(xi, ui) for xi, ui in zip(x, u_lqr, strict=True)]
+        assert all(ok for _, ok, _ in u_runtime)
+        np.testing.assert_allclose([u for u, _, _ in u_runtime], u_lqr, rtol=0, atol=1e-6)
     u_cvxpy = [ref.solve(xi, ui)[0] for xi, ui in zip(x, u_lqr, strict=True)]
     u_jax = jax.vmap(lambda xi, ui: M.jax_solve(qp, xi, ui).u0)(x, u_lqr)
-    np.testing.assert_allclose([u for u, _, _ in u_osqp], u_lqr, rtol=0, atol=1e-6)
     np.testing.assert_allclose(u_cvxpy, u_lqr, rtol=0, atol=1e-6)
     np.testing.assert_allclose(np.asarray(u_jax), u_lqr, rtol=0, atol=1e-6)
 
@@ -406,7 +411,7 @@ def test_runtime_tolerances_are_accurate_on_a_closed_loop(params):
 
 
 def test_tick_never_raises(params):
-    solver = MpcSolver(params)
+    solver = MpcSolver(params, settings=OsqpSettings())
     x = np.array([0.01, 0.0, 0.005, 0.0])
     u0, ok, info = solver.solve(np.array([np.nan, 0.0, 0.0, 0.0]), 0.7)
     assert (u0, ok, info["status"]) == (0.7, False, "non-finite input")
@@ -440,13 +445,21 @@ def test_runtime_mpc_imports_no_synthesis_dependencies():
 
 
 def test_bench_json(capsys):
-    """`synthesize bench mpc --json` on a short run prints the documented keys."""
+    """`synthesize bench mpc --json` on a short run prints the documented keys, DAQP's
+    beside OSQP's and cvxpy's; DAQP's error covers the 5 re-solved states and the ticks
+    where OSQP failed (time limit: their number depends on the machine's load)."""
     code = cli.main(["bench", "mpc", "--json", "--solves", "200", "--cvxpy-solves", "5"])
     assert code == 0
     summary = json.loads(capsys.readouterr().out)
     for key in ("osqp_p50_us", "osqp_p99_us", "cvxpy_p50_us", "speedup_vs_cvxpy"):
         assert summary[key] > 0
+    for key in ("daqp_p50_us", "daqp_p99_us", "daqp_speedup_vs_cvxpy", "osqp_over_daqp_p99"):
+        assert summary[key] > 0
     assert 0 <= summary["max_input_error_rel"] <= 1e-3
+    assert 0 <= summary["daqp_max_input_error_rel"] <= 1e-6
+    assert summary["daqp_error_states"] == 5 + summary["osqp_failed_states_checked"]
+    assert isinstance(summary["daqp_failures"], int)
+    assert summary["daqp_settings"] == {"iter_limit": 1000, "time_limit": 2e-3}
     assert summary["solves"] == 200
 
 

@@ -1,4 +1,5 @@
-"""Pressure-limited MPC on the outer-loop LTI model, solved by OSQP (runtime: numpy + osqp).
+"""Pressure-limited MPC on the outer-loop LTI model, solved by DAQP or OSQP (runtime: numpy,
+daqp, osqp).
 
 The problem, in the paper's normalised units (Sec. III-C: x = (alpha, alpha', beta, beta')
 / (pi, 10 pi, pi, 10 pi) [, Delta p / p_bar], u = Delta p_des / p_bar)::
@@ -13,9 +14,12 @@ It is condensed with LQR pre-stabilisation, u_k = -K x_k + v_k. With P the DARE 
 K the LQR gain of (A_d, B_d, Q, R), the cost telescopes to x_0' P x_0 + h |v|^2 with the
 scalar h = R + B_d' P B_d: the Hessian is h I, the linear term is constant, and without an
 active constraint v = 0, i.e. the MPC is the LQR. Every constraint row is affine in
-(x_0, u_prev) through its bounds only, so the OSQP problem is set up once and each tick
-updates the bound vectors ``l``, ``u`` and warm starts from the previous solution. Rows
-are scaled to unit norm and the slack gets a unit of its own (:class:`OsqpData`).
+(x_0, u_prev) through its bounds only, so the QP is set up once and each tick updates
+the bound vectors ``l``, ``u`` and warm starts from the previous tick. Rows are scaled to
+unit norm and the slack gets a unit of its own (:class:`OsqpData`). Two solvers take the
+same QP (:class:`MpcSolver`): DAQP (:class:`DaqpMpc`, the default: a dual active-set
+method, exact, warm-started from the previous active set) and OSQP (:class:`OsqpMpc`,
+ADMM to a tolerance); an artifact names its solver (``runtime.artifact``).
 
 The condensed form was chosen by measurement over the sparse one (states, inputs and
 slacks as variables, dynamics as equality rows): on the same closed-loop states the sparse
@@ -36,6 +40,7 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, NamedTuple
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sparse
@@ -398,34 +403,245 @@ class Plan(NamedTuple):
 
 
 class MpcSolver:
-    """The runtime MPC: one OSQP problem built once; :meth:`solve` per outer tick.
+    """The runtime MPC: the condensed QP built once, :meth:`solve` per outer tick.
+
+    ``MpcSolver(params, settings=...)`` picks the solver by the type of ``settings``:
+    :class:`DaqpSettings` or None (the default) give :class:`DaqpMpc`, :class:`OsqpSettings`
+    gives :class:`OsqpMpc`. Both solve the same problem (:func:`osqp_data`), warm-started
+    from the previous tick, and share this interface; a solve that fails returns the
+    rate-limited LQR input and ok = False, so the caller falls back to its LQG.
+
+    Args:
+        params: the MPC (validated here).
+        settings: solver settings (keyword-only), see above.
+    """
+
+    settings: DaqpSettings | OsqpSettings
+
+    def __new__(cls, params: MpcParams, *, settings: DaqpSettings | OsqpSettings | None = None):
+        if cls is MpcSolver:
+            cls = OsqpMpc if isinstance(settings, OsqpSettings) else DaqpMpc
+        return super().__new__(cls)
+
+    def _setup(self, params: MpcParams) -> OsqpData:
+        """Validate ``params``, set the state both solvers share and return the QP."""
+        validate_mpc_params(params)
+        self.params = params
+        data = osqp_data(params)
+        self._xu = np.zeros(data.offset.shape[1])
+        self._k = params.K[0].copy()
+        self._rows = constraint_rows(params)
+        self._z = np.zeros(data.hessian.shape[0])
+        self._slack_unit = data.slack_unit
+        return data
+
+    def reset(self) -> None:
+        """Forget the warm start: the next solve starts cold."""
+        raise NotImplementedError
+
+    def _solve_qp(self, xu: np.ndarray) -> tuple[np.ndarray | None, str, int, bool]:
+        """Solve at xu = [x_0, u_prev] (n + 1,): (z or None on failure, status, iterations,
+        keep the warm start after a failure)."""
+        raise NotImplementedError
+
+    def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
+        """One tick: the first input of the MPC plan at state ``x0`` (n,).
+
+        ``u_prev`` (the input applied last tick) is clipped to [u_min, u_max], which keeps
+        the hard constraints feasible. Never raises on bad values or solver failure.
+
+        Returns:
+            (u0, ok, info). ``ok`` is True only when the solver reports a solution;
+            otherwise ``u0`` is the saturated LQR input -K x0 (clipped to the bounds and
+            the rate limit; ``u_prev`` held for a non-finite state, NaN for a malformed
+            call) so the caller can fall back to its LQG; the warm start is kept when only
+            OSQP's iteration or time budget ran out, else reset. ``info`` holds ``status``
+            (str), ``iterations`` (int) and ``solve_time_s`` (wall time of this call [s]).
+        """
+        start = time.perf_counter()
+        p = self.params
+        xu = self._xu
+        try:
+            u_prev = min(max(float(u_prev), p.u_min), p.u_max)
+            xu[:-1] = x0
+            xu[-1] = u_prev
+        except (TypeError, ValueError):
+            return self._fail(math.nan, "malformed input", 0, start)
+        if not math.isfinite(float(xu @ xu)):
+            return self._fail(u_prev, "non-finite input", 0, start)
+        z, status, iterations, keep = self._solve_qp(xu)
+        lqr = -float(self._k @ xu[:-1])
+        if z is None:
+            return self._fail(self._rate_limited(lqr, u_prev), status, iterations, start, keep)
+        self._z = z
+        elapsed = time.perf_counter() - start
+        return lqr + float(z[0]), True, {
+            "status": status, "iterations": iterations, "solve_time_s": elapsed,
+        }  # fmt: skip
+
+    def plan(self) -> Plan:
+        """Predicted inputs, x_1 and slacks of the last solve (telemetry).
+
+        After a failed solve: the unconstrained LQR plan (v = 0) from that state.
+        """
+        n_h = self.params.horizon
+        g, f = self._rows
+        w = g @ self._z[:n_h] + f @ self._xu
+        return Plan(u=w[:n_h], x1=w[2 * n_h :], slack=self._slack_unit * self._z[n_h:])
+
+    def _rate_limited(self, u: float, u_prev: float) -> float:
+        p = self.params
+        u = min(max(u, u_prev - p.du_max), u_prev + p.du_max)
+        return min(max(u, p.u_min), p.u_max)
+
+    def _fail(self, u0: float, status: str, iterations: int, start: float, keep=False):
+        if not keep:
+            self.reset()
+        self._z = np.zeros(self._z.size)
+        elapsed = time.perf_counter() - start
+        return u0, False, {"status": status, "iterations": iterations, "solve_time_s": elapsed}
+
+
+@dataclass(frozen=True)
+class DaqpSettings:
+    """Limits of the runtime DAQP solve (JSON-friendly); DAQP's tolerances stay its own.
+
+    DAQP is a dual active-set method: it ends on the exact solution of its final active
+    set (to rounding, measured 1e-13 against a cold solve), so no tolerance enters the
+    input, and an artifact stores no DAQP settings. The limits bound a tick: measured on
+    the 10,000 closed-loop states of ``synthesize bench mpc``, iterations p99 27, worst
+    64 warm-started (``README.md``, Controllers).
+
+    Attributes:
+        iter_limit: iteration limit (DAQP exit -4); reaching it makes the tick not ok.
+        time_limit: limit on one solve [s], checked by DAQP between iterations (exit -7);
+            reaching it makes the tick not ok (overrun).
+    """
+
+    iter_limit: int = 1000
+    time_limit: float = 2e-3
+
+    def __post_init__(self):
+        value = self.iter_limit
+        if not (isinstance(value, int) and not isinstance(value, bool) and value >= 1):
+            raise ConfigError("mpc.daqp.iter_limit", f"must be an integer >= 1, got {value!r}")
+        value = self.time_limit
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not (number and math.isfinite(value) and value > 0):
+            raise ConfigError("mpc.daqp.time_limit", f"must be a finite number > 0, got {value!r}")
+
+
+DAQP_STATUS = {
+    1: "solved",
+    2: "solved with soft slack",
+    -1: "infeasible",
+    -2: "cycling",
+    -3: "unbounded",
+    -4: "iteration limit reached",
+    -5: "nonconvex",
+    -6: "overdetermined initial active set",
+    -7: "time limit reached",
+}  # DAQP's exit flags (daqp/include/constants.h)
+
+
+class DaqpMpc(MpcSolver):
+    """The runtime MPC solved by DAQP (``daqp.Model``), warm-started from the last active set.
+
+    The variables are those of :func:`osqp_data`, z = (v, s / slack_unit); DAQP takes its
+    N ``s >= 0`` rows as simple bounds (with infinite bounds on v) and the other 4 N rows
+    as general constraints, in the order of :func:`osqp_data`. The one-sided rows get
+    -inf / +inf there (fixed at setup: DAQP drops infinite sides from the working set for
+    good). Each tick updates the bounds only; the model keeps its working set, which is
+    the warm start. ``daqp.Model`` was chosen by measurement over ``daqp.solve`` (which
+    sets the problem up on every call): p50 16.7 vs 59.9 us, p99 139 vs 4800 us, on 3,000
+    closed-loop states of the benchmark on a loaded machine. A tick whose bounds admit
+    z = 0 (the LQR plan; the optimum then, as v = 0 minimises h |v|^2 and s = 0 the slack
+    cost) returns it without calling DAQP, leaving the working set as it was: on the
+    benchmark's closed loop 87 % of the ticks, p50 7 instead of 23 us.
+
+    A returned z is accepted only when DAQP exits with 1 (solved) and z meets every row
+    within DAQP's own primal tolerance: measured on daqp 0.11, a model whose bounds were
+    updated to an infeasible set reported exit 1 with rows violated by 11. With the
+    input bounds clipped this cannot happen for a finite state; it is checked anyway.
+    """
+
+    def __init__(self, params: MpcParams, *, settings: DaqpSettings | None = None):
+        data = self._setup(params)
+        self.settings = DaqpSettings() if settings is None else settings
+        if not isinstance(self.settings, DaqpSettings):
+            raise ConfigError("mpc.daqp", f"expected DaqpSettings, got {self.settings!r}")
+        n_h = params.horizon
+        general = np.arange(4 * n_h)
+        order = np.concatenate([np.arange(4 * n_h, 5 * n_h), general])  # s >= 0 rows first
+        self._lower0 = np.concatenate([np.full(n_h, -np.inf), data.lower[order]])
+        self._upper0 = np.concatenate([np.full(n_h, np.inf), data.upper[order]])
+        self._lower0[self._lower0 <= -OSQP_INFINITY / 10] = -np.inf  # scaled "no bound"
+        self._upper0[self._upper0 >= OSQP_INFINITY / 10] = np.inf
+        self._offset = np.vstack([np.zeros((n_h, data.offset.shape[1])), data.offset[order]])
+        self._lower, self._upper = self._lower0.copy(), self._upper0.copy()
+        self._shift = np.empty_like(self._lower0)
+        self._rows_a = np.ascontiguousarray(data.constraints.toarray()[general])
+        self._w = np.empty(4 * n_h)
+        self._cold = np.zeros(self._lower0.size, dtype=np.int32)  # sense: all inactive
+        self._n_h = n_h
+        self._zero = np.zeros(2 * n_h)
+        self._model = daqp.Model()
+        flag, _ = self._model.setup(
+            data.hessian.toarray(), data.linear, self._rows_a, self._upper0, self._lower0
+        )
+        if flag < 0:  # validated params always set up; a guard, not a path
+            raise ConfigError("mpc", f"DAQP setup failed (exit {flag})")
+        self._model.settings = {
+            "iter_limit": self.settings.iter_limit,
+            "time_limit": self.settings.time_limit,
+        }
+        self._tolerance = float(self._model.settings["primal_tol"])
+
+    def reset(self) -> None:
+        """Forget the warm start: the next solve starts from an empty active set."""
+        self._model.update(sense=self._cold)
+
+    def _solve_qp(self, xu):
+        np.matmul(self._offset, xu, out=self._shift)
+        np.subtract(self._lower0, self._shift, out=self._lower)
+        np.subtract(self._upper0, self._shift, out=self._upper)
+        if self._lower.max() <= 0.0 <= self._upper.min():  # z = 0, the LQR plan, is feasible
+            return self._zero, "solved", 0, False
+        model = self._model
+        model.update(bupper=self._upper, blower=self._lower)
+        z, _, flag, info = model.solve()
+        iterations = int(info["iterations"])
+        if flag != 1:
+            return None, DAQP_STATUS.get(flag, f"exit {flag}"), iterations, False
+        w, n_s = self._w, 2 * self._n_h
+        np.matmul(self._rows_a, z, out=w)
+        low, up = self._lower[n_s:], self._upper[n_s:]
+        violation = max(
+            float(np.max(low - w)), float(np.max(w - up)), -float(np.min(z[n_s // 2 :]))
+        )
+        if not violation <= self._tolerance:  # NaN in z fails here too
+            return None, f"infeasible solution (row violated by {violation:.3g})", iterations, False
+        return z, "solved", iterations, False
+
+
+class OsqpMpc(MpcSolver):
+    """The runtime MPC solved by OSQP: one problem set up once, warm-started each tick.
 
     The problem is set up with the public ``osqp.OSQP`` interface; each tick then calls
     the extension's solver object directly (``update_data_vec``, ``solve``, ``info``,
     ``solution``), which is what ``OSQP.update`` and ``OSQP.solve`` wrap: the wrappers
     cost about 50 us per tick in Python (clipping, caching for derivatives, copying the
     info into a namespace), half the budget of a solve (``synthesize bench mpc``).
-
-    Args:
-        params: the MPC (validated here).
-        settings: OSQP settings (keyword-only); defaults of :class:`OsqpSettings`.
     """
 
     def __init__(self, params: MpcParams, *, settings: OsqpSettings | None = None):
-        validate_mpc_params(params)
+        data = self._setup(params)
         self.settings = OsqpSettings() if settings is None else settings
         _check_settings(self.settings)
-        self.params = params
-        data = osqp_data(params)
         self._offset = data.offset
         self._lower0, self._upper0 = data.lower, data.upper
         self._lower, self._upper = data.lower.copy(), data.upper.copy()
-        self._xu = np.zeros(data.offset.shape[1])
         self._shift = np.empty_like(data.lower)
-        self._k = params.K[0].copy()
-        self._rows = constraint_rows(params)
-        self._z = np.zeros(data.hessian.shape[0])
-        self._slack_unit = data.slack_unit
         self._problem = osqp.OSQP()
         self._problem.setup(
             data.hessian,
@@ -451,31 +667,7 @@ class MpcSolver:
         """Forget the warm start: the next solve starts cold (z = 0, slack-row duals only)."""
         self._native.warm_start(np.zeros(self._z.size), self._y_cold)
 
-    def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
-        """One tick: the first input of the MPC plan at state ``x0`` (n,).
-
-        ``u_prev`` (the input applied last tick) is clipped to [u_min, u_max], which keeps
-        the hard constraints feasible. Never raises on bad values or solver failure.
-
-        Returns:
-            (u0, ok, info). ``ok`` is True only when OSQP reports "solved"; otherwise ``u0``
-            is the saturated LQR input -K x0 (clipped to the bounds and the rate limit;
-            ``u_prev`` held for a non-finite state, NaN for a malformed call) so the caller
-            can fall back to its LQG; the warm start is kept when only the iteration or time
-            budget ran out, else reset. ``info`` holds ``status`` (str),
-            ``iterations`` (int) and ``solve_time_s`` (wall time of this call [s]).
-        """
-        start = time.perf_counter()
-        p = self.params
-        xu = self._xu
-        try:
-            u_prev = min(max(float(u_prev), p.u_min), p.u_max)
-            xu[:-1] = x0
-            xu[-1] = u_prev
-        except (TypeError, ValueError):
-            return self._fail(math.nan, "malformed input", 0, start)
-        if not math.isfinite(float(xu @ xu)):
-            return self._fail(u_prev, "non-finite input", 0, start)
+    def _solve_qp(self, xu):
         np.matmul(self._offset, xu, out=self._shift)
         np.subtract(self._lower0, self._shift, out=self._lower)
         np.subtract(self._upper0, self._shift, out=self._upper)
@@ -483,34 +675,6 @@ class MpcSolver:
         native.update_data_vec(None, self._lower, self._upper)
         native.solve()
         info = native.info
-        lqr = -float(self._k @ xu[:-1])
         if info.status_val != osqp.SolverStatus.OSQP_SOLVED:
-            keep = info.status_val in _OUT_OF_BUDGET
-            u0 = self._rate_limited(lqr, u_prev)
-            return self._fail(u0, info.status, info.iter, start, reset=not keep)
-        self._z = native.solution.x
-        elapsed = time.perf_counter() - start
-        info_out = {"status": info.status, "iterations": info.iter, "solve_time_s": elapsed}
-        return lqr + float(self._z[0]), True, info_out
-
-    def plan(self) -> Plan:
-        """Predicted inputs, x_1 and slacks of the last solve (telemetry).
-
-        After a failed solve: the unconstrained LQR plan (v = 0) from that state.
-        """
-        n_h = self.params.horizon
-        g, f = self._rows
-        w = g @ self._z[:n_h] + f @ self._xu
-        return Plan(u=w[:n_h], x1=w[2 * n_h :], slack=self._slack_unit * self._z[n_h:])
-
-    def _rate_limited(self, u: float, u_prev: float) -> float:
-        p = self.params
-        u = min(max(u, u_prev - p.du_max), u_prev + p.du_max)
-        return min(max(u, p.u_min), p.u_max)
-
-    def _fail(self, u0: float, status: str, iterations: int, start: float, *, reset=True):
-        if reset:
-            self.reset()
-        self._z = np.zeros(self._z.size)
-        elapsed = time.perf_counter() - start
-        return u0, False, {"status": status, "iterations": iterations, "solve_time_s": elapsed}
+            return None, info.status, info.iter, info.status_val in _OUT_OF_BUDGET
+        return native.solution.x, info.status, info.iter, False

@@ -1,26 +1,32 @@
-"""``synthesize bench mpc``: runtime OSQP MPC solve time vs a cvxpy re-solve, one run.
+"""``synthesize bench mpc``: the runtime MPC's two solvers (DAQP, OSQP) vs cvxpy, one run.
 
 The states come from a closed loop: the paper's LTI model (eq. (7), zero-order hold at
-50 Hz) driven by the runtime MPC itself, warm-started as at runtime, with process noise
+50 Hz) driven by the runtime MPC on OSQP, warm-started as at runtime, with process noise
 and random pushes on the arm and the pendulum (as the manual disturbances of paper
 Sec. V-B, Fig. 9) large enough to activate the rate and alpha constraints; a run whose
-pendulum leaves +-90 deg, or whose arm reaches its end stops, restarts from rest. Each
-solve is timed around ``MpcSolver.solve`` (Python overhead included), with the runtime's
-default settings (its 2 ms time limit included: a solve cut by it counts as a failure,
-the runtime's fallback to LQG). On an evenly spaced subset of the same states a
+pendulum leaves +-90 deg, or whose arm reaches its end stops, restarts from rest. On
+every tick the runtime MPC on DAQP solves the same (state, previous input) right after
+OSQP, warm-started from its own previous tick, so both faces see the same states under
+the same machine load. (OSQP drives because its fallback ticks, which apply the
+rate-limited LQR input, make the state sequence harder, not easier, for DAQP.) Each solve
+is timed around ``MpcSolver.solve`` (Python overhead included), with the runtime's
+default settings (their 2 ms time limits included: a solve cut by one counts as a
+failure, the runtime's fallback to LQG). On an evenly spaced subset of the states a
 parameterised cvxpy Problem is re-solved with CLARABEL (timed, default tolerances), and a
-tight CLARABEL solve gives the reference input for the error (over the ok solves).
+tight CLARABEL solve gives the reference input for the errors: OSQP's over its ok solves,
+DAQP's over the subset and over up to ``OSQP_FAILURES_CHECKED`` ticks where OSQP failed.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from runtime.cliutil import add_json_flag, integer, print_json, seed
-from runtime.control.mpc import MpcParams, MpcSolver, OsqpSettings
+from runtime.control.mpc import DaqpSettings, MpcParams, MpcSolver, OsqpSettings
 from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
 from synthesis.linearize import PAPER_A, PAPER_B
@@ -37,12 +43,20 @@ BETA_RESET = 0.5  # |beta| / pi beyond which the run restarts from rest (pendulu
 ALPHA_RESET = 0.96 / np.pi  # |alpha| / pi beyond which the run restarts (end stops, PLANT.md)
 ACTIVE_TOL = 1e-3  # a constraint within this distance of its bound counts as active
 TIGHT = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "tol_feas": 1e-10}
-TARGETS = {"osqp_p99_us": 100.0, "speedup_vs_cvxpy": 50.0, "max_input_error_rel": 1e-3}
+OSQP_FAILURES_CHECKED = 200  # ticks where OSQP failed on which DAQP's input is checked
+TARGETS = {
+    "osqp_p99_us": 100.0,
+    "speedup_vs_cvxpy": 50.0,
+    "max_input_error_rel": 1e-3,
+    "daqp_p99_us": 100.0,  # issue 13
+    "daqp_failures": 0,
+    "daqp_max_input_error_rel": 1e-6,
+}
 
 
 def add_arguments(parser) -> None:
     parser.add_argument(
-        "--solves", type=integer(1, 10**7), default=10_000, help="closed-loop OSQP solves"
+        "--solves", type=integer(1, 10**7), default=10_000, help="closed-loop ticks"
     )
     parser.add_argument(
         "--cvxpy-solves", type=integer(0, 10**6), default=300, help="states re-solved with cvxpy"
@@ -68,9 +82,19 @@ def bench_params() -> MpcParams:
     )
 
 
+class Solves(NamedTuple):
+    """Per solve of one solver: u0 (S,), ok (S,), wall time [s] (S,), iterations (S,)."""
+
+    u0: np.ndarray
+    ok: np.ndarray
+    seconds: np.ndarray
+    iterations: np.ndarray
+
+
 class ClosedLoop(NamedTuple):
     """Per solve: state x (S, n), u_prev (S,), u0 (S,), ok (S,), wall time [s] (S,),
-    OSQP iterations (S,), any constraint active in the plan (S,)."""
+    iterations (S,) of the driving solver, any constraint active in its plan (S,); the
+    shadow solver's :class:`Solves` on the same states (None without one)."""
 
     x: np.ndarray
     u_prev: np.ndarray
@@ -80,6 +104,7 @@ class ClosedLoop(NamedTuple):
     iterations: np.ndarray
     active: np.ndarray
     restarts: int
+    shadow: Solves | None
 
 
 def _active(solver: MpcSolver) -> bool:
@@ -93,13 +118,17 @@ def _active(solver: MpcSolver) -> bool:
     )
 
 
-def closed_loop(solver: MpcSolver, *, solves: int, seed: int) -> ClosedLoop:
-    """Run the LTI closed loop for ``solves`` ticks, timing every ``solver.solve``."""
+def closed_loop(
+    solver: MpcSolver, *, solves: int, seed: int, shadow: MpcSolver | None = None
+) -> ClosedLoop:
+    """Run the LTI closed loop for ``solves`` ticks, timing every ``solver.solve``; with
+    ``shadow``, it solves each tick's state too, timed alike, its input not applied."""
     rng = np.random.default_rng(seed)
     a, b = solver.params.A_d, solver.params.B_d[:, 0]
     n = a.shape[0]
     out = {k: np.zeros(solves) for k in ("u_prev", "u0", "seconds", "iterations")}
     xs, ok, active = np.zeros((solves, n)), np.zeros(solves, bool), np.zeros(solves, bool)
+    other = Solves(np.zeros(solves), np.zeros(solves, bool), np.zeros(solves), np.zeros(solves))
     x, u_prev, restarts = np.zeros(n), 0.0, 0
     for i in range(solves):
         xs[i], out["u_prev"][i] = x, u_prev
@@ -108,41 +137,70 @@ def closed_loop(solver: MpcSolver, *, solves: int, seed: int) -> ClosedLoop:
         out["seconds"][i] = time.perf_counter() - start
         out["u0"][i], out["iterations"][i] = u0, info["iterations"]
         active[i] = _active(solver)
+        if shadow is not None:
+            start = time.perf_counter()
+            other.u0[i], other.ok[i], info = shadow.solve(x, u_prev)
+            other.seconds[i] = time.perf_counter() - start
+            other.iterations[i] = info["iterations"]
         x = a @ x + b * u0 + rng.normal(size=n) * NOISE_STD[:n]
         if rng.random() < PUSH_PROBABILITY:
             x += rng.normal(size=n) * PUSH_STD[:n]
         u_prev = u0
         if abs(x[2]) > BETA_RESET or abs(x[0]) > ALPHA_RESET:
             x, u_prev, restarts = np.zeros(n), 0.0, restarts + 1
-    return ClosedLoop(x=xs, ok=ok, active=active, restarts=restarts, **out)
+    return ClosedLoop(
+        x=xs, ok=ok, active=active, restarts=restarts, shadow=other if shadow else None, **out
+    )
 
 
-def cvxpy_compare(params: MpcParams, loop: ClosedLoop, *, count: int) -> dict[str, float]:
-    """Time cvxpy/CLARABEL re-solves on ``count`` evenly spaced states; error vs tight solves."""
+def cvxpy_compare(params: MpcParams, loop: ClosedLoop, *, count: int) -> dict[str, Any]:
+    """Time cvxpy/CLARABEL re-solves on ``count`` evenly spaced states; errors of OSQP (its
+    ok solves) and DAQP (all of them, ``loop.shadow``) vs tight solves, relative to u_max;
+    DAQP's also on the first OSQP_FAILURES_CHECKED ticks where OSQP failed."""
     ref = CvxpyMpc(params)
+    u_scale = max(abs(params.u_min), abs(params.u_max))
+    daqp = loop.shadow
     index = np.linspace(0, loop.u0.size - 1, count).astype(int)
-    index = index[loop.ok[index]]
     ref.solve(loop.x[index[0]], loop.u_prev[index[0]])  # canonicalise once, untimed
-    seconds, errors = [], []
+    seconds, errors, daqp_errors = [], [], []
     for i in index:
         start = time.perf_counter()
         ref.solve(loop.x[i], loop.u_prev[i])
         seconds.append(time.perf_counter() - start)
         u_ref = ref.solve(loop.x[i], loop.u_prev[i], **TIGHT)[0]
-        errors.append(abs(loop.u0[i] - u_ref) / max(abs(params.u_min), abs(params.u_max)))
+        if loop.ok[i]:
+            errors.append(abs(loop.u0[i] - u_ref) / u_scale)
+        if daqp.ok[i]:
+            daqp_errors.append(abs(daqp.u0[i] - u_ref) / u_scale)
+    failed = np.flatnonzero(~loop.ok & daqp.ok)[:OSQP_FAILURES_CHECKED]
+    on_failed = [
+        abs(daqp.u0[i] - ref.solve(loop.x[i], loop.u_prev[i], **TIGHT)[0]) / u_scale for i in failed
+    ]
     return {
         "cvxpy_p50_us": float(np.median(seconds) * 1e6),
         "cvxpy_solves": int(index.size),
-        "max_input_error_rel": float(np.max(errors)),
+        "max_input_error_rel": float(np.max(errors)) if errors else None,
+        "daqp_max_input_error_rel": float(np.max(daqp_errors + on_failed)),
+        "daqp_error_states": len(daqp_errors) + len(on_failed),
+        "daqp_max_input_error_rel_where_osqp_failed": float(np.max(on_failed))
+        if on_failed
+        else None,
+        "osqp_failed_states_checked": int(failed.size),
     }
 
 
 def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
     """The benchmark summary (see the module docstring); keys as printed by ``--json``."""
     params = bench_params()
-    settings = OsqpSettings()
-    loop = closed_loop(MpcSolver(params, settings=settings), solves=solves, seed=seed)
-    micro = loop.seconds * 1e6
+    settings, daqp_settings = OsqpSettings(), DaqpSettings()
+    loop = closed_loop(
+        MpcSolver(params, settings=settings),
+        solves=solves,
+        seed=seed,
+        shadow=MpcSolver(params, settings=daqp_settings),
+    )
+    micro, daqp = loop.seconds * 1e6, loop.shadow
+    daqp_micro = daqp.seconds * 1e6
     summary = {
         "solves": solves,
         "seed": seed,
@@ -156,21 +214,65 @@ def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
         "active_fraction": float(np.mean(loop.active)),
         "restarts": loop.restarts,
         "osqp_settings": settings.to_dict(),
+        "daqp_p50_us": float(np.percentile(daqp_micro, 50)),
+        "daqp_p99_us": float(np.percentile(daqp_micro, 99)),
+        "daqp_max_us": float(daqp_micro.max()),
+        "daqp_iterations_p50": float(np.percentile(daqp.iterations, 50)),
+        "daqp_iterations_p99": float(np.percentile(daqp.iterations, 99)),
+        "daqp_iterations_max": float(daqp.iterations.max()),
+        "daqp_failures": int(np.sum(~daqp.ok)),
+        "daqp_settings": dataclasses.asdict(daqp_settings),
+        "osqp_over_daqp_p50": float(np.median(micro) / np.median(daqp_micro)),
+        "osqp_over_daqp_p99": float(np.percentile(micro, 99) / np.percentile(daqp_micro, 99)),
     }
     summary.update(cvxpy_compare(params, loop, count=cvxpy_solves))
     summary["speedup_vs_cvxpy"] = summary["cvxpy_p50_us"] / summary["osqp_p50_us"]
+    summary["daqp_speedup_vs_cvxpy"] = summary["cvxpy_p50_us"] / summary["daqp_p50_us"]
+    error = summary["max_input_error_rel"]
     summary["targets"] = TARGETS
     summary["targets_met"] = {
         "osqp_p99_us": summary["osqp_p99_us"] <= TARGETS["osqp_p99_us"],
         "speedup_vs_cvxpy": summary["speedup_vs_cvxpy"] >= TARGETS["speedup_vs_cvxpy"],
-        "max_input_error_rel": summary["max_input_error_rel"] <= TARGETS["max_input_error_rel"],
+        "max_input_error_rel": error is not None and error <= TARGETS["max_input_error_rel"],
+        "daqp_p99_us": summary["daqp_p99_us"] <= TARGETS["daqp_p99_us"],
+        "daqp_failures": summary["daqp_failures"] <= TARGETS["daqp_failures"],
+        "daqp_max_input_error_rel": summary["daqp_max_input_error_rel"]
+        <= TARGETS["daqp_max_input_error_rel"],
     }
     return summary
 
 
 def _table(summary: dict) -> str:
     met = summary["targets_met"]
+    error = summary["max_input_error_rel"]
+    where_failed = summary["daqp_max_input_error_rel_where_osqp_failed"]
     rows = [
+        ("DAQP p50 per solve", f"{summary['daqp_p50_us']:.1f} us", ""),
+        ("DAQP p99 per solve", f"{summary['daqp_p99_us']:.1f} us", "<= 100 us", met["daqp_p99_us"]),
+        ("DAQP max per solve", f"{summary['daqp_max_us']:.1f} us", ""),
+        (
+            "DAQP iterations p50 / p99 / max",
+            f"{summary['daqp_iterations_p50']:.0f} / {summary['daqp_iterations_p99']:.0f} / "
+            f"{summary['daqp_iterations_max']:.0f}",
+            "",
+        ),
+        (
+            "DAQP failures (fallback)",
+            f"{summary['daqp_failures']} of {summary['solves']}",
+            "0",
+            met["daqp_failures"],
+        ),
+        (
+            "max |u_daqp - u_ref| / u_max",
+            f"{summary['daqp_max_input_error_rel']:.2e}",
+            "<= 1e-6",
+            met["daqp_max_input_error_rel"],
+        ),
+        (
+            f"  of which where OSQP failed ({summary['osqp_failed_states_checked']})",
+            "-" if where_failed is None else f"{where_failed:.2e}",
+            "",
+        ),
         ("OSQP p50 per solve", f"{summary['osqp_p50_us']:.1f} us", ""),
         ("OSQP p99 per solve", f"{summary['osqp_p99_us']:.1f} us", "<= 100 us", met["osqp_p99_us"]),
         ("OSQP max per solve", f"{summary['osqp_max_us']:.1f} us", ""),
@@ -184,6 +286,11 @@ def _table(summary: dict) -> str:
         ("solves with an active constraint", f"{100 * summary['active_fraction']:.1f} %", ""),
         ("cvxpy/CLARABEL p50 per re-solve", f"{summary['cvxpy_p50_us']:.0f} us", ""),
         (
+            "OSQP / DAQP time, p50 and p99",
+            f"{summary['osqp_over_daqp_p50']:.2f} / {summary['osqp_over_daqp_p99']:.1f}",
+            "",
+        ),
+        (
             "speedup vs cvxpy (p50)",
             f"{summary['speedup_vs_cvxpy']:.0f}x",
             ">= 50x",
@@ -191,7 +298,7 @@ def _table(summary: dict) -> str:
         ),
         (
             "max |u_osqp - u_ref| / u_max",
-            f"{summary['max_input_error_rel']:.2e}",
+            "-" if error is None else f"{error:.2e}",
             "<= 1e-3",
             met["max_input_error_rel"],
         ),
