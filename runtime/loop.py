@@ -30,9 +30,15 @@ import numpy as np
 from runtime import scalarxp
 from runtime import supervisor as sv
 from runtime.artifact import Controller
-from runtime.control.lqg import LqgState, lqg_estimate, lqg_init, lqg_update
+from runtime.control.lqg import lqg_init
 from runtime.control.mpc import MpcSolver
-from runtime.control.pressure import pressure_init, pressure_update
+from runtime.control.schedule import (
+    inner_tick,
+    lqg_law,
+    mpc_law,
+    outer_tick,
+    schedule_init,
+)
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
     ALPHA,
@@ -494,13 +500,15 @@ def _run_ticks(
         return {}, summary
     if telemetry is not None:
         telemetry.log_event("arm", "armed", tick=0, mode=sup.mode.value)
-    pls = pressure_init(
-        controller.pressure, (first.p_src, first.p_a, first.p_b), first.alpha, xp=scalarxp
+    law_update, law_params, solver = _outer_law(controller)
+    ctrl = schedule_init(
+        controller.pressure,
+        lqg_init(law, xp=np),
+        (first.p_src, first.p_a, first.p_b),
+        first.alpha,
+        xp=scalarxp,
     )
-    ocs = lqg_init(law, xp=np)
-    solver = None if controller.mpc is None else MpcSolver(controller.mpc, settings=controller.osqp)
     mpc_fallbacks = 0
-    u_old = u_new = 0.0
     prev_duty = (0.0, 0.0, 0.0, 0.0)
     names = (
         "t",
@@ -550,7 +558,7 @@ def _run_ticks(
                 sensors=sample,
                 duties=prev_duty,
                 overrun=overrun,
-                estimator_norm=math.hypot(*ocs.x_hat.tolist()),
+                estimator_norm=math.hypot(*ctrl.law.x_hat.tolist()),
                 sensor_invalid=link.sensor_invalid,
                 device_latched=link.device_latched,
                 invalid_detail=link.invalid_detail,
@@ -562,24 +570,18 @@ def _run_ticks(
             last_sample = sample
             fresh[k] = True
         s = last_sample
-        if k % every == 0:
+        phase = k % every
+        if phase == 0:
             if realtime and overrun and k > 0:
                 overrun_streak += 1
                 max_outer_miss_streak = max(max_outer_miss_streak, overrun_streak)
             else:
                 overrun_streak = 0
-            y_phys = np.array([s.alpha, s.beta, pls.p_filt[0] - pls.p_filt[1]])
-            y = y_phys[: law.C.shape[0]] / law.y_scale
-            if solver is None:
-                ocs, u_k = lqg_update(law, ocs, y, xp=np)
-                u_k = float(u_k[0])
-            else:
-                ocs, u_k, ok = _mpc_step(law, solver, ocs, y)
-                mpc_fallbacks += not ok
-            u_old, u_new = u_new, u_k
-        u = u_old if k % every < delay else u_new
-        pls, out = pressure_update(
-            controller.pressure, pls, (s.p_src, s.p_a, s.p_b), s.alpha, u, xp=scalarxp
+            ctrl, ok = outer_tick(law_update, law_params, ctrl, s.alpha, s.beta, xp=np)
+            ctrl = ctrl._replace(u_next=float(ctrl.u_next))  # the pressure loop runs on floats
+            mpc_fallbacks += not ok
+        ctrl, out = inner_tick(
+            controller.pressure, ctrl, (s.p_src, s.p_a, s.p_b), s.alpha, phase, delay, xp=scalarxp
         )
         duty = sv.select_duties(sup, controller=out.duty, previous=prev_duty)
         cols["compute_s"][k] = time.perf_counter() - t0  # supervisor + controllers, not the plant
@@ -630,7 +632,7 @@ def _run_ticks(
                 p_a_des=out.p_des[0],
                 p_b_des=out.p_des[1],
                 u=cols["u"][k],
-                x_hat=np.asarray(ocs.x_hat),
+                x_hat=np.asarray(ctrl.law.x_hat),
                 duties=np.asarray(duty),
                 mode=sup.mode.value,
                 reason=sup.reason.value if sup.reason else None,
@@ -699,14 +701,18 @@ def _end_fields(end: dict, trips: list[str], sup, period: float) -> dict:
     }
 
 
-def _mpc_step(law, solver: MpcSolver, state: LqgState, y):
-    """MPC on the LQG's current estimate; the LQG's own input when the solve fails or runs
-    out of its time budget. Returns (state, u, ok)."""
-    x_hat = lqg_estimate(law, state, y, xp=np)
-    u_mpc, ok, _ = solver.solve(x_hat, float(state.u_prev[0]))
-    u_lqg = float(np.clip(-(x_hat @ law.K.T)[0], -law.u_max[0], law.u_max[0]))
-    u = u_mpc if ok else u_lqg
-    return LqgState(x_hat=x_hat, u_prev=np.array([u])), u, ok
+def _outer_law(controller: Controller):
+    """The artifact's outer law for :mod:`runtime.control.schedule`: (update, params,
+    solver); the MPC solves with the runtime's QP solver (None for an LQG)."""
+    if controller.mpc is None:
+        return lqg_law, controller.law, None
+    solver = MpcSolver(controller.mpc, settings=controller.osqp)
+
+    def solve(x_hat, u_prev):
+        u, ok, _ = solver.solve(x_hat, float(u_prev))
+        return u, ok
+
+    return mpc_law, (controller.law, solve), solver
 
 
 def summarize(

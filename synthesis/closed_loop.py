@@ -1,13 +1,13 @@
-"""The closed loop in JAX at the true rates.
+"""The closed loop in JAX at the true rates: the plant around the controller's schedule.
 
-Integrator sub-steps (dt = 0.25 ms) inside 200 Hz ticks, each tick running the pressure
-loop and jitter (``runtime.control.pressure``) on measured pressures and angle; every
-``outer_every``-th tick the outer controller (LQG, Tustin controller or MPC) runs on the
-motion-capture measurement. Timing: motion capture is seen through its latency
-(interpolated between tick states); the outer input computed at an outer instant is
-applied ``compute_delay_ticks`` inner ticks later (one-sample computation delay). The
-whole rollout is one ``lax.scan`` over outer ticks, vmappable over plant parameters,
-controller parameters and noise, differentiable in the continuous controller parameters.
+Integrator sub-steps (dt = 0.25 ms) inside 200 Hz ticks; the controller is the runtime's
+own multi-rate schedule (``runtime.control.schedule``: pressure loop and jitter every
+tick, the outer law every ``outer_every``-th tick with its compute delay), driven here in
+``lax.scan`` over outer ticks with an inner scan over each period's ticks. Motion capture
+is seen through its latency (interpolated between tick states). The rollout is vmappable
+over plant parameters, controller parameters and noise, and differentiable in the
+continuous controller parameters of an LQG (reverse mode; the MPC's interior point runs
+in a ``lax.while_loop``, which only forward mode differentiates).
 """
 
 from __future__ import annotations
@@ -18,13 +18,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from runtime.control.lqg import LqgState, lqg_estimate, lqg_init, lqg_update
-from runtime.control.pressure import (
-    PressureLoopParams,
-    pressure_init,
-    pressure_track,
-    pressure_update,
-)
+from runtime.control.lqg import lqg_init
+from runtime.control.pressure import PressureLoopParams, pressure_init, pressure_track
+from runtime.control.schedule import inner_tick, lqg_law, mpc_law, outer_tick, schedule_init
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
     BETA_RATE,
@@ -68,11 +64,9 @@ class LoopConfig:
 
 @dataclass(frozen=True)
 class OuterController:
-    """An outer law as data: ``update(params, state, y_phys) -> (state, u)``.
-
-    ``y_phys`` is (alpha [rad], beta [rad], Delta p [Pa]) as measured; the law normalises
-    what it uses. ``u`` is the normalised input Delta p_des / p_bar (scalar).
-    """
+    """An outer law as data: ``update(params, state, y, *, xp) -> (state, u, ok)`` of
+    :mod:`runtime.control.schedule`, with its parameters and initial state (pytree leaves;
+    ``update`` is static, module level, so jit caches one compilation per law shape)."""
 
     params: Any
     state: Any
@@ -94,6 +88,18 @@ class Trace(NamedTuple):
     u: Any
     status: Any
     failed_tick: Any
+
+
+class _LoopCarry(NamedTuple):
+    """The scan carry: plant state, the state one tick earlier (for the mocap latency),
+    the controller's schedule state, run status, first bad tick, and the tick index."""
+
+    plant: PlantState
+    x_prev: Any
+    ctrl: Any
+    status: Any
+    failed: Any
+    k: Any
 
 
 def _seen_state(x_now, x_prev, latency_ticks):
@@ -145,56 +151,45 @@ def simulate_closed_loop(
         return _measure(plant, x_now, x_prev, nz, latency)
 
     mocap0, p_meas0 = measure(state0.x, state0.x, noise[0])
-    carry0 = (
-        state0,
-        state0.x,
-        pressure_init(pressure, p_meas0, mocap0[0], xp=jnp),
-        outer.state,
-        jnp.zeros(()),
-        jnp.int32(STATUS_OK),
-        jnp.int32(-1),
-        jnp.int32(0),
+    carry0 = _LoopCarry(
+        plant=state0,
+        x_prev=state0.x,
+        ctrl=schedule_init(pressure, outer.state, p_meas0, mocap0[0], xp=jnp),
+        status=jnp.int32(STATUS_OK),
+        failed=jnp.int32(-1),
+        k=jnp.int32(0),
     )
+    phases = jnp.arange(config.outer_every)
 
-    def inner_tick(carry, inputs):
-        ps, x_prev, pls, u, status, failed, k = carry
-        nz, kick = inputs
-        mocap, p_meas = measure(ps.x, x_prev, nz)
-        pls, out = pressure_update(pressure, pls, p_meas, mocap[0], u, xp=jnp)
+    def one_tick(c: _LoopCarry, inputs):
+        nz, kick, phase = inputs
+        mocap, p_meas = measure(c.plant.x, c.x_prev, nz)
+        ctrl, out = inner_tick(
+            pressure, c.ctrl, p_meas, mocap[0], phase, config.compute_delay_ticks, xp=jnp
+        )
+        ps = c.plant
         kicked = PlantState(ps.x.at[BETA_RATE].add(kick), ps.dp_history, ps.duty_prev)
         duty = jnp.stack(out.duty)
-        ps_next, status, failed = _advance_guarded(tick, plant, kicked, duty, status, failed, k)
-        record = (ps_next.x, duty, jnp.stack(out.p_des), out.u_total)
-        return (ps_next, ps.x, pls, status, failed, k + 1), record
-
-    def outer_tick(carry, inputs):
-        ps, x_prev, pls, ocs, u_old, status, failed, k = carry
-        nz, kicks_j = inputs
-        mocap, _ = measure(ps.x, x_prev, nz[0])
-        dp_meas = pls.p_filt[0] - pls.p_filt[1]
-        y = jnp.stack([mocap[0], mocap[1], dp_meas])
-        ocs, u_new = outer.update(outer.params, ocs, y)
-        u_new = jnp.reshape(u_new, ())
-        u_seq = jnp.where(jnp.arange(config.outer_every) < config.compute_delay_ticks, u_old, u_new)
-
-        def body(c, inp):
-            ps_, xp_, pls_, st_, fl_, k_ = c
-            nz_j, kick_j, u_j = inp
-            return inner_tick((ps_, xp_, pls_, u_j, st_, fl_, k_), (nz_j, kick_j))
-
-        inner_carry, records = jax.lax.scan(
-            body, (ps, x_prev, pls, status, failed, k), (nz, kicks_j, u_seq)
+        ps_next, status, failed = _advance_guarded(
+            tick, plant, kicked, duty, c.status, c.failed, c.k
         )
-        ps, x_prev, pls, status, failed, k = inner_carry
-        return (ps, x_prev, pls, ocs, u_new, status, failed, k), records
+        record = (ps_next.x, duty, jnp.stack(out.p_des), out.u_total)
+        return _LoopCarry(ps_next, ps.x, ctrl, status, failed, c.k + 1), record
+
+    def one_period(c: _LoopCarry, inputs):
+        nz, kicks_j = inputs
+        mocap, _ = measure(c.plant.x, c.x_prev, nz[0])
+        ctrl, _ = outer_tick(outer.update, outer.params, c.ctrl, mocap[0], mocap[1], xp=jnp)
+        return jax.lax.scan(one_tick, c._replace(ctrl=ctrl), (nz, kicks_j, phases))
 
     shape = (config.n_outer, config.outer_every)
     xs = (noise.reshape(shape + (N_NOISE,)), kicks.reshape(shape))
-    carry, records = jax.lax.scan(outer_tick, carry0, xs)
+    carry, records = jax.lax.scan(one_period, carry0, xs)
     flat = [r.reshape((config.n_ticks,) + r.shape[2:]) for r in records]
     return Trace(
-        x=flat[0], duty=flat[1], p_des=flat[2], u=flat[3], status=carry[5], failed_tick=carry[6]
-    )
+        x=flat[0], duty=flat[1], p_des=flat[2], u=flat[3], status=carry.status,
+        failed_tick=carry.failed,
+    )  # fmt: skip
 
 
 def simulate_pressure_schedule(
@@ -233,32 +228,26 @@ def simulate_pressure_schedule(
     )
 
 
-def _lqg_on_physical(params, state, y):
-    """LQG update on physical (alpha, beta, Delta p): uses the first p, normalised."""
-    return lqg_update(params, state, y[: params.C.shape[0]] / params.y_scale, xp=jnp)
-
-
-def _mpc_on_physical(params, state, y):
-    """LQG estimate, then the MPC input from the jax QP (failures are values: the solver
-    returns its best iterate; it has no time limit, unlike the runtime's OSQP)."""
+def _mpc_with_jax_qp(params, state, y, *, xp):
+    """:func:`runtime.control.schedule.mpc_law` with the jax interior point as its solver:
+    a solve that does not converge falls back to the LQG's input, as at run time."""
     law, qp = params
-    x_hat = lqg_estimate(law, state, y[: law.C.shape[0]] / law.y_scale, xp=jnp)
-    u = jax_solve(qp, x_hat, state.u_prev[0]).u0
-    u = jnp.reshape(u, (1,))
-    return LqgState(x_hat=x_hat, u_prev=u), u
+
+    def solve(x_hat, u_prev):
+        result = jax_solve(qp, x_hat, u_prev)
+        return result.u0, result.converged
+
+    return mpc_law((law, solve), state, y, xp=xp)
 
 
 def mpc_outer(law, qp) -> OuterController:
     """The MPC (``synthesis.mpc.jax_qp``) on the LQG's current estimate, as an outer law."""
-    return OuterController((law, qp), lqg_init(law, xp=jnp), _mpc_on_physical)
+    return OuterController((law, qp), lqg_init(law, xp=jnp), _mpc_with_jax_qp)
 
 
 def lqg_outer(law) -> OuterController:
-    """The LQG law (runtime.control.lqg) as an outer controller on (alpha, beta, Delta p).
-
-    The update function is module level, so jit caches one compilation per law shape.
-    """
-    return OuterController(law, lqg_init(law, xp=jnp), _lqg_on_physical)
+    """The LQG law (runtime.control.lqg) as an outer controller on (alpha, beta, Delta p)."""
+    return OuterController(law, lqg_init(law, xp=jnp), lqg_law)
 
 
 def standard_noise(key, config: LoopConfig):
