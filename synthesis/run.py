@@ -26,7 +26,7 @@ from runtime.fileio import json_ready, write_json
 from runtime.loop import RunOptions
 from runtime.tables import write_parquet
 from synthesis import report
-from synthesis.candidates import outer_design, plant_for, pressure_loop
+from synthesis.candidates import mpc_params, outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
 from synthesis.evaluate import evaluate_candidate, run_set, step_config
 from synthesis.metrics import WHEN_BALANCED
@@ -294,11 +294,12 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
     if chosen is not None:
         t0 = time.perf_counter()
         c = next(c for c in candidates if c.name == chosen)
+        law = outer_design(c).law
         metrics = metric_fields(next(r for r in ranked if r.name == chosen).heldout)
         _, replay = emit(
             out / "controller",
             name=c.name,
-            law=outer_design(c).law,
+            law=law,
             pressure=pressure_loop(c, study.plant),
             plant=plant_for(c, study.plant),
             step=step_config(study),
@@ -306,6 +307,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
             seed=seed,
             options=RunOptions(duration=REPLAY_SECONDS, beta0=study.scenarios.beta0),
             metrics=metrics,
+            mpc=mpc_params(c, study.plant, law) if c.design == "mpc" else None,
         )
         replay_dbeta = replay.max_abs_dbeta
         timings["emit_s"] = time.perf_counter() - t0

@@ -34,7 +34,7 @@ from synthesis.config import (
 )
 
 CANDIDATE_DESIGNS = ("lqg-paper", "lqg-aware", "mpc")  # a study candidate's `design`
-EMITTABLE = ("lqg-paper", "lqg-aware")  # artifact kinds the runtime loads
+EMITTABLE = CANDIDATE_DESIGNS  # what the runtime artifact holds: all (LQG; MPC with its LQG)
 METRICS = (
     "balanced_rate",
     "fell_time_s",

@@ -379,3 +379,16 @@ def test_failed_solves_fall_back_to_the_lqg(bound_replay, monkeypatch):
     assert summary["mpc_solves"] == 150 and summary["mpc_fallbacks"] >= 10
     np.testing.assert_allclose(cols["u"], cols_lqg["u"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(cols["beta_true"], cols_lqg["beta_true"], rtol=0, atol=1e-9)
+
+
+def test_emit_cli_solver_flag(tmp_path, capsys):
+    """``synthesize emit --solver`` names the artifact's solvers and is refused for an
+    LQG, before anything is designed or written."""
+    from synthesis import cli
+    from synthesis.commands import emit as emit_command
+
+    assert emit_command.SOLVERS == artifact.SOLVERS
+    out = tmp_path / "lqg"
+    argv = ["emit", "--controller", "lqg-aware", "--out", str(out), "--solver", "osqp"]
+    assert cli.main(argv) == 2
+    assert "solver" in capsys.readouterr().err and not out.exists()

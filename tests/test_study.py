@@ -95,3 +95,55 @@ def test_quick_study_runs_end_to_end(tmp_path, capsys):
     assert controller.meta["metrics"] == chosen["metrics"]  # its own, not the first-ranked's
     assert summary["replay_max_abs_dbeta_rad"] <= 1e-6
     assert {**json.loads((out / "summary.json").read_text()), "out": str(out)} == summary
+
+
+MPC_FIRST = """
+[study]
+name = "mpc-first"
+params = "calibrated_plant.toml"
+duration = { value = 4.0, unit = "s" }
+substeps = 5
+pwm = "averaged"
+seed = 0
+
+[scenarios]
+beta0 = { value = 5.0, unit = "deg" }
+disturbance_times = { value = [2.0], unit = "s" }
+kick = { value = 30.0, unit = "deg/s" }
+train_seeds = 1
+heldout_seeds = 2
+train_draws = 0
+heldout_draws = 0
+
+[[candidate]]
+name = "paper-lqg-jitter"
+design = "lqg-paper"
+jitter = { value = 0.04, unit = "bar" }
+
+[[candidate]]
+name = "mpc-aware"
+design = "mpc"
+
+[selection]
+require = { balanced_rate = [">=", 1.0] }
+minimize = "alpha_p2p_deg"
+baseline = "paper-lqg-jitter"
+"""
+
+
+@pytest.mark.slow
+def test_a_first_ranked_mpc_is_emitted(tmp_path, capsys):
+    """Issue 13, item 4: when an MPC ranks first it is what the study emits (an MPC
+    artifact on DAQP), replayed through the runtime loop within 1e-6 rad (measured 1e-10);
+    the baseline falls here, so the MPC is the only qualified candidate."""
+    shutil.copy(PAPER.parent / "calibrated_plant.toml", tmp_path)
+    (tmp_path / "study.toml").write_text(MPC_FIRST)
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "study.toml"), "--out", str(out), "--quick", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert [c["name"] for c in summary["candidates"] if c["qualified"]] == ["mpc-aware"]
+    assert summary["chosen"] == "mpc-aware"
+    controller = artifact.load(out / "controller")
+    assert (controller.name, controller.kind, controller.solver) == ("mpc-aware", "mpc", "daqp")
+    assert summary["replay_max_abs_dbeta_rad"] <= 1e-6
+    assert "Ranked first" not in (out / "report.html").read_text()

@@ -5,8 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 
 from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
+from runtime.errors import ConfigError
 
 EMITTABLE = ("lqg-paper", "lqg-aware", "mpc")
+SOLVERS = ("daqp", "osqp")  # runtime.artifact.SOLVERS, not imported: the CLI starts lazily
 
 
 def add_parser(sub) -> None:
@@ -15,7 +17,8 @@ def add_parser(sub) -> None:
         help="emit a controller artifact (replayed through the runtime loop first)",
         description="Design a controller, evaluate it on the jax closed loop, write it through "
         "the runtime's artifact save(), and check that the runtime's numpy loop reproduces "
-        "the jax trace of the same seed (max |dbeta| <= 1e-6 rad).",
+        "the jax trace of the same seed (max |dbeta| <= 1e-6 rad; an MPC on OSQP, whose "
+        "input is accurate to its tolerance only, is reported, not checked).",
     )
     p.add_argument("--controller", required=True, choices=EMITTABLE)
     p.add_argument(
@@ -43,6 +46,12 @@ def add_parser(sub) -> None:
         default=5,
         help="plant sub-steps per tick in the replay, in [1, 100] (5)",
     )
+    p.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default=None,
+        help="QP solver of an MPC artifact (--controller mpc only; default daqp)",
+    )
     add_json_flag(p)
     p.set_defaults(func=run)
 
@@ -55,6 +64,8 @@ def run(args) -> int:
     from synthesis.emit import emit
     from synthesis.study import Candidate
 
+    if args.solver is not None and args.controller != "mpc":
+        raise ConfigError("solver", f"applies to --controller mpc only, not {args.controller!r}")
     plant = reference_params()
     candidate = Candidate(
         name=args.controller, design=args.controller, jitter_amp=args.jitter_bar * 1e5
@@ -76,10 +87,12 @@ def run(args) -> int:
             options=RunOptions(duration=args.duration),
             metrics={},
             mpc=mpc,
+            solver=args.solver,
         )
     summary = {
         "artifact": str(args.out),
         "controller": controller.name,
+        "solver": controller.solver,
         "max_abs_dbeta_rad": replay.max_abs_dbeta,
         **replay.summary,
     }
