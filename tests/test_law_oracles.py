@@ -49,3 +49,30 @@ def test_default_set_point_bounds():
     pr = default_pressure_params(PLANT)
     assert pr.p_max == pytest.approx(P0 + 3.0e5, rel=1e-15)
     assert pr.p_bias == pytest.approx(P0 + 1.0e5, rel=1e-15)
+
+
+def test_loop_starts_at_the_first_measurement_at_rest():
+    """pressure_init: the filters hold the first pressures, the rate estimate is 0 and the
+    tick counter (the jitter's clock) starts at 0, whatever the first angle."""
+    pr = default_pressure_params(PLANT)
+    state = pressure_init(pr, (SRC, 1.7e5, 1.2e5), 0.3, xp=scalarxp)
+    assert state.p_in == state.p_filt == (1.7e5, 1.2e5)
+    assert (state.alpha_prev, state.alpha_rate, state.tick) == (0.3, 0.0, 0.0)
+
+
+def test_jitter_rides_on_the_outer_input_through_the_loop():
+    """Paper Sec. V-B: the binary jitter (0.04 bar, 60 flips per second) is added on top of
+    the control signal: through one second of ticks u_total = u + jitter, starting at +A,
+    with 59 sign changes within the second (sampled at 200 Hz)."""
+    pr = default_pressure_params(PLANT, jitter_amp=0.04e5)
+    p_meas, u = (SRC, 1.5e5, 1.5e5), 0.3
+    state = pressure_init(pr, p_meas, 0.0, xp=scalarxp)
+    totals = []
+    for _ in range(int(pr.rate)):
+        state, out = pressure_update(pr, state, p_meas, 0.0, u, xp=scalarxp)
+        totals.append(out.u_total)
+    jitter = np.array(totals) - u
+    assert jitter[0] == pytest.approx(0.04, rel=1e-12)  # 0.04 bar in units of p_bar = 1 bar
+    assert np.allclose(np.abs(jitter), 0.04, rtol=1e-12)
+    assert np.count_nonzero(np.diff(np.sign(jitter))) == 59
+    assert state.tick == pr.rate
