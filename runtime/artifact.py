@@ -12,7 +12,6 @@ artifact that fails validation is never armed. Loadable with numpy alone.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import zipfile
 from dataclasses import dataclass
@@ -25,7 +24,7 @@ from runtime.control.lqg import LqgParams, LqgState, lqg_init, lqg_update, valid
 from runtime.control.mpc import MpcParams, OsqpSettings
 from runtime.control.pressure import PressureLoopParams
 from runtime.errors import ArtifactError, ConfigError
-from runtime.fileio import parse_json, read_text
+from runtime.fileio import dumps_json, parse_json, read_text
 from runtime.physics.params import (
     BladderParams,
     GasParams,
@@ -213,7 +212,7 @@ def save(
     if json_path.exists() or npz_path.exists():
         raise ArtifactError(str(directory), "already holds an artifact: save into a new directory")
     directory.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(doc, indent=2, allow_nan=False))
+    json_path.write_text(dumps_json(doc))  # an undefined metric: null with its reason
     np.savez(npz_path, **arrays)
     return directory
 

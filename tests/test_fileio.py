@@ -1,5 +1,7 @@
 """The strict readers every file kind goes through (runtime.fileio)."""
 
+from pathlib import Path
+
 import pytest
 
 from runtime.errors import ConfigError
@@ -55,3 +57,20 @@ def test_json_ready_nulls_non_finite_values_with_a_reason():
         "c_reason": "x",
         "c": None,
     }
+
+
+def test_an_undefined_metric_in_an_artifact_is_null_with_its_reason(tmp_path):
+    """An artifact whose evaluation metric is NaN saves (null + reason) and loads."""
+    import numpy as np
+
+    from runtime import artifact
+
+    stored = artifact.load(Path(__file__).parent / "data" / "lqg-aware-artifact")
+    meta = {**stored.meta, "metrics": {"alpha_p2p_deg": float("nan")}}
+    artifact.save(
+        tmp_path / "a", name=stored.name, law=stored.law, pressure=stored.pressure,
+        limits=stored.limits, compute_delay_ticks=stored.compute_delay_ticks, meta=meta,
+        known_y=np.zeros((4, stored.law.C.shape[0])),
+    )  # fmt: skip
+    loaded = artifact.load(tmp_path / "a").meta["metrics"]
+    assert loaded == {"alpha_p2p_deg": None, "alpha_p2p_deg_reason": "non-finite value"}
