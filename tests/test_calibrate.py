@@ -77,6 +77,27 @@ def test_valve_intervals_cover_the_truth_over_seeds(tmp_path):
     assert all(n >= 8 for n in covered.values()), covered
 
 
+def test_step_intervals_cover_the_truth_over_seeds(tmp_path):
+    """V0 and the bypass C (Gauss-Newton, C interval propagated) over 3 noise seeds of the
+    quick staircase; the valve is the prior's own (exact) so only the steps' noise counts."""
+    from synthesis.calibrate.experiments import StepSettings, simulate_steps
+    from synthesis.calibrate.steps import calibrate_steps
+
+    hidden, prior = load_params(HIDDEN), load_params(None)
+    robot = hidden.replace(**{f"valve.{k}": getattr(prior.valve, k) for k in ("C", "a0", "a1")})
+    truth = robot.as_dict()
+    covered = {"bladder.V0": 0, "bypass.C": 0}
+    for seed in range(3):
+        path = tmp_path / f"steps_{seed}.csv"
+        data = simulate_steps(robot, prior, StepSettings(hold_s=0.5), seed=seed)
+        ident.write_csv(path, data.columns())
+        for e in calibrate_steps(path, prior, {}).estimates:
+            if e.key in covered:
+                assert e.value == pytest.approx(truth[e.key], rel=0.01)
+                covered[e.key] += e.ci[0] <= truth[e.key] <= e.ci[1]
+    assert all(n >= 2 for n in covered.values()), covered
+
+
 # ----------------------------------------------------------------------------- end to end
 
 

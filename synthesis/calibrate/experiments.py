@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -50,6 +52,16 @@ def simulate_arm(plant: PlantParams, settings: ArmSettings, *, seed: int) -> ide
     return ident.ArmData(t=clean.t, dp=dp, alpha=alpha)
 
 
+@functools.cache
+def _schedule():
+    """``closed_loop.simulate_pressure_schedule``, jitted once per process."""
+    import jax
+
+    from synthesis.closed_loop import simulate_pressure_schedule
+
+    return jax.jit(simulate_pressure_schedule, static_argnames=("step",))
+
+
 def simulate_steps(
     plant: PlantParams, prior: PlantParams, settings: StepSettings, *, seed: int
 ) -> StepData:
@@ -58,7 +70,6 @@ def simulate_steps(
     import jax.numpy as jnp
 
     from runtime.control.pressure import default_pressure_params
-    from synthesis.closed_loop import simulate_pressure_schedule
     from synthesis.simulate import STATUS_OK, initial_state_jax
 
     config = StepConfig(substeps=10, pwm="resolved")
@@ -70,10 +81,11 @@ def simulate_steps(
     state = initial_state_jax(plant, config)
     logs = []
     for run, enabled in enumerate((0.0, 1.0)):
-        robot = plant.replace(**{"bypass.enabled": enabled})
-        controller = default_pressure_params(prior, bypass_on=enabled, c_bypass=prior.bypass.C)
+        robot = dataclasses.replace(plant.replace(**{"bypass.enabled": enabled}), provenance=())
+        models = dataclasses.replace(prior, provenance=())  # provenance: jit metadata
+        controller = default_pressure_params(models, bypass_on=enabled, c_bypass=prior.bypass.C)
         noise = jax.random.normal(jax.random.fold_in(key, run), (gauge.size, 5))
-        trace = simulate_pressure_schedule(robot, controller, state, target, noise, config)
+        trace = _schedule()(robot, controller, state, target, noise, config)
         if int(trace.status) != STATUS_OK:
             raise RuntimeError(f"pressure-step simulation failed at tick {int(trace.failed_tick)}")
         x = np.asarray(trace.x)

@@ -116,7 +116,7 @@ PLOTS = {"valve": plot_valve, "arm": plot_arm, "steps": plot_steps}
 
 
 def _cell(x: float) -> str:
-    return f"{x:.5g}"
+    return f"{x + 0.0:.5g}"  # + 0.0: no "-0"
 
 
 def write_report(out: Path, results: dict[str, Any], mapping: dict, truth: dict | None) -> None:
