@@ -458,7 +458,8 @@ def test_bench_json(capsys):
     assert 0 <= summary["max_input_error_rel"] <= 1e-3
     assert 0 <= summary["daqp_max_input_error_rel"] <= 1e-6
     assert summary["daqp_error_states"] == 5 + summary["osqp_failed_states_checked"]
-    assert isinstance(summary["daqp_failures"], int)
+    for solver in ("osqp", "daqp"):  # the failures by status
+        assert sum(summary[f"{solver}_failure_statuses"].values()) == summary[f"{solver}_failures"]
     assert summary["daqp_settings"] == {"iter_limit": 1000, "time_limit": 2e-3}
     assert summary["solves"] == 200
 

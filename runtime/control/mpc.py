@@ -509,8 +509,9 @@ class DaqpSettings:
     DAQP is a dual active-set method: it ends on the exact solution of its final active
     set (to rounding, measured 1e-13 against a cold solve), so no tolerance enters the
     input, and an artifact stores no DAQP settings. The limits bound a tick: measured on
-    the 10,000 closed-loop states of ``synthesize bench mpc``, iterations p99 27, worst
-    64 warm-started (``README.md``, Controllers).
+    the 10,000 closed-loop states of ``synthesize bench mpc``, warm-started, iterations
+    p99 29-32 and worst 79-88 (two runs), about 2.5 us each; on a machine loaded 6-10 on
+    2 cores, 0-1 of those 10,000 solves hit the time limit (preempted mid-solve).
 
     Attributes:
         iter_limit: iteration limit (DAQP exit -4); reaching it makes the tick not ok.

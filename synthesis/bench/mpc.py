@@ -19,6 +19,7 @@ DAQP's over the subset and over up to ``OSQP_FAILURES_CHECKED`` ticks where OSQP
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 from typing import Any, NamedTuple
@@ -83,18 +84,21 @@ def bench_params() -> MpcParams:
 
 
 class Solves(NamedTuple):
-    """Per solve of one solver: u0 (S,), ok (S,), wall time [s] (S,), iterations (S,)."""
+    """Per solve of one solver: u0 (S,), ok (S,), wall time [s] (S,), iterations (S,);
+    the statuses of its failed solves, counted."""
 
     u0: np.ndarray
     ok: np.ndarray
     seconds: np.ndarray
     iterations: np.ndarray
+    failures: collections.Counter
 
 
 class ClosedLoop(NamedTuple):
     """Per solve: state x (S, n), u_prev (S,), u0 (S,), ok (S,), wall time [s] (S,),
-    iterations (S,) of the driving solver, any constraint active in its plan (S,); the
-    shadow solver's :class:`Solves` on the same states (None without one)."""
+    iterations (S,) of the driving solver, any constraint active in its plan (S,), the
+    statuses of its failed solves (counted); the shadow solver's :class:`Solves` on the
+    same states (None without one)."""
 
     x: np.ndarray
     u_prev: np.ndarray
@@ -104,6 +108,7 @@ class ClosedLoop(NamedTuple):
     iterations: np.ndarray
     active: np.ndarray
     restarts: int
+    failures: collections.Counter
     shadow: Solves | None
 
 
@@ -128,7 +133,11 @@ def closed_loop(
     n = a.shape[0]
     out = {k: np.zeros(solves) for k in ("u_prev", "u0", "seconds", "iterations")}
     xs, ok, active = np.zeros((solves, n)), np.zeros(solves, bool), np.zeros(solves, bool)
-    other = Solves(np.zeros(solves), np.zeros(solves, bool), np.zeros(solves), np.zeros(solves))
+    other = Solves(
+        np.zeros(solves), np.zeros(solves, bool), np.zeros(solves), np.zeros(solves),
+        collections.Counter(),
+    )  # fmt: skip
+    failures = collections.Counter()
     x, u_prev, restarts = np.zeros(n), 0.0, 0
     for i in range(solves):
         xs[i], out["u_prev"][i] = x, u_prev
@@ -136,12 +145,14 @@ def closed_loop(
         u0, ok[i], info = solver.solve(x, u_prev)
         out["seconds"][i] = time.perf_counter() - start
         out["u0"][i], out["iterations"][i] = u0, info["iterations"]
+        failures[info["status"]] += not ok[i]
         active[i] = _active(solver)
         if shadow is not None:
             start = time.perf_counter()
             other.u0[i], other.ok[i], info = shadow.solve(x, u_prev)
             other.seconds[i] = time.perf_counter() - start
             other.iterations[i] = info["iterations"]
+            other.failures[info["status"]] += not other.ok[i]
         x = a @ x + b * u0 + rng.normal(size=n) * NOISE_STD[:n]
         if rng.random() < PUSH_PROBABILITY:
             x += rng.normal(size=n) * PUSH_STD[:n]
@@ -149,8 +160,9 @@ def closed_loop(
         if abs(x[2]) > BETA_RESET or abs(x[0]) > ALPHA_RESET:
             x, u_prev, restarts = np.zeros(n), 0.0, restarts + 1
     return ClosedLoop(
-        x=xs, ok=ok, active=active, restarts=restarts, shadow=other if shadow else None, **out
-    )
+        x=xs, ok=ok, active=active, restarts=restarts, failures=+failures,
+        shadow=other._replace(failures=+other.failures) if shadow else None, **out,
+    )  # fmt: skip
 
 
 def cvxpy_compare(params: MpcParams, loop: ClosedLoop, *, count: int) -> dict[str, Any]:
@@ -211,6 +223,7 @@ def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
         "osqp_iterations_p50": float(np.percentile(loop.iterations, 50)),
         "osqp_iterations_p99": float(np.percentile(loop.iterations, 99)),
         "osqp_failures": int(np.sum(~loop.ok)),
+        "osqp_failure_statuses": dict(loop.failures),
         "active_fraction": float(np.mean(loop.active)),
         "restarts": loop.restarts,
         "osqp_settings": settings.to_dict(),
@@ -221,6 +234,7 @@ def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
         "daqp_iterations_p99": float(np.percentile(daqp.iterations, 99)),
         "daqp_iterations_max": float(daqp.iterations.max()),
         "daqp_failures": int(np.sum(~daqp.ok)),
+        "daqp_failure_statuses": dict(daqp.failures),
         "daqp_settings": dataclasses.asdict(daqp_settings),
         "osqp_over_daqp_p50": float(np.median(micro) / np.median(daqp_micro)),
         "osqp_over_daqp_p99": float(np.percentile(micro, 99) / np.percentile(daqp_micro, 99)),
