@@ -55,9 +55,9 @@ from runtime.physics.plant import (
 )
 
 SPIN_S = 1.5e-3  # normal scheduling: sleep until this long before a deadline, then spin
-# Under SCHED_FIFO the wake-up is prompt but on this shared VM still overshoots by 0.1-0.3 ms
-# on about 0.5% of ticks (measured: 3-19 of 2000 ticks late by > 20 us with a 0.1 ms spin,
-# 0-2 with 0.3 ms, none with 0.5 ms), so the last 0.5 ms is spun (10% of a tick).
+# Under SCHED_FIFO the wake-up is prompt but on a shared VM can still overshoot by a few
+# tenths of a ms, so the last 0.5 ms is spun (10% of a tick): the shortest spin tried with which
+# no tick was late (measurements: README.md, "Runtime: deploy").
 SPIN_FIFO_S = 5e-4
 LATE_S = 0.5e-3  # a tick starting later than this after its deadline counts as late
 
@@ -368,8 +368,8 @@ def realtime_priority():
 
     Tries SCHED_FIFO (priority 10) first: a FIFO task is woken without delay even with every
     core busy, so the loop sleeps to ``SPIN_FIFO_S`` before each deadline and spins only that
-    last stretch (10% of a tick, far below the kernel's RT throttling, which made long spins
-    under FIFO stall for 50 ms in DESIGN.md's measurements). Without that privilege it tries
+    last stretch (10% of a tick, far below the kernel's RT throttling, which makes long spins
+    under FIFO stall; measured in README.md, "Runtime: deploy"). Without that privilege it tries
     nice -15 and spins the last ``SPIN_S``. Yields the spin window [s] to pass to :func:`run`;
     the previous policy is restored afterwards.
     """

@@ -17,15 +17,15 @@ import numpy as np
 import pytest
 
 from runtime.io import emulator
-from runtime.io.emulator import (
+from runtime.io.device import (
     INLET_TIMEOUT_NS,
     PERIOD_NS,
     TICK_MARGIN_NS,
     VENT_TIMEOUT_NS,
     DeviceLogic,
-    parse_fault,
     watchdog_stage,
 )
+from runtime.io.faults import parse_fault
 from runtime.io.protocol import (
     CommandFlags,
     CommandFrame,
