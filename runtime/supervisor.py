@@ -41,7 +41,7 @@ from typing import Any, NamedTuple, Protocol
 
 from runtime.errors import ConfigError, SafetyError
 from runtime.io.protocol import CommandFlags
-from runtime.units import BAR, DEG, P_ATM
+from runtime.units import BAR, P_ATM, RAD_PER_DEG
 
 BLADDER_RATING = 4.5 * BAR + P_ATM
 """Bladder rating, 4.5 bar read as gauge (paper Sec. II), absolute [Pa]."""
@@ -117,8 +117,8 @@ class SupervisorConfig:
     p_min: float = 0.5 * BAR
     t_min: float = 273.15
     t_max: float = 333.15
-    alpha_max: float = 50.0 * DEG
-    beta_max: float = 20.0 * DEG
+    alpha_max: float = 50.0 * RAD_PER_DEG
+    beta_max: float = 20.0 * RAD_PER_DEG
     close_after: int = 2
     vent_after: int = 5
     stuck_ticks: int = 10

@@ -39,6 +39,7 @@ from mcap.writer import CompressionType, Writer
 
 from runtime.errors import ConfigError
 from runtime.fileio import parse_json
+from runtime.units import DEG_PER_RAD
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file (MCAP spec)
 
@@ -437,7 +438,7 @@ def read_ticks(path: str | Path) -> dict[str, np.ndarray]:
 
 _PLOTS = (
     ("pressure [bar]", ("p_src", "p_a", "p_b", "p_a_des", "p_b_des"), 1e-5),
-    ("angle [deg]", ("alpha", "beta"), 180.0 / math.pi),
+    ("angle [deg]", ("alpha", "beta"), DEG_PER_RAD),
     ("duty", ("duties",), 1.0),
     ("timing [us]", ("lateness_us", "compute_us"), 1.0),
 )

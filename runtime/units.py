@@ -15,7 +15,6 @@ P_ATM = 101325.0  # Pa, standard atmosphere used for gauge pressures
 BAR = 1e5  # Pa, one bar
 RAD_PER_DEG = math.pi / 180.0  # degrees -> radians: angle_rad = angle_deg * RAD_PER_DEG
 DEG_PER_RAD = 180.0 / math.pi  # radians -> degrees: angle_deg = angle_rad * DEG_PER_RAD
-DEG = RAD_PER_DEG  # one degree in rad; kept for runtime/supervisor.py, prefer RAD_PER_DEG
 LITRE_PER_SECOND_BAR = 1e-3 / BAR  # one l/(s*bar) (valve conductance C) in m^3/(s*Pa)
 
 # SI unit -> {accepted unit: (factor, offset)}; value_si = value * factor + offset
