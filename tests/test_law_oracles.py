@@ -5,7 +5,12 @@ import numpy as np
 import pytest
 
 from runtime import scalarxp
-from runtime.control.pressure import default_pressure_params, pressure_init, pressure_update
+from runtime.control.pressure import (
+    default_pressure_params,
+    pressure_init,
+    pressure_update,
+    set_points,
+)
 from runtime.physics.params import reference_params
 
 PLANT = reference_params()
@@ -76,3 +81,12 @@ def test_jitter_rides_on_the_outer_input_through_the_loop():
     assert np.allclose(np.abs(jitter), 0.04, rtol=1e-12)
     assert np.count_nonzero(np.diff(np.sign(jitter))) == 59
     assert state.tick == pr.rate
+
+
+def test_eq15_set_points_are_exact():
+    """Eq. (15): p_A = max(p0, p0 + p_bar u), p_B = max(p0, p0 - p_bar u), to the last digit
+    (no offset, the ambient floor exactly p0)."""
+    pr = default_pressure_params(PLANT)
+    for u, (p_a, p_b) in ((-1.0, (P0, P0 + 1e5)), (0.0, (P0, P0)), (0.5, (P0 + 0.5e5, P0))):
+        got = set_points(pr, u, xp=scalarxp)
+        assert got == (p_a, p_b)
