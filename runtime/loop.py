@@ -22,7 +22,7 @@ import contextlib
 import math
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import NamedTuple
 
 import numpy as np
@@ -31,7 +31,7 @@ from runtime import scalarxp
 from runtime import supervisor as sv
 from runtime.artifact import Controller
 from runtime.control.lqg import lqg_init
-from runtime.control.mpc import MpcSolver
+from runtime.control.mpc import DaqpSettings, MpcSolver
 from runtime.control.schedule import (
     inner_tick,
     lqg_law,
@@ -500,7 +500,7 @@ def _run_ticks(
         return {}, summary
     if telemetry is not None:
         telemetry.log_event("arm", "armed", tick=0, mode=sup.mode.value)
-    law_update, law_params, solver = _outer_law(controller)
+    law_update, law_params, solver, solve_info = _outer_law(controller, realtime=realtime)
     ctrl = schedule_init(
         controller.pressure,
         lqg_init(law, xp=np),
@@ -579,7 +579,12 @@ def _run_ticks(
                 overrun_streak = 0
             ctrl, ok = outer_tick(law_update, law_params, ctrl, s.alpha, s.beta, xp=np)
             ctrl = ctrl._replace(u_next=float(ctrl.u_next))  # the pressure loop runs on floats
-            mpc_fallbacks += not ok
+            if not ok:
+                mpc_fallbacks += 1
+                if telemetry is not None:
+                    telemetry.log_event(
+                        "mpc_fallback", str(solve_info.get("status")), tick=k, **solve_info
+                    )
         ctrl, out = inner_tick(
             controller.pressure, ctrl, (s.p_src, s.p_a, s.p_b), s.alpha, phase, delay, xp=scalarxp
         )
@@ -701,18 +706,29 @@ def _end_fields(end: dict, trips: list[str], sup, period: float) -> dict:
     }
 
 
-def _outer_law(controller: Controller):
+LOCKSTEP_SOLVE_LIMIT_S = 10.0
+"""Lockstep: the MPC solver's time limit [s], lifted so that a replay does not depend on
+how loaded the machine is (in real time the artifact's limit, 2 ms, stands)."""
+
+
+def _outer_law(controller: Controller, *, realtime: bool):
     """The artifact's outer law for :mod:`runtime.control.schedule`: (update, params,
-    solver); the MPC solves with the runtime's QP solver (None for an LQG)."""
+    solver, info); the MPC solves with the runtime's QP solver (None for an LQG), and
+    ``info`` holds the latest solve's status, iterations and time."""
     if controller.mpc is None:
-        return lqg_law, controller.law, None
-    solver = MpcSolver(controller.mpc, settings=controller.osqp)
+        return lqg_law, controller.law, None, {}
+    settings = controller.osqp or DaqpSettings()
+    if not realtime:
+        settings = replace(settings, time_limit=LOCKSTEP_SOLVE_LIMIT_S)
+    solver = MpcSolver(controller.mpc, settings=settings)
+    info: dict = {}
 
     def solve(x_hat, u_prev):
-        u, ok, _ = solver.solve(x_hat, float(u_prev))
+        u, ok, latest = solver.solve(x_hat, float(u_prev))
+        info.update(latest)
         return u, ok
 
-    return mpc_law, (controller.law, solve), solver
+    return mpc_law, (controller.law, solve), solver, info
 
 
 def summarize(

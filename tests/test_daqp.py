@@ -381,6 +381,24 @@ def test_failed_solves_fall_back_to_the_lqg(bound_replay, monkeypatch):
     np.testing.assert_allclose(cols["beta_true"], cols_lqg["beta_true"], rtol=0, atol=1e-9)
 
 
+def test_lockstep_lifts_the_solve_time_limit(bound_replay, monkeypatch):
+    """A lockstep replay must not depend on machine load: the solver's 2 ms limit is
+    lifted there (runtime.loop.LOCKSTEP_SOLVE_LIMIT_S); fallbacks are logged with status."""
+    controller, _, _, step, options = bound_replay
+    seen = []
+
+    def recording(mpc, settings):
+        seen.append(settings)
+        return DaqpMpc(mpc, settings=settings)
+
+    monkeypatch.setattr(runtime.loop, "MpcSolver", recording)
+    noise = noise_rows(0, 40)
+    run_simulated(
+        controller, PLANT, step, noise, options=dataclasses.replace(options, duration=0.2)
+    )
+    assert seen[0].time_limit == runtime.loop.LOCKSTEP_SOLVE_LIMIT_S > 1.0
+
+
 def test_emit_cli_solver_flag(tmp_path, capsys):
     """``synthesize emit --solver`` names the artifact's solvers and is refused for an
     LQG, before anything is designed or written."""

@@ -34,6 +34,7 @@ x_{k+1,1} - s_k (N), x_{k+1,1} + s_k (N), s_k (N).
 
 from __future__ import annotations
 
+import abc
 import math
 import time
 from collections.abc import Mapping
@@ -402,7 +403,7 @@ class Plan(NamedTuple):
     slack: np.ndarray
 
 
-class MpcSolver:
+class MpcSolver(abc.ABC):
     """The runtime MPC: the condensed QP built once, :meth:`solve` per outer tick.
 
     ``MpcSolver(params, settings=...)`` picks the solver by the type of ``settings``:
@@ -435,14 +436,14 @@ class MpcSolver:
         self._slack_unit = data.slack_unit
         return data
 
+    @abc.abstractmethod
     def reset(self) -> None:
         """Forget the warm start: the next solve starts cold."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _solve_qp(self, xu: np.ndarray) -> tuple[np.ndarray | None, str, int, bool]:
         """Solve at xu = [x_0, u_prev] (n + 1,): (z or None on failure, status, iterations,
         keep the warm start after a failure)."""
-        raise NotImplementedError
 
     def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
         """One tick: the first input of the MPC plan at state ``x0`` (n,).
