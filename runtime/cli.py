@@ -24,6 +24,7 @@ from pathlib import Path
 
 from runtime.cliutil import add_json_flag, console_main, print_json, run_main
 from runtime.errors import ConfigError
+from runtime.units import BAR, P_ATM
 
 PLANTS = ("sim", "udp")
 SUBCOMMANDS = ("emulate", "inspect", "bench")
@@ -86,8 +87,8 @@ def _status_line(k: int, rec: dict) -> None:
     if k % 20 == 0:
         sys.stderr.write(
             f"\rt={rec['t']:6.2f}s  alpha={math.degrees(rec['alpha']):+7.2f}deg  "
-            f"beta={math.degrees(rec['beta']):+7.2f}deg  pA={(rec['p_a'] - 101325) / 1e5:5.2f}bar  "
-            f"pB={(rec['p_b'] - 101325) / 1e5:5.2f}bar  late={rec['late_ticks']}  {rec['mode']:8s}"
+            f"beta={math.degrees(rec['beta']):+7.2f}deg  pA={(rec['p_a'] - P_ATM) / BAR:5.2f}bar  "
+            f"pB={(rec['p_b'] - P_ATM) / BAR:5.2f}bar  late={rec['late_ticks']}  {rec['mode']:8s}"
         )
         sys.stderr.flush()
 

@@ -39,6 +39,7 @@ from runtime.control.schedule import (
     outer_tick,
     schedule_init,
 )
+from runtime.paper import INNER_RATE_HZ
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
     ALPHA,
@@ -142,6 +143,8 @@ class SimPlant:
         return {"simulated": True}
 
 
+RESEND_S = 1.0 / INNER_RATE_HZ
+"""Start-up and shutdown: commands are resent once a tick [s]."""
 ARM_WAIT_S = 2.0
 """Start-up: how long the host waits for an unlatched frame acknowledging its VENT [s]."""
 SHUTDOWN_VENT_S = 3.0
@@ -258,7 +261,7 @@ class UdpPlant:
         while self.clock() < deadline:
             seq = self._send(-1, _ZERO, CommandFlags.VENT)
             first = first or seq
-            time.sleep(0.005)
+            time.sleep(RESEND_S)
             frame = self._poll(-1)
             if frame is not None and not self.latched and frame.ack_sequence >= first:
                 return frame
@@ -310,7 +313,7 @@ class UdpPlant:
         while True:
             seq = self._send(self._tick, _ZERO, CommandFlags.VENT)
             first = first or seq
-            time.sleep(0.005)
+            time.sleep(RESEND_S)
             now = self.clock()
             frame = self._poll(self._tick)
             if frame is not None:
@@ -328,7 +331,7 @@ class UdpPlant:
             while self.clock() - t1 < SHUTDOWN_CLOSE_S:
                 seq = self._send(self._tick, _ZERO, CommandFlags.CLOSED)
                 first = first or seq
-                time.sleep(0.005)
+                time.sleep(RESEND_S)
                 frame = self._poll(self._tick)
                 if frame is not None and frame.ack_sequence >= first:
                     result["closed_acknowledged"] = True

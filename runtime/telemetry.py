@@ -7,10 +7,10 @@ The loop never waits for the disk: :meth:`TelemetryWriter.log_tick` appends the 
 a bounded queue (a full queue drops the record and counts it) and a writer thread, waking
 every 10 ms, encodes and writes. Crash safety: the file is unchunked and every message is
 flushed to the operating system as it is written (no fsync: a killed process loses only
-what was still queued, about 10 ms; a power cut may lose more). DESIGN.md measured that
-the default 1 MiB chunks lose the whole file on SIGKILL; unchunked with a flush per message
-loses none. :func:`read_log` reads a file cut anywhere, up to its last complete message,
-without repair.
+what was still queued, about 10 ms; a power cut may lose more). Unchunked, because with
+MCAP's default 1 MiB chunks a SIGKILL loses the unfinished chunk, the whole of a short log.
+:func:`read_log` reads a file cut anywhere, up to its last complete message, without
+repair.
 
 Non-finite floats are written as JSON ``null`` and read back as NaN.
 """
@@ -39,7 +39,7 @@ from mcap.writer import CompressionType, Writer
 
 from runtime.errors import ConfigError
 from runtime.fileio import parse_json
-from runtime.units import DEG_PER_RAD
+from runtime.units import BAR, DEG_PER_RAD
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # the first 8 bytes of every MCAP file (MCAP spec)
 
@@ -437,7 +437,7 @@ def read_ticks(path: str | Path) -> dict[str, np.ndarray]:
 
 
 _PLOTS = (
-    ("pressure [bar]", ("p_src", "p_a", "p_b", "p_a_des", "p_b_des"), 1e-5),
+    ("pressure [bar]", ("p_src", "p_a", "p_b", "p_a_des", "p_b_des"), 1.0 / BAR),
     ("angle [deg]", ("alpha", "beta"), DEG_PER_RAD),
     ("duty", ("duties",), 1.0),
     ("timing [us]", ("lateness_us", "compute_us"), 1.0),

@@ -1,4 +1,4 @@
-"""Dependency directions of the layers (DESIGN.md, issue 11), for every pair:
+"""Dependency directions of the layers (issue 11), for every pair:
 
 - ``runtime/physics/`` imports only the standard library, numpy and the base (BASE);
 - the base imports only the standard library, numpy and itself;
