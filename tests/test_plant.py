@@ -1,6 +1,8 @@
 """The full plant: oracles for the integrator, the two array paths, PWM fidelity, mass,
 gradients and the transport delay."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -312,3 +314,24 @@ def test_lugre_bristles_relax_exponentially_at_the_lugre_rate():
         _, rate_dt = lugre(v, z, fr, xp=np, dt=dt)
         exact = z_ss + (z - z_ss) * np.exp(-lam * dt)
         assert z + dt * rate_dt == pytest.approx(exact, rel=1e-12)
+
+
+def test_bladder_volume_slopes_are_the_derivatives_of_the_volumes():
+    """dV/dalpha returned with V (used for p dV/dt in eq. (1) and (10)) is the derivative of
+    V(alpha), also where V sits at its floor V_min (slope 0): a bladder with V1 = 1e-4 m^3/rad
+    reaches the floor of 2e-5 m^3 within the arm's range. Central differences (h = 1e-6 rad,
+    exact for the quadratic up to rounding, ~1e-10 relative) away from the kinks."""
+    bladder = dataclasses.replace(P.bladder, V0=1e-4, V1=1e-4, V2=1e-5, V_min=2e-5)
+    alpha = np.linspace(-1.2, 1.2, 241) + 1e-3  # off the grid of kinks
+    h = 1e-6
+    v_a, v_b, dv_a, dv_b = bladder_volumes(alpha, bladder, xp=np)
+    up, down = (
+        bladder_volumes(alpha + h, bladder, xp=np),
+        bladder_volumes(alpha - h, bladder, xp=np),
+    )
+    floored = (v_a == bladder.V_min) | (v_b == bladder.V_min)
+    assert 10 < np.count_nonzero(floored) < 200  # both regimes are visited
+    for v_up, v_down, slope in ((up[0], down[0], dv_a), (up[1], down[1], dv_b)):
+        fd = (v_up - v_down) / (2 * h)
+        smooth = np.sign(v_up - bladder.V_min) == np.sign(v_down - bladder.V_min)
+        assert np.all(np.abs(fd - slope)[smooth] <= 1e-6 * np.abs(bladder.V1))

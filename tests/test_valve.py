@@ -131,6 +131,9 @@ def test_dead_band_line_of_the_reference_valve():
     assert frac.tolist() == [0.0, 0.071, 0.0, 0.041]
     # S_db is the open set dc < a0 + a1 |mdot_f0| (eq. (3)): the line itself opens the valve
     assert averaged_open_fraction(0.04, 0.0, V, xp=np) == 0.04
+    assert _mean_open_fraction("resolved", 0.04, 0.04, mdot_f0=0.0) == pytest.approx(
+        0.04, abs=1e-15
+    )
 
 
 def _mean_open_fraction(model, dc, dc_prev, mdot_f0=3e-3):
