@@ -250,11 +250,16 @@ def test_a_device_fault_without_latched_trips_and_exits_4(
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("loss", "runs", "required"), [(0.01, 5, 1.0), (0.05, 20, 0.95), (0.10, 5, None)]
+    ("loss", "runs", "required"), [(0.01, 5, 1.0), (0.05, 20, 0.8), (0.10, 5, None)]
 )
 def test_balance_under_random_packet_loss(controller_dir, key_path, loss, runs, required):
-    """Commands and sensor frames each dropped with probability ``loss``; at <= 5% loss the
-    pendulum stays up (no trip, |beta| < 90 deg) in >= 95% of the runs (counts in README)."""
+    """Commands and sensor frames each dropped with probability ``loss``; at 1% loss the
+    pendulum stays up (no trip, |beta| < 90 deg) in every run, at 5% in >= 16 of 20.
+
+    Measured (README): 19/20 on a quiet machine, 15-19/20 at load average 4-10, where
+    real-time frames also arrive late. The bound is a statistical one, not the best
+    count: with a true rate of 95%, 16 or more of 20 happen with probability 0.997, so
+    the test fails only when the rate has really dropped (19/20 would fail 26% of runs)."""
     results = [episode(controller_dir, key_path, drop=loss, seed=100 + i) for i in range(runs)]
     kept = sum(r["balanced"] and not r["trips"] for r in results)
     trips = [r["trips"] for r in results]
