@@ -2,8 +2,11 @@
 
 Two disjoint run sets per study: ``train`` (seeds 0.., draws from one stream; used for
 sweeps and tuning) and ``heldout`` (other seeds and draws; the numbers that rank). Each
-set contains the nominal plant and ``*_draws`` Monte-Carlo plants with the study's
-uncertain parameters drawn uniformly within +-(relative half-width).
+set contains the nominal plant and ``*_draws`` Monte-Carlo plants, each uncertain
+parameter drawn uniformly on its interval (``synthesis.study.Draw``: relative, a range or
+the plant file's ci95); a draw that breaks a check across fields (Fs >= Fc, ...) is
+drawn again. The controllers are designed on the nominal plant; only the simulated
+plant is drawn.
 """
 
 from __future__ import annotations
@@ -16,22 +19,28 @@ import jax.numpy as jnp
 import numpy as np
 
 from runtime import paper
-from runtime.physics.params import PlantParams
+from runtime.errors import ConfigError
+from runtime.physics.params import PlantParams, check_consistency
 from runtime.physics.plant import ALPHA, BETA, P_A, P_B, StepConfig, initial_state
 from synthesis.candidates import outer_controller, plant_for, pressure_loop
 from synthesis.closed_loop import LoopConfig, kick_sequence, simulate_closed_loop
 from synthesis.metrics import MetricWindows, run_metrics
-from synthesis.study import Candidate, Study
+from synthesis.study import MAX_REDRAWS, Candidate, Study
 
 SET_OFFSETS = {"train": 0, "heldout": 1000}  # seed offsets keep the two sets disjoint
 
 
 @dataclass(frozen=True)
 class RunSet:
-    """The runs of one set: plants (n_plants, stacked), seeds, and per-run labels."""
+    """The runs of one set: plants (plant 0 nominal, then the draws), seeds, labels."""
 
     plants: list[PlantParams]
     seeds: list[int]
+
+    def drawn(self, keys) -> dict[str, np.ndarray]:
+        """Per run (``labels`` order): the value [SI] of each drawn parameter in ``keys``."""
+        values = [p.as_dict() for p in self.plants]
+        return {k: np.asarray([values[i][k] for _, i in self.labels]) for k in keys}
 
     @property
     def labels(self) -> list[tuple[int, int]]:
@@ -40,7 +49,8 @@ class RunSet:
 
 
 def step_config(study: Study) -> StepConfig:
-    return StepConfig.covering(study.substeps, pwm=study.pwm, delay=study.plant.arm.delay)
+    """The study's integration settings; the delay buffer covers every drawn arm delay."""
+    return StepConfig.covering(study.substeps, pwm=study.pwm, delay=study.max_delay)
 
 
 def loop_config(study: Study, duration: float | None = None) -> LoopConfig:
@@ -57,11 +67,27 @@ def run_set(study: Study, which: str) -> RunSet:
     offset = SET_OFFSETS[which] + study.seed
     rng = np.random.default_rng(offset)
     plants = [study.plant]
-    nominal = study.plant.as_dict()
     for _ in range(n_draws):
-        changes = {k: nominal[k] * (1.0 + rng.uniform(-w, w)) for k, w in sc.uncertainty.items()}
-        plants.append(study.plant.replace(**changes))
+        plants.append(draw_plant(study, rng))
     return RunSet(plants=plants, seeds=[offset + i for i in range(n_seeds)])
+
+
+def draw_plant(study: Study, rng: np.random.Generator) -> PlantParams:
+    """One Monte-Carlo plant: every uncertain parameter uniform on its interval, in the
+    study's order, redrawn (all together) while a check across fields fails."""
+    for _ in range(MAX_REDRAWS):
+        changes = {k: rng.uniform(d.lo, d.hi) for k, d in study.scenarios.uncertainty.items()}
+        plant = study.plant.replace(**changes)
+        try:
+            check_consistency(plant)
+        except ConfigError:
+            continue
+        return plant
+    raise ConfigError(
+        "scenarios.uncertainty",
+        f"{MAX_REDRAWS} draws in a row broke a check across fields (check_consistency); "
+        "narrow the intervals",
+    )
 
 
 def stack(trees):

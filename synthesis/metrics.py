@@ -3,7 +3,8 @@
 Windows: the steady state is the span from 1.5 s after the last disturbance (or half the
 run if there is none) to the end; beta RMS is taken from 1 s on. A run that falls
 (|beta| > 90 deg) has NaN for the metrics that only make sense while balancing
-(``WHEN_BALANCED``).
+(``WHEN_BALANCED``). Air: ``air_g`` [g] drawn from the source over the run,
+``air_g_per_s`` [g/s] its mean rate (what an absolute air budget bounds).
 """
 
 from __future__ import annotations
@@ -77,6 +78,7 @@ def run_metrics(
         "recovery_s": recovery,
         "p_track_rms_bar": track,
         "air_g": 1e3 * x[-1, M_SRC],
+        "air_g_per_s": 1e3 * x[-1, M_SRC] / (windows.n_ticks / windows.rate),
         "pulses_per_s": pulses,
         "p_peak_bar": (jnp.max(p) - p0) / BAR,
         "violation_rate": violation,

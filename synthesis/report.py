@@ -13,7 +13,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import synthesis.plots  # noqa: F401  (Agg backend)
-from synthesis.select import Aggregate, Ranked
+from synthesis.select import AIR, Aggregate, Ranked, statistic
 
 P_ATM = 101325.0
 
@@ -90,21 +90,33 @@ def plot_sweep_heatmaps(ranked: list[Ranked], group: str, path: Path) -> bool:
     return True
 
 
-def plot_pareto(ranked: list[Ranked], path: Path) -> None:
-    """Performance (alpha p2p) against air used, one point per balancing candidate."""
+def plot_pareto(
+    ranked: list[Ranked], front: list[Ranked], metric: str, budget: float, path: Path
+) -> None:
+    """``metric`` (a statistic, e.g. alpha p2p) against the mean air rate [g/s], one point
+    per candidate where both are defined; the Pareto front (:func:`synthesis.select.
+    pareto_front`) joined by a line, the air budget [g/s] (when finite) dashed."""
     fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
     for r in ranked:
-        x, y = r.heldout["air_g"].mean, r.heldout["alpha_p2p_deg"].mean
+        x, y = r.heldout[AIR].mean, statistic(r.heldout, metric)
         if not (math.isfinite(x) and math.isfinite(y)):
             continue
         marker = "o" if r.group == "candidate" else "."
         ax.plot(x, y, marker, color="C0" if r.qualified else "C3")
-        if r.group in ("candidate", "tuned"):
-            ax.annotate(r.name, (x, y), fontsize=7, xytext=(3, 3), textcoords="offset points")
-    ax.set_xlabel("air used [g] (held-out mean, bypass losses included)")
-    ax.set_ylabel(r"$\alpha$ limit cycle p2p [deg]")
+        if r.group in ("candidate", "tuned") or r in front:
+            ax.annotate(r.name, (x, y), fontsize=6, xytext=(3, 3), textcoords="offset points")
+    if front:
+        xs = [r.heldout[AIR].mean for r in front]
+        ys = [statistic(r.heldout, metric) for r in front]
+        ax.step(xs, ys, where="post", color="C2", lw=1.2, label="Pareto front")
+    if math.isfinite(budget):
+        ax.axvline(budget, color="k", ls="--", lw=0.8, label=f"air budget {budget:.3g} g/s")
+    ax.set_xlabel("air rate [g/s] (held-out mean, bypass losses included)")
+    ax.set_ylabel(f"{metric} (held-out)")
     ax.set_title("performance vs air (blue: meets requirements; red: does not)", fontsize=9)
     ax.grid(alpha=0.3)
+    if front or math.isfinite(budget):
+        ax.legend(fontsize=8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -135,12 +147,14 @@ def _img(path: Path) -> str:
     return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}"/>'
 
 
-def _fmt(a: Aggregate) -> str:
-    """Mean ± 95% CI, "–" when undefined, and "(n/runs)" when some runs had no value."""
+def _fmt(a: Aggregate, q: int) -> str:
+    """Mean ± 95% CI and the ``q``-th percentile, "–" when undefined, and "(n/runs)" when
+    some runs had no value."""
     if not math.isfinite(a.mean):
         text = "–"
     else:
         text = f"{a.mean:.3g}" + (f" ± {a.ci95:.2g}" if math.isfinite(a.ci95) else "")
+        text += f" · q{q} {a.quantiles[q]:.3g}"
     return text + (f" ({a.n}/{a.runs})" if a.n < a.runs else "")
 
 
@@ -152,11 +166,13 @@ def write_html(
     ranked: list[Ranked],
     figures: list[Path],
     columns: tuple[str, ...],
+    quantile: int,
 ) -> None:
-    """A self-contained report: summary, ranked table (held-out means ± 95% CI), figures."""
+    """A self-contained report: summary, ranked table (held-out means ± 95% CI and the
+    ``quantile``-th percentile), figures."""
     rows = []
     for i, r in enumerate(ranked, 1):
-        cells = "".join(f"<td>{_fmt(r.heldout[c])}</td>" for c in columns)
+        cells = "".join(f"<td>{_fmt(r.heldout[c], quantile)}</td>" for c in columns)
         why = html.escape("; ".join(r.reasons)) or "meets requirements"
         style = "" if r.qualified else ' class="fail"'
         rows.append(
@@ -173,9 +189,9 @@ def write_html(
 td,th{{border:1px solid #ccc;padding:3px 6px;text-align:right}}td:nth-child(2){{text-align:left}}
 tr.fail{{color:#999}}img{{max-width:100%}}figure{{margin:1.5em 0}}</style></head><body>
 <h1>{html.escape(title)}</h1>{body}
-<h2>Ranking (held-out seeds and draws; mean ± 95% CI)</h2>
-<p>(n/N): the mean is over the n of N runs with a value (alpha p2p, beta and recovery
-have one only for a run that balanced); –: undefined, no run had a value.</p>
+<h2>Ranking (held-out seeds and draws; mean ± 95% CI · q{quantile}: percentile)</h2>
+<p>(n/N): the mean and the percentile are over the n of N runs with a value (alpha p2p,
+beta and recovery have one only for a run that balanced); –: undefined, no run had a value.</p>
 <table><tr><th>#</th><th>candidate</th>{head}<th>requirements</th></tr>
 {"".join(rows)}</table>
 <h2>Figures</h2>{figs}

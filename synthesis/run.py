@@ -10,6 +10,12 @@ the controller is written and the summary and the report say so.
 
 JSON under ``OUT`` is strict: an undefined value (a mean over zero balanced runs, a
 confidence interval from one run) is null, with ``<key>_reason`` next to it saying why.
+The summary also holds every metric's held-out percentiles (``quantiles``), the air
+budget in force (``air_budget``), the Pareto front of the ``minimize`` statistic against
+the air rate (``pareto_front``) and the plant draws (``draws``). ``metrics.parquet``
+has one row per run (``stat = "run"``, with the drawn parameter values in
+``drawn.<group.key>`` columns, SI) and, per candidate and set, one row per statistic
+(``stat = "mean"`` or ``"qNN"``; seed and plant -1).
 """
 
 from __future__ import annotations
@@ -28,9 +34,21 @@ from runtime.tables import write_parquet
 from synthesis import report
 from synthesis.candidates import mpc_params, outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
-from synthesis.evaluate import evaluate_candidate, run_set, step_config
+from synthesis.evaluate import RunSet, evaluate_candidate, run_set, step_config
 from synthesis.metrics import WHEN_BALANCED
-from synthesis.select import Aggregate, Ranked, ci_reason, rank, undefined_reason
+from synthesis.select import (
+    AIR,
+    Aggregate,
+    Budget,
+    Ranked,
+    aggregate,
+    budget_of,
+    ci_reason,
+    pareto_front,
+    rank,
+    statistic,
+    undefined_reason,
+)
 from synthesis.study import EMITTABLE, METRICS, Candidate, Study
 from synthesis.tune import tune
 
@@ -41,6 +59,7 @@ TABLE_COLUMNS = (
     "beta_peak_deg",
     "recovery_s",
     "air_g",
+    "air_g_per_s",
     "p_track_rms_bar",
     "pulses_per_s",
     "p_peak_bar",
@@ -60,21 +79,53 @@ class StudyResult:
     summary: dict
 
 
-def _metrics_table(results: dict[str, dict[str, dict[str, np.ndarray]]], labels, groups) -> dict:
-    cols: dict[str, list] = {"candidate": [], "group": [], "set": [], "seed": [], "plant": []}
+def _metrics_table(
+    results: dict[str, dict[str, dict[str, np.ndarray]]],
+    sets: dict[str, RunSet],
+    groups: dict[str, str],
+    drawn: tuple[str, ...],
+    quantiles: tuple[int, ...],
+) -> dict:
+    """Columns of ``metrics.parquet``: per run, then per candidate, set and statistic."""
+    cols: dict[str, list] = {
+        "candidate": [],
+        "group": [],
+        "set": [],
+        "stat": [],
+        "seed": [],
+        "plant": [],
+    }
     cols.update({m: [] for m in (*METRICS, "status")})
+    cols.update({f"drawn.{k}": [] for k in drawn})
     for which, per_candidate in results.items():
         if not per_candidate:
             continue
+        labels, values = sets[which].labels, sets[which].drawn(drawn)
         for name, metrics in per_candidate.items():
-            for i, (seed, plant) in enumerate(labels[which]):
-                cols["candidate"].append(name)
-                cols["group"].append(groups[name])
-                cols["set"].append(which)
-                cols["seed"].append(seed)
-                cols["plant"].append(plant)
-                for m in (*METRICS, "status"):
-                    cols[m].append(float(metrics[m][i]))
+            rows = [("run", seed, plant, i) for i, (seed, plant) in enumerate(labels)]
+            rows += [(stat, -1, -1, None) for stat in ("mean", *(f"q{q}" for q in quantiles))]
+            aggs = {m: aggregate(metrics[m], quantiles) for m in METRICS}
+            for stat, seed, plant, i in rows:
+                for key, value in (
+                    ("candidate", name),
+                    ("group", groups[name]),
+                    ("set", which),
+                    ("stat", stat),
+                    ("seed", seed),
+                    ("plant", plant),
+                ):
+                    cols[key].append(value)
+                for m in METRICS:
+                    if stat == "run":
+                        value = metrics[m][i]
+                    elif stat == "mean":
+                        value = aggs[m].mean
+                    else:
+                        value = aggs[m].quantiles[int(stat[1:])]
+                    cols[m].append(float(value))
+                cols["status"].append(float(metrics["status"][i]) if i is not None else math.nan)
+                for k in drawn:
+                    cols[f"drawn.{k}"].append(float(values[k][i]) if i is not None else math.nan)
     return {k: np.asarray(v) for k, v in cols.items()}
 
 
@@ -228,6 +279,19 @@ def metric_fields(heldout: dict[str, Aggregate]) -> dict:
     return out
 
 
+def quantile_fields(heldout: dict[str, Aggregate]) -> dict:
+    """``{"q90": {metric: value}}`` for every percentile held: null with a reason if undefined."""
+    out: dict = {}
+    for q in next(iter(heldout.values())).quantiles:
+        fields: dict = {}
+        for m in METRICS:
+            a = heldout[m]
+            value = a.quantiles[q]
+            fields.update({m: value} if math.isfinite(value) else _mean_fields(m, m, a))
+        out[f"q{q}"] = fields
+    return out
+
+
 def _candidate_summary(r: Ranked) -> dict:
     ci: dict = {}
     for m in METRICS:
@@ -240,6 +304,7 @@ def _candidate_summary(r: Ranked) -> dict:
         "held_out_runs": r.runs,
         "balanced_runs": r.balanced,
         "metrics": metric_fields(r.heldout),
+        "quantiles": quantile_fields(r.heldout),
         "ci95": ci,
         "n": {m: r.heldout[m].n for m in METRICS},  # runs with a value, of held_out_runs
     }
@@ -285,10 +350,14 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
     emittable = [x.name for x in ranked if x.qualified and designs[x.name] in EMITTABLE]
     chosen = emittable[0] if emittable else None
     best = next((x.name for x in ranked if x.qualified), None)
-    labels = {w: s.labels for w, s in sets.items() if results[w]}
-    write_parquet(_metrics_table(results, labels, groups), out / "metrics.parquet")
+    drawn = tuple(study.scenarios.uncertainty)
+    quantiles = study.selection.quantiles
+    table = _metrics_table(results, sets, groups, drawn, quantiles)
+    write_parquet(table, out / "metrics.parquet")
+    budget = budget_of(results["heldout"], study.selection)
+    front = pareto_front(ranked, study.selection.minimize)
     t0 = time.perf_counter()
-    figures = _figures(study, candidates, ranked, chosen, out, traces)
+    figures = _figures(study, candidates, ranked, chosen, out, traces, budget, front)
     timings["report_s"] = time.perf_counter() - t0
     replay_dbeta = None
     if chosen is not None:
@@ -332,6 +401,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         "first call per law shape, compilation included: "
         f"{', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
     ]
+    lines += _choice_lines(study, ranked, chosen, budget, front)
     if replay_dbeta is not None:
         lines.append(
             f"Runtime replay of the chosen controller: max |dbeta| = {replay_dbeta:.2e} rad over "
@@ -346,6 +416,12 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         "chosen": chosen,
         "candidates": [_candidate_summary(r) for r in ranked],
         "bar": verdict,
+        "air_budget": _budget_fields(budget),
+        "pareto_front": _front_fields(front, study.selection.minimize, chosen),
+        "draws": [
+            {"parameter": d.key, "lo": d.lo, "hi": d.hi, "source": d.source}
+            for d in study.scenarios.uncertainty.values()
+        ],
         "timings": timings,
         "replay_max_abs_dbeta_rad": replay_dbeta,
     }
@@ -360,12 +436,80 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         ranked=ranked,
         figures=figures,
         columns=TABLE_COLUMNS,
+        quantile=study.selection.quantile,
     )
     return StudyResult(ranked, chosen, timings, replay_dbeta, verdict, summary)
 
 
+def _budget_fields(budget: Budget) -> dict:
+    """The air budget for JSON: g/s (null: none or undefined, with the reason) and basis."""
+    if math.isfinite(budget.g_per_s):
+        return {"g_per_s": budget.g_per_s, "basis": budget.basis}
+    why = "no air budget in [selection]" if budget.reason is None else budget.reason
+    return {"g_per_s": None, "g_per_s_reason": why, "basis": budget.basis}
+
+
+def _front_fields(front: list[Ranked], metric: str, chosen: str | None) -> dict:
+    """The Pareto front for JSON: the statistic it trades, its points by air ascending."""
+    return {
+        "metric": metric,
+        "air_metric": AIR,
+        "chosen_on_front": None if chosen is None else chosen in {r.name for r in front},
+        "points": [
+            {
+                "name": r.name,
+                metric: statistic(r.heldout, metric),
+                AIR: r.heldout[AIR].mean,
+                "qualified": r.qualified,
+            }
+            for r in front
+        ],
+    }
+
+
+def _choice_lines(
+    study: Study, ranked: list[Ranked], chosen: str | None, budget: Budget, front: list[Ranked]
+) -> list[str]:
+    """Report sentences on the draws, the air budget and the Pareto front."""
+    sel = study.selection
+    draws = study.scenarios.uncertainty.values()
+    lines = [
+        "Plant draws (uniform, SI): "
+        + ("; ".join(f"{d.key} in [{d.lo:.4g}, {d.hi:.4g}] ({d.source})" for d in draws) or "none")
+        + "."
+    ]
+    if math.isnan(budget.g_per_s):
+        lines.append(f"Air budget: undefined ({budget.reason}); no candidate meets it.")
+    else:
+        over = sum(r.over_budget for r in ranked)
+        lines.append(f"Air budget: {budget.basis}; {over} candidates over it.")
+    q = f"q{sel.quantile}"
+    points = ", ".join(
+        f"{r.name} ({r.heldout[AIR].mean:.3g} g/s, {statistic(r.heldout, sel.minimize):.3g})"
+        for r in front
+    )
+    lines.append(
+        f"Pareto front of {sel.minimize} against the air rate (candidates meeting every "
+        f"requirement but the budget): {points or 'empty'}"
+        + (
+            ""
+            if chosen is None
+            else f"; the chosen is {'' if chosen in {r.name for r in front} else 'not '}on it"
+        )
+        + f". Percentiles shown beside the means: {q} over the held-out runs with a value."
+    )
+    return lines
+
+
 def _figures(
-    study: Study, candidates, ranked: list[Ranked], chosen, out: Path, traces
+    study: Study,
+    candidates,
+    ranked: list[Ranked],
+    chosen,
+    out: Path,
+    traces,
+    budget: Budget,
+    front: list[Ranked],
 ) -> list[Path]:
     """Fig. 9-style traces (first held-out run) of the leading candidates and the baseline,
     sweep heatmaps, the Pareto plot and the Bode plot of the chosen design model."""
@@ -379,7 +523,7 @@ def _figures(
         if report.plot_sweep_heatmaps(ranked, group, path):
             figures.append(path)
     figures.append(out / "pareto.png")
-    report.plot_pareto(ranked, figures[-1])
+    report.plot_pareto(ranked, front, study.selection.minimize, budget.g_per_s, figures[-1])
     figures.append(out / "bode.png")
     report.plot_bode(outer_design(by_name[chosen or study.selection.baseline]).plant, figures[-1])
     return figures

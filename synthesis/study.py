@@ -12,15 +12,23 @@ See ``studies/paper.toml`` for the annotated default.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from runtime import paper
 from runtime.control.pressure import MAPPINGS
 from runtime.errors import ConfigError
-from runtime.physics.params import PlantParams, load_params
-from runtime.units import BAR
+from runtime.physics.params import (
+    PlantParams,
+    check_consistency,
+    check_field,
+    ci95_of,
+    load_params,
+)
+from runtime.units import BAR, accepted_units, to_si
 from synthesis.config import (
     check_number,
     get_choice,
@@ -44,6 +52,7 @@ METRICS = (
     "recovery_s",
     "p_track_rms_bar",
     "air_g",
+    "air_g_per_s",
     "pulses_per_s",
     "p_peak_bar",
     "violation_rate",
@@ -93,6 +102,149 @@ class Candidate:
 
 
 @dataclass(frozen=True)
+class Draw:
+    """One drawn plant parameter: uniform on [lo, hi], in the field's SI unit.
+
+    ``source`` says where the interval came from: ``"relative +-w"`` (nominal x (1 +- w)),
+    ``"range"`` (given in the study) or ``"ci95 of FILE"`` (the plant file's 95 % interval).
+    """
+
+    key: str
+    lo: float
+    hi: float
+    source: str
+
+
+DRAW_SOURCES = ("ci95",)  # values of an uncertainty entry's `from`
+MAX_REDRAWS = 1000  # rejection sampling of draws that break a cross-field plant check
+
+
+def _field_unit(plant: PlantParams, key: str) -> tuple[type, str, str]:
+    """(parameter class, field name, SI unit) of the dotted plant parameter ``key``."""
+    group, _, name = key.partition(".")
+    cls = type(getattr(plant, group))
+    meta = next(f.metadata for f in dataclasses.fields(cls) if f.name == name)
+    return cls, name, meta["unit"]
+
+
+def _draw(plant: PlantParams, key: str, entry, full: str, source_file: str) -> Draw:
+    """Validate one ``[scenarios.uncertainty]`` entry (see :func:`_uncertainty`)."""
+    cls, name, si_unit = _field_unit(plant, key)
+    nominal = plant.as_dict()[key]
+    if not isinstance(entry, dict):
+        width = check_number(full, entry, lo=0.0, hi=0.9)
+        lo, hi = sorted((nominal * (1.0 - width), nominal * (1.0 + width)))
+        draw = Draw(key, lo, hi, f"relative +-{width:g}")
+    else:
+        allowed = {"range", "unit", "from"}
+        extra = set(entry) - allowed
+        if extra:
+            raise ConfigError(
+                f"{full}.{sorted(extra)[0]}", f"unknown key; allowed: {sorted(allowed)}"
+            )
+        source = entry.get("from")
+        if source is not None and source not in DRAW_SOURCES:
+            raise ConfigError(f"{full}.from", f"{show(source)} is not one of {DRAW_SOURCES}")
+        given = "range" in entry or "unit" in entry
+        fallback = _range(entry, full, si_unit) if given else None
+        ci = ci95_of(plant).get(key) if source == "ci95" else None
+        if ci is not None:
+            draw = _clipped(Draw(key, ci[0], ci[1], f"ci95 of {source_file}"), cls, name)
+        elif fallback is not None:
+            note = f" (fallback: {source_file} gives no ci95)" if source == "ci95" else ""
+            draw = Draw(key, *fallback, f"range{note}")
+        elif source == "ci95":
+            raise ConfigError(
+                f"{full}.from",
+                f"the plant file {source_file} gives no ci95 for {key}; add ci95 = [lo, hi] "
+                f'to its entry or give a fallback range = [lo, hi] with its unit ("{si_unit}")',
+            )
+        else:
+            raise ConfigError(
+                full, f'give range = [lo, hi] with unit (e.g. "{si_unit}") or from = "ci95"'
+            )
+    for end in (draw.lo, draw.hi):
+        try:
+            check_field(key, cls, name, end)
+        except ConfigError as exc:
+            raise ConfigError(full, f"draws reach {end:g} {si_unit}: {exc.message}") from None
+    return draw
+
+
+def _clipped(draw: Draw, cls: type, name: str) -> Draw:
+    """A ci95 draw cut to the field's closed admissible bounds (a latency identified as
+    5 +- 0.4 ms is drawn up to the 5 ms the plant admits); open bounds are not cut, so an
+    interval reaching one is refused."""
+    meta = next(f.metadata for f in dataclasses.fields(cls) if f.name == name)
+    lo = max(draw.lo, meta["lo"]) if not meta["open_lo"] else draw.lo
+    hi = min(draw.hi, meta["hi"]) if not meta["open_hi"] else draw.hi
+    if (lo, hi) == (draw.lo, draw.hi):
+        return draw
+    note = f", cut to the admissible [{meta['lo']:g}, {meta['hi']:g}] {meta['unit']}"
+    return Draw(draw.key, lo, hi, draw.source + note)
+
+
+def _range(entry: dict, full: str, si_unit: str) -> tuple[float, float]:
+    """``range = [lo, hi]`` with its ``unit``, in SI, lo <= hi."""
+    values, unit = entry.get("range"), entry.get("unit")
+    if not isinstance(values, list) or len(values) != 2:
+        raise ConfigError(f"{full}.range", f"expected [lo, hi], got {show(values)}")
+    if unit is None:  # never SI by default
+        raise ConfigError(
+            full, f"missing 'unit' for range {show(values)}; one of {accepted_units(si_unit)}"
+        )
+    if not isinstance(unit, str) or unit not in accepted_units(si_unit):
+        raise ConfigError(
+            f"{full}.unit",
+            f"{show(unit)} is not allowed here; use one of {accepted_units(si_unit)}",
+        )
+    lo, hi = (
+        to_si(f"{full}.range[{i}]", check_number(f"{full}.range[{i}]", v), unit, si_unit)
+        for i, v in enumerate(values)
+    )
+    if not lo <= hi:
+        raise ConfigError(f"{full}.range", f"{show(values)}: lo must not exceed hi")
+    return lo, hi
+
+
+def _uncertainty(sc: dict, plant: PlantParams, source_file: str) -> dict[str, Draw]:
+    """``[scenarios.uncertainty]``: ``"group.key" = ENTRY`` for any plant parameter, ENTRY
+    one of ``0.2`` (relative half-width: nominal x (1 +- 0.2)), ``{ range = [lo, hi],
+    unit = "..." }`` or ``{ from = "ci95" }`` (the plant file's interval for the key; with
+    a ``range`` as fallback where the file gives none). Every draw is uniform on its
+    interval, which must lie in the field's admissible interval; draws that break a
+    check across fields (Fs >= Fc, r_lam > b, p_src > p0) are redrawn, and the study is
+    refused when even the most favourable corner of the intervals breaks one."""
+    uncertainty = sc.get("uncertainty", {})
+    if not isinstance(uncertainty, dict):
+        raise ConfigError(
+            "scenarios.uncertainty",
+            f'expected a table {{ "group.key" = 0.2 }}, got {show(uncertainty)}',
+        )
+    known = plant.as_dict()
+    draws = {}
+    for key, entry in uncertainty.items():
+        full = f"scenarios.uncertainty.{key}"
+        if key not in known:
+            raise ConfigError(full, "unknown plant parameter")
+        draws[key] = _draw(plant, key, entry, full, source_file)
+    best = {k: d.lo if k in LOW_IS_FEASIBLE else d.hi for k, d in draws.items()}
+    try:
+        check_consistency(plant.replace(**best))
+    except ConfigError as exc:
+        raise ConfigError(
+            f"scenarios.uncertainty.{exc.key}",
+            f"no draw can satisfy it: {exc.message} (at the most favourable ends of the intervals)",
+        ) from None
+    return draws
+
+
+# parameters whose low end favours the cross-field checks (check_consistency): the
+# Coulomb level under stiction, critical ratios under the laminar band, ambient under source
+LOW_IS_FEASIBLE = {"friction.Fc", "valve.b", "bypass.b", "gas.p0"}
+
+
+@dataclass(frozen=True)
 class Scenarios:
     beta0: float  # rad
     disturbance_times: tuple[float, ...]  # s
@@ -101,7 +253,7 @@ class Scenarios:
     heldout_seeds: int
     train_draws: int
     heldout_draws: int
-    uncertainty: dict[str, float]  # "group.key" -> relative half-width of a uniform draw
+    uncertainty: dict[str, Draw]  # "group.key" -> its uniform draw
 
 
 @dataclass(frozen=True)
@@ -115,13 +267,51 @@ class Tuning:
     batch: int
 
 
+QUANTILE_NAME = re.compile(r"(?P<metric>[a-z0-9_]+)_q(?P<q>[1-9][0-9]?)")  # alpha_p2p_deg_q90
+AIR_RATE_UNITS = {"kg/s": 1.0, "g/s": 1e-3, "g/min": 1e-3 / 60.0}  # -> kg/s
+
+
+def split_metric(name: str) -> tuple[str, int | None]:
+    """``"alpha_p2p_deg_q90"`` -> ``("alpha_p2p_deg", 90)``; a plain metric -> ``(name, None)``."""
+    match = QUANTILE_NAME.fullmatch(name)
+    if match and match["metric"] in METRICS:
+        return match["metric"], int(match["q"])
+    return name, None
+
+
+def is_statistic(name: object) -> bool:
+    """Whether ``name`` is a metric (its held-out mean) or ``METRIC_qNN`` (its NN-th
+    percentile over the held-out runs with a value, NN in 1..99)."""
+    return isinstance(name, str) and split_metric(name)[0] in METRICS
+
+
 @dataclass(frozen=True)
 class Selection:
-    require: dict[str, tuple[str, float]]  # metric -> (">=" or "<=", bound)
+    """How candidates qualify and rank (``synthesis.select``).
+
+    require: statistic -> (">=" or "<=", bound), a statistic being a metric's held-out
+    mean (``alpha_p2p_deg``) or percentile (``alpha_p2p_deg_q90``); minimize, then: the
+    statistics ranked on. Air budget, at most one kind: ``air_budget`` [kg/s], absolute,
+    on the mean air rate; or ``air_budget_factor`` times the mean air rate of
+    ``air_budget_reference`` (a candidate, the baseline by default), which must balance in
+    every held-out run (else the budget is undefined and no candidate meets it); neither:
+    no budget. quantile [percent]: the percentile reported beside every mean.
+    """
+
+    require: dict[str, tuple[str, float]]
     minimize: str
     then: str
     baseline: str
-    air_budget_factor: float  # chosen may use at most this times the baseline's air
+    air_budget: float | None = None
+    air_budget_factor: float | None = None
+    air_budget_reference: str | None = None
+    quantile: int = 90
+
+    @property
+    def quantiles(self) -> tuple[int, ...]:
+        """Every percentile reported or used by a rule, ascending."""
+        used = {split_metric(m)[1] for m in (*self.require, self.minimize, self.then)}
+        return tuple(sorted({self.quantile, *used} - {None}))
 
 
 @dataclass(frozen=True)
@@ -138,6 +328,12 @@ class Study:
     selection: Selection
     source: Path = field(default=Path("."))
     quick: bool = False  # --quick: held-out runs only, no tuning
+
+    @property
+    def max_delay(self) -> float:
+        """Largest arm transport delay [s] of the nominal plant and its draws."""
+        draw = self.scenarios.uncertainty.get("arm.delay")
+        return max(self.plant.arm.delay, draw.hi if draw is not None else 0.0)
 
 
 CANDIDATE_KEYS = {
@@ -194,7 +390,6 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
 def _sweep_candidates(
     entry: dict, key: str, by_name: dict[str, Candidate], p0: float
 ) -> list[Candidate]:
-    import dataclasses
     import itertools
 
     if not isinstance(entry, dict):
@@ -247,10 +442,21 @@ def _sweep_candidates(
     return out
 
 
+SELECTION_KEYS = {
+    "require",
+    "minimize",
+    "then",
+    "baseline",
+    "air_budget",
+    "air_budget_factor",
+    "air_budget_reference",
+    "quantile",
+}
+
+
 def _selection(data: dict, names: set[str]) -> Selection:
-    table = get_table(
-        data, "selection", {"require", "minimize", "then", "baseline", "air_budget_factor"}
-    )
+    table = get_table(data, "selection", SELECTION_KEYS)
+    statistics = f"a metric of {METRICS}, or METRIC_qNN for its NN-th percentile (1-99)"
     require = {}
     rules = table.get("require", {})
     if not isinstance(rules, dict):
@@ -260,8 +466,8 @@ def _selection(data: dict, names: set[str]) -> Selection:
         )
     for metric, rule in rules.items():
         full = f"selection.require.{metric}"
-        if metric not in METRICS:
-            raise ConfigError(full, f"not a computed metric; metrics: {METRICS}")
+        if not is_statistic(metric):
+            raise ConfigError(full, f"not a computed metric; give {statistics}")
         if not (
             isinstance(rule, list)
             and len(rule) == 2
@@ -271,12 +477,12 @@ def _selection(data: dict, names: set[str]) -> Selection:
             raise ConfigError(full, f'expected [">=" or "<=", number], got {show(rule)}')
         require[metric] = (rule[0], check_number(full, rule[1]))
     if "minimize" not in table:
-        raise ConfigError("selection.minimize", f"missing; give one of {METRICS}")
+        raise ConfigError("selection.minimize", f"missing; give {statistics}")
     chosen = {"minimize": table["minimize"], "then": table.get("then", table["minimize"])}
     for key, metric in chosen.items():
-        if not isinstance(metric, str) or metric not in METRICS:
+        if not is_statistic(metric):
             raise ConfigError(
-                f"selection.{key}", f"{show(metric)} is not a computed metric; metrics: {METRICS}"
+                f"selection.{key}", f"{show(metric)} is not a computed metric; give {statistics}"
             )
     baseline = table.get("baseline")
     if not isinstance(baseline, str) or baseline not in names:
@@ -286,10 +492,43 @@ def _selection(data: dict, names: set[str]) -> Selection:
         minimize=chosen["minimize"],
         then=chosen["then"],
         baseline=table["baseline"],
-        air_budget_factor=get_number(
-            table, "selection", "air_budget_factor", lo=0.1, hi=100.0, default=1.0
-        ),
+        **_air_budget(table, baseline, names),
+        quantile=get_integer(table, "selection", "quantile", lo=1, hi=99, default=90),
     )
+
+
+def _air_budget(table: dict, baseline: str, names: set[str]) -> dict:
+    """The ``air_budget*`` fields of :class:`Selection` (absolute, relative or none)."""
+    given = sorted({"air_budget", "air_budget_factor"} & set(table))
+    if len(given) == 2:
+        raise ConfigError(
+            "selection.air_budget_factor",
+            "give either an absolute air_budget or an air_budget_factor, not both",
+        )
+    if "air_budget_reference" in table and "air_budget_factor" not in table:
+        raise ConfigError("selection.air_budget_reference", "applies only with air_budget_factor")
+    if "air_budget" in table:
+        entry, full = table["air_budget"], "selection.air_budget"
+        units = sorted(AIR_RATE_UNITS)
+        if isinstance(entry, dict) and set(entry) == {"value"}:  # never SI by default
+            raise ConfigError(full, f"missing 'unit' for {show(entry['value'])}; one of {units}")
+        if not isinstance(entry, dict) or set(entry) != {"value", "unit"}:
+            raise ConfigError(
+                full, f'expected {{ value = ..., unit = "g/s" }} (units {units}), got {show(entry)}'
+            )
+        if not isinstance(entry["unit"], str) or entry["unit"] not in AIR_RATE_UNITS:
+            raise ConfigError(f"{full}.unit", f"{show(entry['unit'])} is not one of {units}")
+        value = check_number(f"{full}.value", entry["value"], lo=0.0)
+        return {"air_budget": value * AIR_RATE_UNITS[entry["unit"]]}
+    if "air_budget_factor" in table:
+        reference = table.get("air_budget_reference", baseline)
+        if not isinstance(reference, str) or reference not in names:
+            raise ConfigError(
+                "selection.air_budget_reference", f"{show(reference)} is not a candidate"
+            )
+        factor = get_number(table, "selection", "air_budget_factor", lo=0.1, hi=100.0)
+        return {"air_budget_factor": factor, "air_budget_reference": reference}
+    return {}
 
 
 def _tuning(data: dict, names: set[str]) -> Tuning:
@@ -362,17 +601,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
     times = get_quantity_list(
         sc, "scenarios", "disturbance_times", "s", lo=0.0, hi=duration - 1.0, default=()
     )
-    uncertainty = sc.get("uncertainty", {})
-    if not isinstance(uncertainty, dict):
-        raise ConfigError(
-            "scenarios.uncertainty",
-            f'expected a table {{ "group.key" = 0.2 }}, got {show(uncertainty)}',
-        )
-    known = plant.as_dict()
-    for k in uncertainty:
-        if k not in known:
-            raise ConfigError(f"scenarios.uncertainty.{k}", "unknown plant parameter")
-        get_number(uncertainty, "scenarios.uncertainty", k, lo=0.0, hi=0.9)
+    uncertainty = _uncertainty(sc, plant, params_ref)
     scenarios = Scenarios(
         beta0=get_quantity(
             sc, "scenarios", "beta0", "rad", lo=-0.5, hi=0.5, default=math.radians(5.0)
@@ -383,7 +612,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         heldout_seeds=get_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
         train_draws=get_integer(sc, "scenarios", "train_draws", lo=0, hi=64, default=2),
         heldout_draws=get_integer(sc, "scenarios", "heldout_draws", lo=0, hi=64, default=2),
-        uncertainty={k: float(v) for k, v in uncertainty.items()},
+        uncertainty=uncertainty,
     )
     entries = data.get("candidate", [])
     if not isinstance(entries, list) or not entries:
@@ -435,8 +664,6 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
 def shrink(study: Study) -> Study:
     """The ``--quick`` study: 2 held-out seeds, no draws, every 3rd sweep point, no train
     runs and no tuning (its compilation alone takes most of a minute)."""
-    import dataclasses
-
     sc = dataclasses.replace(
         study.scenarios, train_seeds=2, heldout_seeds=2, train_draws=0, heldout_draws=0
     )

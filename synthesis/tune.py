@@ -5,8 +5,9 @@ amplitude and the inner-loop time constant tau_p. The LQR gain is recomputed ins
 differentiated function by a structure-preserving doubling solver of the discrete
 algebraic Riccati equation (:func:`dare`, unrolled, so ``jax.grad`` flows through it);
 the Kalman gain stays that of the base design. The cost is the expected closed-loop
-cost over the train seeds and draws (a short horizon, disturbances included):
-mean beta^2 / (1 deg)^2 + var(alpha) / (2 deg)^2, plus a penalty on air use.
+cost over the train seeds and plant draws (a short horizon, disturbances included):
+mean beta^2 / (1 deg)^2 + var(alpha, second half) / (2 deg)^2, plus a penalty on air
+use: a hinge on the air rate above an absolute air budget, else a price per gram.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from synthesis.evaluate import RunSet, kicks_for, loop_config, stack
 from synthesis.study import Candidate, Study
 
 DOUBLING_STEPS = 40  # quadratic convergence: far more than enough for these models
-AIR_WEIGHT = 0.5  # cost per gram of air over the horizon
+AIR_WEIGHT = 0.5  # cost per gram of air over the horizon (no absolute air budget)
+BUDGET_WEIGHT = 50.0  # cost per unit relative excess of the air rate over the budget
 BETA_REF, ALPHA_REF = math.radians(1.0), math.radians(2.0)
 
 
@@ -74,10 +76,18 @@ def initial_theta(candidate: Candidate) -> dict[str, jnp.ndarray]:
     }
 
 
-def tune(
-    study: Study, base: Candidate, runs: RunSet, *, on_step: Callable[[], None] | None = None
-) -> tuple[Candidate, list[float]]:
-    """Adam on the expected cost; returns the tuned candidate and the cost history."""
+def tuning_cost(
+    study: Study, base: Candidate, runs: RunSet
+) -> tuple[Callable[[dict], jnp.ndarray], dict[str, jnp.ndarray]]:
+    """The expected tuning cost over the first ``tuning.batch`` train runs (seeds x plant
+    draws, in ``runs.labels`` order) as a jax function of theta, and theta of ``base``.
+
+    Per run, over the tuning horizon: mean beta^2 / (1 deg)^2 + var(alpha over the second
+    half) / (2 deg)^2 (the limit cycle, after the start and the kicks in the first half),
+    plus the air term: with an absolute air budget, BUDGET_WEIGHT times the relative
+    excess of the run's air rate over it (0 within the budget); otherwise AIR_WEIGHT per
+    gram.
+    """
     tuning = study.tuning
     config = loop_config(study, duration=tuning.horizon)
     law0 = outer_design(base).law
@@ -88,7 +98,13 @@ def tune(
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
     kicks = kicks_for(study, config)
     pressure0 = pressure_loop(base, study.plant)
-    free = set(tuning.parameters)
+    budget = study.selection.air_budget  # kg/s or None
+    late = config.n_ticks // 2
+
+    def air_term(m_src):
+        if budget is None:
+            return AIR_WEIGHT * 1e3 * m_src
+        return BUDGET_WEIGHT * jax.nn.relu(m_src / tuning.horizon / budget - 1.0)
 
     def cost(theta):
         q_d, r_d = _extended_weights(theta["log_q"], theta["log_r"], n, law0.dt)
@@ -105,13 +121,23 @@ def tune(
             noise = jax.random.normal(key, (config.n_ticks, 5), dtype=jnp.float64)
             x = simulate_closed_loop(plant, pressure, lqg_outer(law), s0, noise, kicks, config).x
             beta_term = jnp.mean(x[:, BETA] ** 2) / BETA_REF**2
-            alpha_term = jnp.var(x[:, ALPHA]) / ALPHA_REF**2
-            return beta_term + alpha_term + AIR_WEIGHT * 1e3 * x[-1, M_SRC]
+            alpha_term = jnp.var(x[late:, ALPHA]) / ALPHA_REF**2
+            return beta_term + alpha_term + air_term(x[-1, M_SRC])
 
         return jnp.mean(jax.vmap(one)(plants, keys))
 
+    return cost, initial_theta(base)
+
+
+def tune(
+    study: Study, base: Candidate, runs: RunSet, *, on_step: Callable[[], None] | None = None
+) -> tuple[Candidate, list[float]]:
+    """Adam on the expected cost (:func:`tuning_cost`); returns the tuned candidate and
+    the cost history."""
+    tuning = study.tuning
+    free = set(tuning.parameters)
+    cost, theta = tuning_cost(study, base, runs)
     value_and_grad = jax.jit(jax.value_and_grad(cost))
-    theta = initial_theta(base)
     m = jax.tree_util.tree_map(jnp.zeros_like, theta)
     v = jax.tree_util.tree_map(jnp.zeros_like, theta)
     history, best = [], (math.inf, theta)

@@ -34,13 +34,19 @@ def edited_study(tmp_path, old, new):
     [
         ('design = "lqg-paper"', 'design = "pid"', "candidate[0].design"),
         ('minimize = "alpha_p2p_deg"', 'minimize = "happiness"', "selection.minimize"),
-        ('"arm.k" = 0.2', '"arm.kk" = 0.2', "scenarios.uncertainty.arm.kk"),
+        ('"arm.k" = { from', '"arm.kk" = { from', "scenarios.uncertainty.arm.kk"),
+        ('range = [0.5, 1.5], unit = "ms"', 'range = [1.5, 0.5], unit = "ms"',
+         "scenarios.uncertainty.arm.delay.range"),
+        ('from = "ci95", range = [0.005', 'from = "prior", range = [0.005',
+         "scenarios.uncertainty.valve.a0.from"),
+        ('minimize = "alpha_p2p_deg"', 'minimize = "alpha_p2p_deg_q900"', "selection.minimize"),
+        ('unit = "g/s"', 'unit = "l"', "selection.air_budget.unit"),
         ("jitter_bar = [0.0, 0.02, 0.04, 0.08]", "jitter_bar = []", "sweep[0].jitter_bar"),
         ('base = "aware-lqg"', 'base = "nobody"', "sweep[0].base"),
         ('baseline = "paper-lqg-jitter"', 'baseline = "ghost"', "selection.baseline"),
         ("require = { balanced_rate", "require = { joy", "selection.require.joy"),
     ],
-)
+)  # fmt: skip
 def test_bad_study_exits_2_before_any_simulation(tmp_path, capsys, old, new, key):
     out = tmp_path / "out"
     assert main(["run", str(edited_study(tmp_path, old, new)), "--out", str(out)]) == 2
@@ -79,6 +85,7 @@ def test_quick_study_runs_end_to_end(tmp_path, capsys):
     assert "data:image/png;base64," in (out / "report.html").read_text()  # self-contained
     table = read_parquet(out / "metrics.parquet")
     assert set(table["set"]) == {"heldout"}  # --quick ranks on held-out runs only
+    assert set(table["stat"]) == {"run", "mean", "q90"}
     # chosen: the first qualified candidate, in rank order, that the artifact can hold
     designs = {c.name: c.design for c in load_study(PAPER, quick=True).candidates}
     qualified = [c for c in summary["candidates"] if c["qualified"]]

@@ -23,8 +23,8 @@ from synthesis.study import METRICS, Selection
 PLANT = Path(__file__).resolve().parents[1] / "studies" / "calibrated_plant.toml"
 BASE = "paper-lqg-jitter"
 NO_REQUIREMENTS = Selection(
-    require={}, minimize="alpha_p2p_deg", then="recovery_s", baseline=BASE, air_budget_factor=100.0
-)
+    require={}, minimize="alpha_p2p_deg", then="recovery_s", baseline=BASE
+)  # and no air budget
 
 
 def runs(balanced: list[bool], *, p2p: float = 2.0, recovery: float = 0.5, air: float = 1.0):
@@ -123,7 +123,6 @@ def test_nothing_qualifies_but_some_balance():
         minimize="alpha_p2p_deg",
         then="recovery_s",
         baseline=BASE,
-        air_budget_factor=1.0,
     )
     ranked = ranked_of(
         {BASE: runs([False, True, False, False]), "a": runs([True] * 3 + [False])}, selection
@@ -242,4 +241,17 @@ def test_study_where_every_run_falls_exits_3_with_a_complete_report(tmp_path, ca
     html = (out / "report.html").read_text()
     assert expected in html and "No controller was emitted" in html
     table = read_parquet(out / "metrics.parquet")
-    assert list(table["balanced_rate"]) == [0.0, 0.0]
+    runs_only = table["stat"] == "run"
+    assert list(table["balanced_rate"][runs_only]) == [0.0, 0.0]
+    assert list(table["stat"][~runs_only]) == ["mean", "q90"]  # undefined: NaN in Parquet
+    assert math.isnan(table["alpha_p2p_deg"][~runs_only][1])
+    assert candidate["quantiles"]["q90"]["alpha_p2p_deg"] is None
+    assert candidate["quantiles"]["q90"]["alpha_p2p_deg_reason"] == (
+        "no balanced run: fell in all 2 held-out runs"
+    )
+    assert summary["air_budget"] == {
+        "g_per_s": None,
+        "g_per_s_reason": "no air budget in [selection]",
+        "basis": "none",
+    }
+    assert summary["pareto_front"]["points"] == [] and "Pareto front" in html
