@@ -9,10 +9,9 @@ import re
 from pathlib import Path
 
 import control
-import matplotlib.pyplot as plt
 import numpy as np
 
-import synthesis.plots  # noqa: F401  (Agg backend)
+from synthesis.plots import pyplot
 from synthesis.select import AIR, Aggregate, Ranked, statistic
 
 P_ATM = 101325.0
@@ -20,6 +19,7 @@ P_ATM = 101325.0
 
 def plot_traces(traces: dict[str, dict[str, np.ndarray]], disturbances, path: Path) -> None:
     """Fig. 9 style: alpha and beta [deg] on top, Delta p [bar] below, per candidate."""
+    plt = pyplot()
     n = len(traces)
     fig, axes = plt.subplots(
         2, n, figsize=(4.2 * n, 5.5), sharex=True, squeeze=False, constrained_layout=True
@@ -62,6 +62,7 @@ def _sweep_axes(names: list[str]) -> tuple[list[str], list[dict[str, float]]]:
 
 def plot_sweep_heatmaps(ranked: list[Ranked], group: str, path: Path) -> bool:
     """Heatmaps of alpha p2p and air over a two-axis sweep; False if the sweep is not 2-D."""
+    plt = pyplot()
     members = [r for r in ranked if r.group == group]
     if not members:
         return False
@@ -96,6 +97,7 @@ def plot_pareto(
     """``metric`` (a statistic, e.g. alpha p2p) against the mean air rate [g/s], one point
     per candidate where both are defined; the Pareto front (:func:`synthesis.select.
     pareto_front`) joined by a line, the air budget [g/s] (when finite) dashed."""
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 5), constrained_layout=True)
     for r in ranked:
         x, y = r.heldout[AIR].mean, statistic(r.heldout, metric)
@@ -123,6 +125,7 @@ def plot_pareto(
 
 def plot_bode(plant: control.StateSpace, path: Path) -> None:
     """Bode plot of the design model, u (Delta p / p_bar) to alpha and beta (normalised)."""
+    plt = pyplot()
     w = np.logspace(-1, 2.5, 400)
     fig, axs = plt.subplots(2, 1, figsize=(7, 6), sharex=True, constrained_layout=True)
     for i, label in ((0, r"$\alpha$"), (1, r"$\beta$")):

@@ -25,6 +25,7 @@ from studies.common import number_list
 from studies.figures.fig8 import HIGH_BAND, LOW_BAND, band_mean, simulate_steps, step_experiment
 from studies.figures.fig8 import validate as validate_steps
 from synthesis.config import get_number
+from synthesis.plots import pyplot
 
 KEYS = {"c_bypass_lsbar", "tuned_at_bar"}
 
@@ -108,9 +109,7 @@ def compute(settings: dict, *, seed: int):
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """Mean |steady error| at low and high pressure against C_bypass; air drawn below."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401  (Agg backend)
+    plt = pyplot()
 
     c = columns["c_bypass_lsbar"]
     fig, (ax, ax_air) = plt.subplots(

@@ -55,6 +55,7 @@ from synthesis.lqg import (
     spectral_radius,
     with_computation_delay,
 )
+from synthesis.plots import pyplot
 
 PAPER_T = paper.TRANSPORT_DELAY  # s, eq. (4)
 TICK = 1.0 / paper.INNER_RATE_HZ  # s, one 200 Hz tick (computation delay unit)
@@ -533,9 +534,7 @@ def _plot_aware(ax, columns: dict, summary: dict) -> None:
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """Part A tables (one per base plant) and the part B scatter."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401  (Agg backend)
+    plt = pyplot()
 
     plants = list(dict.fromkeys(r["plant"] for r in summary["paper_lqg"]))
     fig, axes = plt.subplots(

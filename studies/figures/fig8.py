@@ -28,6 +28,7 @@ from studies.common import load_plant, pwm_setting, step_config
 from synthesis.closed_loop import simulate_pressure_schedule
 from synthesis.config import get_integer, get_number, get_table
 from synthesis.evaluate import stack
+from synthesis.plots import pyplot
 
 KEYS = {"params", "step_bar", "top_bar", "hold_s", "settle_s", "c_bypass_lsbar", "substeps", "pwm"}
 LOW_BAND, HIGH_BAND = (0.1, 0.3), (0.7, 1.0)  # bar gauge: the paper's "lower", "higher" pressures
@@ -191,9 +192,7 @@ def compute(settings: dict, *, seed: int):
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """Top: set point and p_A without (blue) and with (red) bypass; bottom: steady errors."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401  (Agg backend)
+    plt = pyplot()
 
     fig, (ax, ax_e) = plt.subplots(
         2, 1, figsize=(10, 7.5), gridspec_kw={"height_ratios": [3, 2]}, constrained_layout=True

@@ -24,6 +24,7 @@ from studies.common import REPO, load_plant
 from synthesis.config import get_integer, get_table
 from synthesis.evaluate import evaluate_candidate, run_set
 from synthesis.metrics import FALL_ANGLE
+from synthesis.plots import pyplot
 from synthesis.study import load_study
 
 KEYS = {"study", "candidates", "seeds", "params"}
@@ -176,9 +177,7 @@ def _title(name: str, s: dict) -> str:
 
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """One row per plant and candidate: alpha, beta [deg] (left), Delta p, Delta p_des [bar]."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401  (Agg backend)
+    plt = pyplot()
 
     rows = [(p, n) for p, v in summary["plants"].items() for n in v["candidates"]]
     fig, axes = plt.subplots(

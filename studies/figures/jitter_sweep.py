@@ -35,6 +35,7 @@ from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop, s
 from synthesis.config import get_choice, get_integer, get_number, get_table
 from synthesis.evaluate import stack
 from synthesis.metrics import MetricWindows, run_metrics
+from synthesis.plots import pyplot
 from synthesis.study import CANDIDATE_DESIGNS, Candidate
 
 KEYS = {
@@ -304,10 +305,9 @@ def _mark_falls(ax, columns) -> None:
 def plot(columns: dict, summary: dict, path: Path) -> None:
     """Heatmaps of the alpha limit cycle (log colour scale) and the air used; the balanced
     fraction is written into cells where a run fell; the paper's jitter is marked."""
-    import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
 
-    import synthesis.plots  # noqa: F401  (Agg backend)
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 2, figsize=(14, 5.8), constrained_layout=True)
     p2p = columns["alpha_p2p_deg"][np.isfinite(columns["alpha_p2p_deg"])]

@@ -12,14 +12,13 @@ import numpy as np
 
 from runtime.units import BAR
 from synthesis import identify as ident
+from synthesis.plots import pyplot
 
 
 def plot_valve(result, path: Path) -> None:
     """Measured flow over the model's open flow dc * mdot_f0, and the (dc, mdot_f0) plane
     with flowing / blocked samples and the identified dead band line (Fig. 4)."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401  (Agg backend)
+    plt = pyplot()
 
     d, fit = result.data, result.fit
     fig, (ax, ax_db) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
@@ -51,9 +50,7 @@ def plot_valve(result, path: Path) -> None:
 def plot_arm(result, path: Path) -> None:
     """Bode plot of the measured response and eq. (4) with the refined (k, omega0, delta,
     T) and with the linear fit (Fig. 6)."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401
+    plt = pyplot()
 
     r = result.result
     est, lin, fr = r.est, r.linear, r.friction
@@ -79,9 +76,7 @@ def plot_arm(result, path: Path) -> None:
 
 def plot_steps(result, path: Path) -> None:
     """Measured and simulated bladder pressures over the fitted windows (Fig. 8)."""
-    import matplotlib.pyplot as plt
-
-    import synthesis.plots  # noqa: F401
+    plt = pyplot()
 
     d, rows, sim = result.data, result.rows, result.simulated
     p0 = float(np.mean(d.p_a[:5]))

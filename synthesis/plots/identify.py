@@ -6,18 +6,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import ListedColormap
 
 from runtime.units import BAR, DEG_PER_RAD, LITRE_PER_SECOND_BAR, P_ATM
 from synthesis.identify.summary import eq4_response
 from synthesis.identify.valve import iso6358_standard, valve_model_flow
+from synthesis.plots import pyplot
 
 
 def plot_valve(data, fit, path: Path, *, gas, truth: dict | None = None) -> None:
     """Fig. 4 in three panels: the model over (dc, mdot_f0) with the dead band in red and
     the samples; a zoom on the dead band line; the dc = 1 samples against ISO 6358."""
+    plt = pyplot()
     g = 1e3  # kg/s -> g/s
     m_top = 1.08 * float(np.max(fit.mdot_f0))
     dc_grid, m_grid = np.meshgrid(np.linspace(0.0, 1.0, 401), np.linspace(0.0, m_top, 201))
@@ -98,6 +99,7 @@ def plot_bode(est, summary: dict, path: Path) -> None:
     """Fig. 6: Bode plot Delta p [bar] -> alpha [rad], estimated lines against eq. (4) with
     the reported fit (``summary`` of ``arm_summary``), the linear fit when the reported one
     is friction-aware, and the true plant's eq. (4) when ``summary`` has a ``truth``."""
+    plt = pyplot()
     f = np.geomspace(0.8 * est.freqs[0], 1.25 * est.freqs[-1], 400)
     curves = [(summary, "C0-", "fitted")]
     if summary["model"] == "friction":

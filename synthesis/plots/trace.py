@@ -4,14 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
 
 from runtime.units import BAR, DEG_PER_RAD, P_ATM
+from synthesis.plots import pyplot
 
 
 def plot_trace(columns: dict[str, np.ndarray], path: Path, *, title: str = "") -> None:
     """Three panels sharing the time axis: alpha/beta [deg], p_A/p_B [bar gauge], inputs."""
+    plt = pyplot()
     t = columns["t"]
     fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True, constrained_layout=True)
     ax = axes[0]
