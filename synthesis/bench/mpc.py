@@ -26,6 +26,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from runtime import paper
 from runtime.cliutil import add_json_flag, integer, print_json, seed
 from runtime.control.mpc import DaqpSettings, MpcParams, MpcSolver, OsqpSettings
 from runtime.errors import ConfigError
@@ -33,8 +34,6 @@ from runtime.physics.params import reference_params
 from synthesis.linearize import PAPER_A, PAPER_B
 from synthesis.mpc import CvxpyMpc, design_mpc, input_bounds, mpc_model
 
-PAPER_Q = np.diag([20.0, 0.5, 100.0, 0.5])  # paper Sec. V-B
-PAPER_R = 10.0  # paper Sec. V-B
 DU_MAX = 0.5  # per 20 ms tick; a stand-in for the valve-capacity limit
 ALPHA_MAX = 0.5  # rad, soft bound on the arm angle (end stops at +-0.96 rad, PLANT.md)
 NOISE_STD = np.array([1e-4, 1e-3, 1e-4, 1e-3])  # process noise per tick, normalised
@@ -74,8 +73,8 @@ def bench_params() -> MpcParams:
     return design_mpc(
         a_d,
         b_d,
-        Q=PAPER_Q,
-        R=PAPER_R,
+        Q=paper.Q,
+        R=float(paper.R[0, 0]),
         u_min=u_min,
         u_max=u_max,
         du_max=DU_MAX,
