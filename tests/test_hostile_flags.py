@@ -2,8 +2,11 @@
 command refuses NaN, infinities, huge, negative and non-numeric values with exit 2 and a
 message naming the flag, before any work starts and without writing anything."""
 
+from pathlib import Path
+
 import pytest
 
+from runtime import cli as deploy_cli
 from synthesis import cli as synthesize_cli
 
 BAD_VALUES = ("nan", "inf", "-inf", "-1e9", "1e400", "abc", "9" * 5000)
@@ -51,3 +54,32 @@ def test_synthesize_numeric_flags_refuse_bad_values(prefix, flag, tmp_path, caps
         assert code == 2, (argv, err)
         assert flag in err and "Traceback" not in err, (argv, err)
         assert list(tmp_path.iterdir()) == [], argv
+
+
+ARTIFACT = "tests/data/lqg-aware-artifact"
+DEPLOY_FLAGS = [
+    ([ARTIFACT, "--lockstep"], "--duration"),
+    ([ARTIFACT, "--lockstep"], "--substeps"),
+    ([ARTIFACT, "--lockstep"], "--beta0"),
+    ([ARTIFACT, "--lockstep"], "--seed"),
+    ([ARTIFACT, "--plant", "udp", "--peer-port", "9", "--key-env", "K"], "--port"),
+    ([ARTIFACT, "--plant", "udp", "--port", "0", "--key-env", "K"], "--peer-port"),
+    (["bench", ARTIFACT], "--duration"),
+    (["bench", ARTIFACT], "--seed"),
+    (["emulate", "--peer-port", "9", "--key-env", "K"], "--port"),
+    (["emulate", "--port", "0", "--key-env", "K"], "--peer-port"),
+    (["emulate", "--port", "0", "--peer-port", "9", "--key-env", "K"], "--seed"),
+    (["emulate", "--port", "0", "--peer-port", "9", "--key-env", "K"], "--substeps"),
+    (["emulate", "--port", "0", "--peer-port", "9", "--key-env", "K"], "--drop-commands"),
+]
+
+
+@pytest.mark.parametrize(("prefix", "flag"), DEPLOY_FLAGS, ids=lambda x: str(x))
+def test_deploy_numeric_flags_refuse_bad_values(prefix, flag, capsys, monkeypatch):
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])
+    monkeypatch.setenv("K", "00" * 32)
+    for value in BAD_VALUES:
+        code = _exit_code(deploy_cli.main, [*prefix, flag, value])
+        err = capsys.readouterr().err
+        assert code == 2, ([*prefix, flag, value], err)
+        assert flag in err and "Traceback" not in err, ([*prefix, flag, value], err)
