@@ -170,7 +170,13 @@ def test_run_params_flag_overrides_the_study_plant(simulated, tmp_path, monkeypa
         raise ConfigError("stop", "test ends here")
 
     monkeypatch.setattr(synthesis.run, "run_study", fake_run_study)
-    argv = ["run", str(REPO / "studies" / "paper.toml"), "--quick", "--out", str(tmp_path / "r")]
+    # paper.toml without its friction.Fs draw: the calibrated file gives Fs no ci95 (not
+    # identified), and the study's absolute fallback range for it lies below the
+    # identified Fc, which the study rightly refuses
+    text = (REPO / "studies" / "paper.toml").read_text().splitlines()
+    study = tmp_path / "study.toml"
+    study.write_text("\n".join(line for line in text if not line.startswith('"friction.Fs"')))
+    argv = ["run", str(study), "--quick", "--out", str(tmp_path / "r")]
     code, _, err = run_cli([*argv, "--params", str(simulated / "plant.toml")], capsys)
     assert code == 2 and "test ends here" in err
     assert seen["plant"].as_dict() == load_params(simulated / "plant.toml").as_dict()
