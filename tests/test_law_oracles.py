@@ -1,16 +1,21 @@
-"""Oracles for parts of the pressure loop that no other test pins (found by mutation testing
-of runtime/control/pressure.py): the arm-rate estimate and the default set-point bounds."""
+"""Oracles for parts of the laws that no other test pins (found by mutation testing of
+runtime/control/): the pressure loop's arm-rate estimate, start, jitter path, eq. (15) and
+default bounds; the LQG saturation check."""
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from runtime import scalarxp
+from runtime.control.lqg import LqgParams, validate_lqg_params
 from runtime.control.pressure import (
     default_pressure_params,
     pressure_init,
     pressure_update,
     set_points,
 )
+from runtime.errors import ConfigError
 from runtime.physics.params import reference_params
 
 PLANT = reference_params()
@@ -90,3 +95,23 @@ def test_eq15_set_points_are_exact():
     for u, (p_a, p_b) in ((-1.0, (P0, P0 + 1e5)), (0.0, (P0, P0)), (0.5, (P0 + 0.5e5, P0))):
         got = set_points(pr, u, xp=scalarxp)
         assert got == (p_a, p_b)
+
+
+def test_lqg_saturation_must_be_positive():
+    """validate_lqg_params: u_max is a positive bound (inf for none); 0.5 (half a bar) is a
+    valid bound, 0 is refused, naming lqg.u_max."""
+    n, m, p = 4, 1, 2
+    good = LqgParams(
+        A_d=np.eye(n),
+        B_d=np.ones((n, m)),
+        C=np.ones((p, n)),
+        K=np.ones((m, n)),
+        L=np.ones((n, p)),
+        u_max=np.array([0.5]),
+        y_scale=np.ones(p),
+        u_scale=np.full(m, 1e5),
+        dt=0.02,
+    )
+    validate_lqg_params(good)
+    with pytest.raises(ConfigError, match="lqg.u_max"):
+        validate_lqg_params(dataclasses.replace(good, u_max=np.array([0.0])))
