@@ -133,10 +133,9 @@ def _draw(plant: PlantParams, key: str, entry, full: str, source_file: str) -> D
     nominal = plant.as_dict()[key]
     if not isinstance(entry, dict):
         width = check_number(full, entry, lo=0.0, hi=0.9)
-        lo, hi = sorted((nominal * (1.0 - width), nominal * (1.0 + width)))
-        draw = Draw(key, lo, hi, f"relative +-{width:g}")
+        draw = _clipped(_relative(key, nominal, width), cls, name)
     else:
-        allowed = {"range", "unit", "from"}
+        allowed = {"range", "unit", "relative", "from"}
         extra = set(entry) - allowed
         if extra:
             raise ConfigError(
@@ -145,23 +144,33 @@ def _draw(plant: PlantParams, key: str, entry, full: str, source_file: str) -> D
         source = entry.get("from")
         if source is not None and source not in DRAW_SOURCES:
             raise ConfigError(f"{full}.from", f"{show(source)} is not one of {DRAW_SOURCES}")
-        given = "range" in entry or "unit" in entry
-        fallback = _range(entry, full, si_unit) if given else None
+        ranged = "range" in entry or "unit" in entry
+        if ranged and "relative" in entry:
+            raise ConfigError(f"{full}.relative", "give either relative or range, not both")
+        fallback = None
+        if "relative" in entry:
+            width = check_number(f"{full}.relative", entry["relative"], lo=0.0, hi=0.9)
+            fallback = _clipped(_relative(key, nominal, width), cls, name)
+        elif ranged:
+            fallback = Draw(key, *_range(entry, full, si_unit), "range")
         ci = ci95_of(plant).get(key) if source == "ci95" else None
         if ci is not None:
             draw = _clipped(Draw(key, ci[0], ci[1], f"ci95 of {source_file}"), cls, name)
         elif fallback is not None:
             note = f" (fallback: {source_file} gives no ci95)" if source == "ci95" else ""
-            draw = Draw(key, *fallback, f"range{note}")
+            draw = dataclasses.replace(fallback, source=fallback.source + note)
         elif source == "ci95":
             raise ConfigError(
                 f"{full}.from",
                 f"the plant file {source_file} gives no ci95 for {key}; add ci95 = [lo, hi] "
-                f'to its entry or give a fallback range = [lo, hi] with its unit ("{si_unit}")',
+                "to its entry or give a fallback: relative = w, or range = [lo, hi] with its "
+                f'unit ("{si_unit}")',
             )
         else:
             raise ConfigError(
-                full, f'give range = [lo, hi] with unit (e.g. "{si_unit}") or from = "ci95"'
+                full,
+                f'give relative = w, range = [lo, hi] with unit (e.g. "{si_unit}") or '
+                'from = "ci95"',
             )
     for end in (draw.lo, draw.hi):
         try:
@@ -171,10 +180,16 @@ def _draw(plant: PlantParams, key: str, entry, full: str, source_file: str) -> D
     return draw
 
 
+def _relative(key: str, nominal: float, width: float) -> Draw:
+    """Nominal x (1 +- width), ends in ascending order."""
+    lo, hi = sorted((nominal * (1.0 - width), nominal * (1.0 + width)))
+    return Draw(key, lo, hi, f"relative +-{width:g}")
+
+
 def _clipped(draw: Draw, cls: type, name: str) -> Draw:
-    """A ci95 draw cut to the field's closed admissible bounds (a latency identified as
-    5 +- 0.4 ms is drawn up to the 5 ms the plant admits); open bounds are not cut, so an
-    interval reaching one is refused."""
+    """A derived interval (ci95, relative) cut to the field's closed admissible bounds (a
+    latency of 5 ms +- 20 % is drawn up to the 5 ms the plant admits); open bounds are not
+    cut, so an interval reaching one is refused, and so is a given range outside them."""
     meta = next(f.metadata for f in dataclasses.fields(cls) if f.name == name)
     lo = max(draw.lo, meta["lo"]) if not meta["open_lo"] else draw.lo
     hi = min(draw.hi, meta["hi"]) if not meta["open_hi"] else draw.hi
@@ -209,9 +224,10 @@ def _range(entry: dict, full: str, si_unit: str) -> tuple[float, float]:
 
 def _uncertainty(sc: dict, plant: PlantParams, source_file: str) -> dict[str, Draw]:
     """``[scenarios.uncertainty]``: ``"group.key" = ENTRY`` for any plant parameter, ENTRY
-    one of ``0.2`` (relative half-width: nominal x (1 +- 0.2)), ``{ range = [lo, hi],
-    unit = "..." }`` or ``{ from = "ci95" }`` (the plant file's interval for the key; with
-    a ``range`` as fallback where the file gives none). Every draw is uniform on its
+    one of ``0.2`` or ``{ relative = 0.2 }`` (half-width: nominal x (1 +- 0.2)),
+    ``{ range = [lo, hi], unit = "..." }`` or ``{ from = "ci95" }`` (the plant file's
+    interval for the key; with ``relative`` or ``range`` as the fallback where the file
+    gives none). Every draw is uniform on its
     interval, which must lie in the field's admissible interval; draws that break a
     check across fields (Fs >= Fc, r_lam > b, p_src > p0) are redrawn, and the study is
     refused when even the most favourable corner of the intervals breaks one."""

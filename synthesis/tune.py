@@ -6,8 +6,9 @@ differentiated function by a structure-preserving doubling solver of the discret
 algebraic Riccati equation (:func:`dare`, unrolled, so ``jax.grad`` flows through it);
 the Kalman gain stays that of the base design. The cost is the expected closed-loop
 cost over the train seeds and plant draws (a short horizon, disturbances included):
-mean beta^2 / (1 deg)^2 + var(alpha, second half) / (2 deg)^2, plus a penalty on air
-use: a hinge on the air rate above an absolute air budget, else a price per gram.
+mean beta^2 / (1 deg)^2 + var(alpha) / (2 deg)^2 over the metrics' steady window (where
+alpha p2p is measured), plus a penalty on air use: a hinge on the air rate above an
+absolute air budget, else a price per gram.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from runtime.physics.plant import ALPHA, BETA, M_SRC, initial_state
 from synthesis.candidates import outer_design, plant_for, pressure_loop, weights
 from synthesis.closed_loop import lqg_outer, simulate_closed_loop
 from synthesis.evaluate import RunSet, kicks_for, loop_config, stack
+from synthesis.metrics import MetricWindows
 from synthesis.study import Candidate, Study
 
 DOUBLING_STEPS = 40  # quadratic convergence: far more than enough for these models
@@ -82,11 +84,12 @@ def tuning_cost(
     """The expected tuning cost over the first ``tuning.batch`` train runs (seeds x plant
     draws, in ``runs.labels`` order) as a jax function of theta, and theta of ``base``.
 
-    Per run, over the tuning horizon: mean beta^2 / (1 deg)^2 + var(alpha over the second
-    half) / (2 deg)^2 (the limit cycle, after the start and the kicks in the first half),
-    plus the air term: with an absolute air budget, BUDGET_WEIGHT times the relative
-    excess of the run's air rate over it (0 within the budget); otherwise AIR_WEIGHT per
-    gram.
+    Per run, over the steady window of the metrics (``MetricWindows.steady_start``: 1.5 s
+    after the last kick within the horizon, else its second half; where alpha p2p is
+    measured): mean beta^2 / (1 deg)^2 + var(alpha) / (2 deg)^2 (a smooth surrogate of
+    the limit cycle: p2p = 2 sqrt(2) sigma for a sine), plus the air term over the whole
+    horizon: with an absolute air budget, BUDGET_WEIGHT times the relative excess of the
+    run's air rate over it (0 within the budget); otherwise AIR_WEIGHT per gram.
     """
     tuning = study.tuning
     config = loop_config(study, duration=tuning.horizon)
@@ -99,7 +102,12 @@ def tuning_cost(
     kicks = kicks_for(study, config)
     pressure0 = pressure_loop(base, study.plant)
     budget = study.selection.air_budget  # kg/s or None
-    late = config.n_ticks // 2
+    kicks_in = [t for t in study.scenarios.disturbance_times if t < tuning.horizon]
+    late = MetricWindows(
+        rate=config.step.tick_rate,
+        n_ticks=config.n_ticks,
+        disturbance_ticks=tuple(int(round(t * config.step.tick_rate)) for t in kicks_in),
+    ).steady_start
 
     def air_term(m_src):
         if budget is None:
@@ -120,7 +128,7 @@ def tuning_cost(
         def one(plant, key):
             noise = jax.random.normal(key, (config.n_ticks, 5), dtype=jnp.float64)
             x = simulate_closed_loop(plant, pressure, lqg_outer(law), s0, noise, kicks, config).x
-            beta_term = jnp.mean(x[:, BETA] ** 2) / BETA_REF**2
+            beta_term = jnp.mean(x[late:, BETA] ** 2) / BETA_REF**2
             alpha_term = jnp.var(x[late:, ALPHA]) / ALPHA_REF**2
             return beta_term + alpha_term + air_term(x[-1, M_SRC])
 

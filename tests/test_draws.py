@@ -144,6 +144,12 @@ def test_ci95_without_an_interval_in_the_plant_file(tmp_path):
         **{"scenarios/uncertainty/valve.a1": {"from": "ci95"}},
     )
     assert "gives no ci95 for valve.a1" in message and "range" in message
+    relative = build(
+        tmp_path, **{"scenarios/uncertainty/valve.a1": {"from": "ci95", "relative": 0.5}}
+    )
+    draw = relative.scenarios.uncertainty["valve.a1"]
+    assert (draw.lo, draw.hi) == (1.0, 3.0)  # 2 s/kg +- 50 %
+    assert draw.source == "relative +-0.5 (fallback: plant.toml gives no ci95)"
     study = build(
         tmp_path,
         **{"scenarios/uncertainty/valve.a1": {"from": "ci95", "range": [1, 3], "unit": "s/kg"}},
@@ -164,6 +170,12 @@ def test_ci95_without_an_interval_in_the_plant_file(tmp_path):
         ({"from": "prior"}, "scenarios.uncertainty.arm.delay.from", "ci95"),
         ({"spread": 1}, "scenarios.uncertainty.arm.delay.spread", "unknown key"),
         ({}, "scenarios.uncertainty.arm.delay", "range"),
+        (
+            {"relative": 0.2, "range": [2, 4], "unit": "ms"},
+            "scenarios.uncertainty.arm.delay.relative",
+            "not both",
+        ),
+        ({"relative": 1.5}, "scenarios.uncertainty.arm.delay.relative", "outside"),
         (0.95, "scenarios.uncertainty.arm.delay", "outside"),
     ],
 )
@@ -218,7 +230,13 @@ def test_the_shipped_study_draws_the_dead_band_and_delays():
     study = load_study(STUDIES / "paper.toml")
     draws = study.scenarios.uncertainty
     assert {"valve.a0", "valve.a1", "arm.delay", "sensors.mocap_latency"} <= set(draws)
-    assert all(d.source.startswith("range (fallback") for d in draws.values())
+    assert all(d.source.startswith("relative +-") for d in draws.values())
+    assert all(
+        "(fallback: calibrated_plant.toml gives no ci95)" in d.source for d in draws.values()
+    )
+    latency = draws["sensors.mocap_latency"]  # 5 ms +- 20 %, cut at the admissible 5 ms
+    assert (latency.lo, latency.hi) == pytest.approx((0.004, 0.005))
+    assert "cut to the admissible [0, 0.005] s" in latency.source
     assert study.selection.air_budget == pytest.approx(0.15e-3)
     assert study.selection.quantile == 90
 
