@@ -12,6 +12,7 @@ artifact that fails validation is never armed. Loadable with numpy alone.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import zipfile
 from dataclasses import dataclass
@@ -22,6 +23,8 @@ import numpy as np
 
 from runtime.control.lqg import LqgParams, LqgState, lqg_init, lqg_update, validate_lqg_params
 from runtime.control.mpc import MpcParams, OsqpSettings
+from runtime.control.nmpc import SYMBOL as NMPC_SYMBOL
+from runtime.control.nmpc import NmpcArtifact, NmpcParams, open_library, sha256_file
 from runtime.control.pressure import PressureLoopParams
 from runtime.errors import ArtifactError, ConfigError
 from runtime.fileio import dumps_json, parse_json, read_text
@@ -36,7 +39,7 @@ from runtime.physics.params import (
 from runtime.physics.plant import PWM_MODES
 
 SCHEMA_VERSION = 1
-KINDS = ("lqg", "mpc")  # mpc: the MPC on the LQG estimate, LQG as its fallback
+KINDS = ("lqg", "mpc", "nmpc")  # (n)mpc: on the LQG estimate, LQG as its fallback
 SOLVERS = ("daqp", "osqp")  # QP solvers of an mpc artifact; without the field: osqp (older)
 LQG_FIELDS = ("A_d", "B_d", "C", "K", "L", "u_max", "y_scale", "u_scale")
 NESTED = {"gas": GasParams, "valve": ValveParams, "bladder": BladderParams}
@@ -57,8 +60,14 @@ PRESSURE_RANGES = {
 # the fields of controller.json, and the arrays of controller.npz with their ranks
 TOP_KEYS = {
     "schema_version", "kind", "name", "rates", "timing", "signals", "limits", "pressure_loop",
-    "meta", "solver", "osqp",
+    "meta", "solver", "osqp", "nmpc",
 }  # fmt: skip
+# kind "nmpc": the "nmpc" table's keys; the library and source files sit beside the json
+NMPC_KEYS = {
+    "library", "source", "sha256", "source_sha256", "symbol", "horizon", "u_min", "u_max",
+    "du_max", "time_limit",
+}  # fmt: skip
+NMPC_LIBRARY, NMPC_SOURCE = "nmpc_tick.so", "nmpc_tick.c"
 ARRAY_RANKS = {
     "A_d": 2, "B_d": 2, "C": 2, "K": 2, "L": 2, "u_max": 1, "y_scale": 1, "u_scale": 1,
     "known_y": 2, "known_u": 1,
@@ -96,6 +105,7 @@ class Controller:
             (``runtime.control.mpc.DaqpSettings``), so ``osqp`` is None for it and
             ``MpcSolver(mpc, settings=osqp)`` picks the artifact's solver.
         osqp: the OSQP settings (solver ``"osqp"`` only).
+        nmpc: the generated NMPC library and its limits (kind ``"nmpc"`` only).
     """
 
     name: str
@@ -110,6 +120,7 @@ class Controller:
     mpc: MpcParams | None = None
     solver: str | None = None
     osqp: OsqpSettings | None = None
+    nmpc: NmpcArtifact | None = None
 
     @property
     def outer_every(self) -> int:
@@ -157,6 +168,8 @@ def save(
     mpc: MpcParams | None = None,
     solver: str | None = None,
     osqp: OsqpSettings | None = None,
+    nmpc: NmpcParams | None = None,
+    nmpc_code: tuple[str, bytes] | None = None,
 ) -> Path:
     """Write ``controller.json`` and ``controller.npz`` into ``directory`` (created if
     absent). It never overwrites: an existing artifact there is refused. Commands write
@@ -172,9 +185,13 @@ def save(
     solver (so every field an artifact holds is one :func:`load` requires). ``solver``
     None means ``"osqp"`` when ``osqp`` is given, else ``"daqp"``.
 
+    With ``nmpc`` (kind ``"nmpc"``), ``nmpc_code`` is the generated (C source, shared
+    library bytes) (``synthesis.nmpc.generate``): both are written beside the json, which
+    records their SHA-256 and the exported symbol.
+
     Raises:
         ArtifactError: ``solver`` unknown, given without ``mpc``, or ``osqp`` settings
-            given for DAQP.
+            given for DAQP; ``nmpc`` with ``mpc`` or without ``nmpc_code``.
     """
     directory = Path(directory)
     if solver is None and mpc is not None:
@@ -185,9 +202,11 @@ def save(
         raise ArtifactError("solver", f"{_short(solver)} is not one of {SOLVERS}")
     if solver == "daqp" and osqp is not None:
         raise ArtifactError("osqp", "OSQP settings given for solver 'daqp'")
+    if nmpc is not None and (mpc is not None or nmpc_code is None):
+        raise ArtifactError("nmpc", "an NMPC needs its generated code and excludes an MPC")
     doc = {
         "schema_version": SCHEMA_VERSION,
-        "kind": "lqg" if mpc is None else "mpc",
+        "kind": "nmpc" if nmpc is not None else ("lqg" if mpc is None else "mpc"),
         "name": name,
         "rates": {"inner_hz": float(pressure.rate), "outer_hz": float(1.0 / law.dt)},
         "timing": {"compute_delay_ticks": int(compute_delay_ticks)},
@@ -199,6 +218,17 @@ def save(
         "pressure_loop": _pressure_to_json(pressure),
         "meta": meta,
     }
+    if nmpc is not None:
+        source, library = nmpc_code
+        doc["nmpc"] = {
+            "library": NMPC_LIBRARY,
+            "source": NMPC_SOURCE,
+            "sha256": hashlib.sha256(library).hexdigest(),
+            "source_sha256": hashlib.sha256(source.encode()).hexdigest(),
+            "symbol": NMPC_SYMBOL,
+            "horizon": int(nmpc.horizon),
+            **{k: float(getattr(nmpc, k)) for k in ("u_min", "u_max", "du_max", "time_limit")},
+        }
     if solver == "daqp":
         doc["solver"] = solver
     elif solver == "osqp":
@@ -214,6 +244,9 @@ def save(
     directory.mkdir(parents=True, exist_ok=True)
     json_path.write_text(dumps_json(doc))  # an undefined metric: null with its reason
     np.savez(npz_path, **arrays)
+    if nmpc is not None:
+        (directory / NMPC_SOURCE).write_text(nmpc_code[0])
+        (directory / NMPC_LIBRARY).write_bytes(nmpc_code[1])
     return directory
 
 
@@ -520,6 +553,46 @@ def _load_mpc(
     return mpc, settings
 
 
+def _load_nmpc(doc: dict, directory: Path, law: LqgParams) -> NmpcArtifact:
+    """The NMPC table: exactly NMPC_KEYS, files inside the artifact with the recorded
+    SHA-256 (library and source), the library's symbols and signature (opened only after
+    its hash matched), input limits inside the law's."""
+    table = _get(doc, "nmpc", dict)
+    if set(table) != NMPC_KEYS:
+        raise ArtifactError("nmpc", f"expected exactly the keys {sorted(NMPC_KEYS)}")
+    names = {}
+    for key, fixed in (("library", NMPC_LIBRARY), ("source", NMPC_SOURCE)):
+        names[key] = _get(doc, f"nmpc.{key}", str)
+        if names[key] != fixed:
+            raise ArtifactError(f"nmpc.{key}", f"{_short(names[key])}; expected {fixed!r}")
+    for key in ("sha256", "source_sha256"):
+        value = _get(doc, f"nmpc.{key}", str)
+        if len(value) != 64 or any(ch not in "0123456789abcdef" for ch in value):
+            raise ArtifactError(f"nmpc.{key}", f"{_short(value)} is not a hex SHA-256")
+    symbol = _get(doc, "nmpc.symbol", str)
+    if symbol != NMPC_SYMBOL:
+        raise ArtifactError("nmpc.symbol", f"{_short(symbol)}; expected {NMPC_SYMBOL!r}")
+    u_lim = float(np.max(law.u_max))
+    params = NmpcParams(
+        n_states=law.A_d.shape[0],
+        horizon=_integer(doc, "nmpc.horizon", lo=1, hi=MAX_HORIZON),
+        u_min=_finite_number(doc, "nmpc.u_min", lo=-u_lim, hi=0.0),
+        u_max=_finite_number(doc, "nmpc.u_max", lo=0.0, hi=u_lim),
+        du_max=_finite_number(doc, "nmpc.du_max", lo=0.0, hi=2 * u_lim),
+        time_limit=_finite_number(doc, "nmpc.time_limit", lo=0.0, hi=1.0),
+    )
+    if not (params.du_max > 0 and params.time_limit > 0 and params.u_min < params.u_max):
+        raise ArtifactError("nmpc.du_max", "du_max, time_limit > 0 and u_min < u_max required")
+    source = directory / NMPC_SOURCE
+    if not source.is_file():
+        raise ArtifactError("nmpc.source", f"{NMPC_SOURCE} is missing from the artifact")
+    if sha256_file(source) != table["source_sha256"]:
+        raise ArtifactError("nmpc.source_sha256", f"{NMPC_SOURCE} differs from the record")
+    library = directory / NMPC_LIBRARY
+    open_library(library, table["sha256"], symbol, params)  # raises naming the field
+    return NmpcArtifact(params, library, table["sha256"], symbol, source)
+
+
 def load(directory: str | Path) -> Controller:
     """Read and validate an artifact; raise :class:`ArtifactError` naming the bad field."""
     directory = Path(directory)
@@ -608,6 +681,9 @@ def load(directory: str | Path) -> Controller:
             "controller.npz:known_u", "the law does not reproduce its known answers"
         )
     mpc, osqp_settings = _load_mpc(doc, npz_path, law, solver) if kind == "mpc" else (None, None)
+    if kind != "nmpc" and "nmpc" in doc:
+        raise ArtifactError("nmpc", f"belongs to kind 'nmpc' only (kind is {kind!r})")
+    nmpc = _load_nmpc(doc, directory, law) if kind == "nmpc" else None
     return Controller(
         name=name,
         kind=kind,
@@ -621,4 +697,5 @@ def load(directory: str | Path) -> Controller:
         mpc=mpc,
         solver=solver,
         osqp=osqp_settings,
+        nmpc=nmpc,
     )

@@ -717,13 +717,18 @@ how loaded the machine is (in real time the artifact's limit, 2 ms, stands)."""
 def _outer_law(controller: Controller, *, realtime: bool):
     """The artifact's outer law for :mod:`runtime.control.schedule`: (update, params,
     solver, info); the MPC solves with the runtime's QP solver (None for an LQG), and
-    ``info`` holds the latest solve's status, iterations and time."""
-    if controller.mpc is None:
+    ``info`` holds the latest solve's status, iterations and time. An NMPC artifact runs
+    its generated library (runtime.control.nmpc) in the same ``mpc_law`` fallback."""
+    if controller.nmpc is not None:  # the generated NMPC, the LQG input on a failed tick
+        limit = controller.nmpc.params.time_limit if realtime else LOCKSTEP_SOLVE_LIMIT_S
+        solver = controller.nmpc.solver(time_limit=limit)
+    elif controller.mpc is None:
         return lqg_law, controller.law, None, {}
-    settings = controller.osqp or DaqpSettings()
-    if not realtime:
-        settings = replace(settings, time_limit=LOCKSTEP_SOLVE_LIMIT_S)
-    solver = MpcSolver(controller.mpc, settings=settings)
+    else:
+        settings = controller.osqp or DaqpSettings()
+        if not realtime:
+            settings = replace(settings, time_limit=LOCKSTEP_SOLVE_LIMIT_S)
+        solver = MpcSolver(controller.mpc, settings=settings)
     info: dict = {}
 
     def solve(x_hat, u_prev):

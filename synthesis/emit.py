@@ -8,6 +8,7 @@ are compared: one controller, two engines, one trace.
 
 from __future__ import annotations
 
+import math
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,7 +56,8 @@ def replay(
     seed: int,
     options: RunOptions,
 ) -> Replay:
-    """Run ``controller`` on the jax closed loop and in the runtime's lockstep loop."""
+    """Run ``controller`` on the jax closed loop and in the runtime's lockstep loop (an
+    NMPC in the lockstep loop only: its jax trace is NaN and the difference undefined)."""
     n_outer = int(round(options.duration * controller.outer_hz))
     config = LoopConfig(
         step=step,
@@ -64,6 +66,10 @@ def replay(
         n_outer=n_outer,
     )
     noise = noise_rows(seed, config.n_ticks)
+    if controller.nmpc is not None:  # no jax face of the NMPC yet (issue 14, item 2)
+        cols, summary = run_simulated(controller, plant, step, noise, options=options)
+        beta_np = cols["beta_true"]
+        return Replay(np.full_like(beta_np, np.nan), beta_np, math.nan, summary)
     s0 = initial_state(plant, step, xp=jnp, beta=options.beta0)
     kicks = jnp.zeros(config.n_ticks)
     sim = jax.jit(
@@ -96,6 +102,8 @@ def emit(
     metrics: dict,
     mpc=None,
     solver: str | None = None,
+    nmpc=None,
+    nmpc_code: tuple[str, bytes] | None = None,
 ) -> tuple[artifact.Controller, Replay]:
     """Write ``out`` (artifact directory) and check the two-engine replay; returns both.
 
@@ -106,6 +114,10 @@ def emit(
     jax one is converged to scaled residuals of 1e-8 (input within 1e-6 of u_max), so a
     DAQP replay is gated at EQUIVALENCE_TOL like an LQG one; OSQP's input differs by up
     to ~1e-5 of u_max (eps 1e-5), so an OSQP replay's difference is reported, not gated.
+
+    With ``nmpc`` (runtime.control.nmpc.NmpcParams) and ``nmpc_code`` (C source, library
+    bytes: synthesis.nmpc.generate) the artifact is kind "nmpc"; its replay runs the
+    runtime only and is reported, not gated.
 
     ``out`` is a new directory inside the caller's stage (runtime.outdir.staged_output),
     which discards it if this raises.
@@ -144,10 +156,12 @@ def emit(
         known_y=known_y,
         mpc=mpc,
         solver=solver,
+        nmpc=nmpc,
+        nmpc_code=nmpc_code,
     )
     controller = artifact.load(out)
     result = replay(controller, plant, step, seed=seed, options=options)
-    gated = controller.mpc is None or controller.solver == "daqp"
+    gated = controller.nmpc is None and (controller.mpc is None or controller.solver == "daqp")
     if gated and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
         fallbacks = result.summary.get("mpc_fallbacks", 0)
         raise RuntimeError(
