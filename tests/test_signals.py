@@ -96,3 +96,32 @@ def test_ctrl_c_on_deploy_is_one_line_and_exit_130(tmp_path):
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(
         "interrupted (SIGINT)"
     )
+
+
+UNRAISABLE = """
+import os, signal, time
+from runtime import interrupts
+
+class Finalizer:
+    def __del__(self):  # the signal arrives while Python runs a finalizer
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+
+with interrupts.handled():
+    try:
+        f = Finalizer()
+        del f
+        interrupts.raise_if_pending()
+    except KeyboardInterrupt:
+        print("raised once, where it can be handled")
+"""
+
+
+def test_an_interrupt_inside_a_finalizer_is_raised_later_without_a_traceback():
+    """jax's GC callback swallowed a KeyboardInterrupt and printed 'Exception ignored in'
+    with a traceback before the command's one line (seen in 1 of 14 interrupted runs)."""
+    out = subprocess.run(
+        [sys.executable, "-c", UNRAISABLE], cwd=ROOT, capture_output=True, text=True
+    )
+    assert out.stdout.strip() == "raised once, where it can be handled"
+    assert out.stderr == ""
