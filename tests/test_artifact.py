@@ -222,6 +222,7 @@ def test_deploy_refuses_a_missing_or_bad_artifact(tmp_path, capsys):
     assert "not an artifact" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_mpc_artifact_round_trip_and_deploy(tmp_path, capsys):
     """An MPC artifact (MPC on the aware LQG's estimate, LQG fallback): emitted after the
     two-engine replay, loaded, deployed in lockstep; a tampered terminal weight is refused."""

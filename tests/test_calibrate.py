@@ -77,6 +77,7 @@ def test_valve_intervals_cover_the_truth_over_seeds(tmp_path):
     assert all(n >= 8 for n in covered.values()), covered
 
 
+@pytest.mark.slow
 def test_step_intervals_cover_the_truth_over_seeds(tmp_path):
     """V0 and the bypass C (Gauss-Newton, C interval propagated) over 3 noise seeds of the
     quick staircase; the valve is the prior's own (exact) so only the steps' noise counts."""
@@ -110,6 +111,7 @@ def simulated(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow
 def test_simulate_meets_the_targets(simulated, capsys):
     out = simulated
     plant = load_params(out / "plant.toml")

@@ -77,6 +77,7 @@ def test_linearize_json_is_the_normalised_model(capsys):
     assert data["C"] == [[1, 0, 0, 0], [0, 0, 1, 0]]  # paper eq. (8)
 
 
+@pytest.mark.slow
 def test_bench_sim_json_has_the_summary_keys(capsys):
     """Tiny settings: the benchmark runs every engine and reports its ratios (not timed)."""
     args = [

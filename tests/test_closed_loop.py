@@ -51,6 +51,7 @@ def test_mpc_balances_the_nonlinear_plant_for_20_s():
     assert np.max(np.abs(np.asarray(trace.u))) <= 3.0 + 1e-9  # input bounds, eq. (15)
 
 
+@pytest.mark.slow
 def test_paper_lqg_at_50hz_falls_behind_the_real_inner_loop():
     """PLANT.md finding 2, confirmed on the nonlinear plant: the discrete paper LQG (designed
     for an instantaneous inner loop) loses the pendulum when the pressure loop has
@@ -61,6 +62,7 @@ def test_paper_lqg_at_50hz_falls_behind_the_real_inner_loop():
     assert np.max(np.abs(np.asarray(aware.x)[:, BETA])) < np.radians(30.0)
 
 
+@pytest.mark.slow
 def test_closed_loop_vmaps_over_seeds_and_plants():
     law = design("lqg-aware", u_max=3.0, delay=0.016).law
     config = LoopConfig(n_outer=50)
@@ -82,6 +84,7 @@ def test_closed_loop_vmaps_over_seeds_and_plants():
     assert np.ptp(batched[:, -1, ALPHA]) > 0  # the members differ
 
 
+@pytest.mark.slow
 def test_closed_loop_is_differentiable_in_the_controller_gain():
     """d(cost)/dK by reverse mode against a central difference (short horizon, no noise)."""
     law = design("lqg-aware", u_max=3.0, delay=0.016).law

@@ -98,6 +98,7 @@ def test_default_solver_is_daqp(params):
     assert type(MpcSolver(params, settings=OsqpSettings())) is OsqpMpc
 
 
+@pytest.mark.slow
 def test_daqp_matches_clarabel(cases):
     """DAQP vs cvxpy/CLARABEL (tight) on 1000 states with active constraints: every solve
     ok, warm-started and cold, and |du0| <= 1e-7 (measured worst 2.9e-10; DAQP's warm and
@@ -350,6 +351,7 @@ def bound_replay(tmp_path_factory):
     return controller, replay, np.array(records), step, options
 
 
+@pytest.mark.slow
 def test_mpc_replay_matches_jax_where_bounds_bind(bound_replay):
     """The DAQP MPC artifact in the runtime's lockstep loop reproduces the jax evaluation
     (jax interior point) within EQUIVALENCE_TOL = 1e-6 rad (measured 1.9e-7) on a run in
@@ -362,6 +364,7 @@ def test_mpc_replay_matches_jax_where_bounds_bind(bound_replay):
     assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # emit gates it too
 
 
+@pytest.mark.slow
 def test_failed_solves_fall_back_to_the_lqg(bound_replay, monkeypatch):
     """DAQP cut at one iteration (time limit lifted): every tick with an active constraint
     falls back and is counted, the loop does not raise, and the run is the LQG's own (the

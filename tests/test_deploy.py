@@ -122,6 +122,7 @@ def stop_emulator(emu, after=0.0):
     return json.loads(out)
 
 
+@pytest.mark.slow
 def test_deploy_over_udp_balances_logs_and_shuts_down_cleanly(
     controller_dir, key_path, tmp_path, capsys
 ):
@@ -168,6 +169,7 @@ def test_deploy_over_udp_balances_logs_and_shuts_down_cleanly(
     assert (tmp_path / "inspect" / "ticks.parquet").is_file()
 
 
+@pytest.mark.slow
 def test_losing_the_device_exits_4_with_metrics_of_the_samples_that_arrived(
     controller_dir, key_path, tmp_path, capsys
 ):
@@ -301,6 +303,7 @@ class SensorReplay:
         return {}
 
 
+@pytest.mark.slow
 def test_real_time_with_one_busy_process_per_core(controller_dir):
     """Real-time pacing while every core runs a busy loop: at most 0.5% of ticks start more
     than 0.5 ms late, and never two outer-loop deadlines are missed in a row."""

@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "protocol.md"
 
@@ -240,8 +242,6 @@ if __name__ == "__main__":
 
 # --- the tests -------------------------------------------------------------------------------
 
-import pytest  # noqa: E402
-
 
 def test_known_answer_vector_from_the_document():
     text = DOC.read_text(encoding="utf-8")
@@ -282,6 +282,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_a_device_from_the_document_arms_follows_and_is_shut_down_cleanly(
     controller_dir, tmp_path, capsys
 ):

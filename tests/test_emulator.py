@@ -474,6 +474,7 @@ while True:
 """
 
 
+@pytest.mark.slow
 def test_host_killed_with_sigkill_device_vents_within_100_ms(tmp_path):
     """The emulator at its default settings; the host a separate process, killed -9."""
 

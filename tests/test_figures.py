@@ -50,6 +50,7 @@ def test_fig4_valve_model_is_identified(tmp_path):
     assert np.all(columns["mdot_model"][columns["dc"] < summary["a0"]] == 0.0)  # dead band
 
 
+@pytest.mark.slow
 def test_fig6_arm_fit_is_near_the_reference(tmp_path):
     """Fig. 6: k and omega0 of eq. (4) within 5 % of the reference plant's; low crest factor."""
     summary = run_quick("fig6", tmp_path / "fig6")
@@ -60,6 +61,7 @@ def test_fig6_arm_fit_is_near_the_reference(tmp_path):
     assert read_parquet(tmp_path / "fig6" / "fig6.parquet")["f_hz"].size == summary["lines"]
 
 
+@pytest.mark.slow
 def test_fig8_dead_band_error_and_bypass(tmp_path):
     """Fig. 8 on the reference plant: without bypass every step stays short by > 0.02 bar
     (dead band, Sec. IV-A); the bypass shrinks the error at 0.1-0.3 bar."""
@@ -70,6 +72,7 @@ def test_fig8_dead_band_error_and_bypass(tmp_path):
     assert summary["air_g"]["on"] > summary["air_g"]["off"]
 
 
+@pytest.mark.slow
 def test_bypass_sweep_has_an_optimum_and_costs_air(tmp_path):
     """An open throttle beats the closed one at low pressure; air grows with C_bypass. With
     eq. (14) tuned by hand at 0.2 bar (the paper's reading, Sec. V-A) the bypass helps at

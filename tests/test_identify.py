@@ -141,6 +141,7 @@ def test_friction_aware_fit_meets_the_target_with_reference_friction(arm_referen
     assert friction["rms"] < 0.1 * friction["rms_linear"]  # the friction explains the data
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_friction_aware_fit_meets_the_target_for_other_noise_seeds(seed):
     excitation = ident.newman_multisine()

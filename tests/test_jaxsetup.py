@@ -4,6 +4,8 @@ leaves jax in float32; the jax entry points refuse to run until float64 is switc
 import subprocess
 import sys
 
+import pytest
+
 CODE = """
 import importlib, pkgutil, jax, synthesis
 for m in pkgutil.walk_packages(synthesis.__path__, "synthesis."):
@@ -21,6 +23,7 @@ print(linearize(reference_params()).A.dtype)
 """
 
 
+@pytest.mark.slow
 def test_importing_synthesis_changes_nothing_and_float32_is_refused():
     out = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, check=True)
     lines = out.stdout.strip().splitlines()

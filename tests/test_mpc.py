@@ -257,6 +257,7 @@ def test_settings_reject_unknown_and_bad_values():
 # ------------------------------------------------------------------- three faces
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("pressure_loop", [False, True], ids=["eq7", "eq7+pressure-loop"])
 def test_unconstrained_mpc_is_the_lqr(pressure_loop):
     """No active constraint: the runtime on DAQP (its default) and on OSQP, cvxpy and jax
@@ -281,6 +282,7 @@ def test_unconstrained_mpc_is_the_lqr(pressure_loop):
     np.testing.assert_allclose(np.asarray(u_jax), u_lqr, rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_osqp_matches_clarabel(cases):
     """Runtime OSQP problem (condensed, tight settings) vs cvxpy/CLARABEL: |du0| <= 1e-5.
 
@@ -342,6 +344,7 @@ def test_jax_matches_osqp_and_clarabel(cases, jax_cases):
     np.testing.assert_allclose(cases["u_osqp"][ok], cases["u_ref"][ok], rtol=0, atol=JAX_INPUT_TOL)
 
 
+@pytest.mark.slow
 def test_jax_vmaps_over_problem_data(params):
     """A stacked JaxQp of two designs (R = 10 and 40) vmaps like two separate solves.
 

@@ -35,6 +35,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from jax.flatten_util import ravel_pytree
@@ -220,6 +221,7 @@ _STEP = {pwm: _substep_increment(c) for pwm, c in CONFIGS.items()}
 _STEP_SCALE = {pwm: jax.jit(lambda *a, f=f: _tolerance(f, a)) for pwm, f in _STEP.items()}
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(
     data=st.data(),

@@ -115,6 +115,7 @@ def test_air_mass_is_conserved():
 GRAD_NAMES = ("arm.k", "valve.C", "bladder.V0", "friction.Fc", "arm.delay")
 
 
+@pytest.mark.slow
 def test_gradient_matches_central_differences():
     """Reverse mode through the rollout against central differences, every parameter at once."""
     config = StepConfig(pwm="averaged")
@@ -171,6 +172,7 @@ def test_failures_are_values_in_a_batch():
     assert np.all(np.isfinite(np.asarray(r.x)[[0, 2]]))
 
 
+@pytest.mark.slow
 def test_vmap_over_parameters_matches_single_runs():
     config = StepConfig()
     ks = jnp.asarray([1.5e-5, 1.86e-5, 2.2e-5])

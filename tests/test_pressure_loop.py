@@ -138,6 +138,7 @@ def pressure_steps(bypass: float):
     )
 
 
+@pytest.mark.slow
 def test_pressure_steps_fig8_bypass_reduces_the_dead_band_error():
     """Paper Fig. 8 / Sec. V-A: without the bypass the dead band leaves the pressure short of
     each 0.1 bar step, and the bypass improves tracking. Reference plant (PLANT.md

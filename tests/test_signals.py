@@ -48,6 +48,7 @@ def _previous_output(out: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in out.iterdir()}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("sig", "code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_interrupted_study_keeps_the_previous_output(sig, code, tmp_path):
     out = tmp_path / "O"
@@ -68,6 +69,7 @@ def test_interrupted_study_keeps_the_previous_output(sig, code, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["O", "seed.mcap"]
 
 
+@pytest.mark.slow
 def test_ctrl_c_on_deploy_is_one_line_and_exit_130(tmp_path):
     art = tmp_path / "art"
     subprocess.run(

@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from runtime.fileio import write_json
 from runtime.tables import read_parquet
@@ -207,6 +208,7 @@ baseline = "paper-lqg-jitter"
 """
 
 
+@pytest.mark.slow
 def test_study_where_every_run_falls_exits_3_with_a_complete_report(tmp_path, capsys):
     """300 deg/s kicks: no candidate balances, no requirement given. Before the fix the
     fallen LQG was chosen and emitting it crashed on a NaN metric in its JSON."""
