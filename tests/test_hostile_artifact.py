@@ -251,6 +251,7 @@ SIGNED = {"y_scale", "u_scale", "u_max", "K", "known_u"}
 
 
 @settings(
+    derandomize=True,
     max_examples=400,
     deadline=None,
     database=None,

@@ -27,6 +27,7 @@ FIELDS = [
     for f in dataclasses.fields(cls)
 ]  # fmt: skip
 SETTINGS = settings(
+    derandomize=True,
     max_examples=300,
     deadline=None,
     database=None,

@@ -26,6 +26,7 @@ DP["input"].update(
     amplitude={"value": [0.2], "unit": "bar"},
 )
 SETTINGS = settings(
+    derandomize=True,
     max_examples=200,
     deadline=None,
     database=None,

@@ -23,6 +23,7 @@ STUDIES = Path(__file__).resolve().parents[1] / "studies"
 PAPER = STUDIES / "paper.toml"
 DATA = tomllib.loads(PAPER.read_text())
 SETTINGS = settings(
+    derandomize=True,
     max_examples=300,
     deadline=None,
     database=None,

@@ -207,7 +207,7 @@ def test_replay_guard_accepts_only_strictly_increasing_numbers():
     assert guard.last == 101 and guard.dropped == 3
 
 
-@settings(max_examples=400, deadline=None)
+@settings(derandomize=True, max_examples=400, deadline=None)
 @given(st.binary(max_size=256))
 def test_fuzzed_datagrams_are_all_rejected_with_a_reason(data):
     for frame_type in FrameType:
@@ -217,7 +217,7 @@ def test_fuzzed_datagrams_are_all_rejected_with_a_reason(data):
         assert sum(receiver.rejected.values()) == 1
 
 
-@settings(max_examples=400, deadline=None)
+@settings(derandomize=True, max_examples=400, deadline=None)
 @given(
     body=st.binary(
         min_size=COMMAND_LENGTH - 24 - TAG_BYTES, max_size=COMMAND_LENGTH - 24 - TAG_BYTES
@@ -233,7 +233,7 @@ def test_authenticated_random_command_content_is_checked(body):
         assert result.flags in (CommandFlags.ARM, CommandFlags.VENT, CommandFlags.CLOSED)
 
 
-@settings(max_examples=300, deadline=None)
+@settings(derandomize=True, max_examples=300, deadline=None)
 @given(
     seq=st.integers(1, 2**64 - 1),
     duties=st.lists(st.floats(0.0, 1.0), min_size=4, max_size=4),

@@ -316,7 +316,7 @@ def _vent_run(p_a0, p_b0, seed, ticks=200, sigma=200.0, tau=0.03):
     return history
 
 
-@settings(max_examples=60, deadline=None)
+@settings(derandomize=True, max_examples=60, deadline=None)
 @given(
     p_a0=st.floats(P0 - 5e3, 4.0e5),
     p_b0=st.floats(P0 - 5e3, 4.0e5),
