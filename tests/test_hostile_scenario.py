@@ -10,7 +10,9 @@ import math
 import tomllib
 from pathlib import Path
 
+import hostile
 import pytest
+from hostile import leaves, replaced
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -39,30 +41,7 @@ def build(data):
 
 
 def refused(data, key=None):
-    with pytest.raises(ConfigError) as info:
-        build(data)
-    if key is not None:
-        assert info.value.key == key, info.value
-    return info.value
-
-
-def leaves(node, prefix=()):
-    if isinstance(node, dict):
-        if prefix and set(node) == {"value", "unit"}:
-            yield prefix, node
-        for key, value in node.items():
-            yield from leaves(value, prefix + (key,))
-    else:
-        yield prefix, node
-
-
-def replaced(data, path, value):
-    data = copy.deepcopy(data)
-    node = data
-    for part in path[:-1]:
-        node = node[part]
-    node[path[-1]] = value
-    return data
+    return hostile.refused(build, data, key)
 
 
 CASES = [

@@ -12,7 +12,9 @@ import time
 import tomllib
 from pathlib import Path
 
+import hostile
 import pytest
+from hostile import leaves
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -36,26 +38,7 @@ def build(data):
 
 
 def refused(data, key=None):
-    with pytest.raises(ConfigError) as info:
-        build(data)
-    if key is not None:
-        assert info.value.key == key, info.value
-    return info.value
-
-
-def leaves(node, prefix=()):
-    """(path, value) of every entry; a quantity table ({value, unit}) is one entry and so
-    are its value and unit; a list is one entry."""
-    if isinstance(node, dict):
-        if prefix and set(node) == {"value", "unit"}:
-            yield prefix, node
-        for key, value in node.items():
-            yield from leaves(value, prefix + (key,))
-    elif isinstance(node, list) and node and all(isinstance(v, dict) for v in node):
-        for i, value in enumerate(node):
-            yield from leaves(value, prefix + (i,))
-    else:
-        yield prefix, node
+    return hostile.refused(build, data, key)
 
 
 def dotted(path) -> str:
@@ -66,12 +49,7 @@ def dotted(path) -> str:
 
 
 def replaced(path, value):
-    data = copy.deepcopy(DATA)
-    node = data
-    for part in path[:-1]:
-        node = node[part]
-    node[path[-1]] = value
-    return data
+    return hostile.replaced(DATA, path, value)
 
 
 LEAVES = [path for path, _ in leaves(DATA)]
