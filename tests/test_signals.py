@@ -16,6 +16,24 @@ from runtime.telemetry import TelemetryWriter
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _default_signals() -> None:
+    """In the child: SIGINT and SIGTERM at their defaults. A parent that ignores SIGINT
+    (a job started in the background of a non-interactive shell) passes SIG_IGN on, and
+    the commands, like Python itself, keep a signal their parent ignored."""
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_DFL)
+
+
+def _communicate(proc: subprocess.Popen, timeout: float) -> str:
+    """stderr of ``proc`` once it ends; killed (and reaped) if it outlives ``timeout``."""
+    try:
+        return proc.communicate(timeout=timeout)[1]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        raise
+
+
 def _start(args: list[str]) -> subprocess.Popen:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.Popen(
@@ -25,6 +43,7 @@ def _start(args: list[str]) -> subprocess.Popen:
         text=True,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
+        preexec_fn=_default_signals,
     )
 
 
@@ -59,7 +78,7 @@ def test_interrupted_study_keeps_the_previous_output(sig, code, tmp_path):
     _wait_for(lambda: any(tmp_path.glob(".O.stage-*")) or proc.poll() is not None, 120)
     time.sleep(1.0)  # inside the evaluation (compiling or running)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
+    err = _communicate(proc, 120)
     assert proc.returncode == code, err
     assert err.strip().splitlines() == [
         f"interrupted ({sig.name}): stopped; previous outputs left as they were"
@@ -93,7 +112,7 @@ def test_ctrl_c_on_deploy_is_one_line_and_exit_130(tmp_path):
     proc = _start(["-m", "runtime.cli", str(art), "--duration", "60", "--log", str(log)])
     _wait_for(lambda: log.exists() and log.stat().st_size > 2000 or proc.poll() is not None, 60)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    err = _communicate(proc, 30)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and err.strip().splitlines()[-1].startswith(
         "interrupted (SIGINT)"
@@ -123,7 +142,12 @@ def test_an_interrupt_inside_a_finalizer_is_raised_later_without_a_traceback():
     """jax's GC callback swallowed a KeyboardInterrupt and printed 'Exception ignored in'
     with a traceback before the command's one line (seen in 1 of 14 interrupted runs)."""
     out = subprocess.run(
-        [sys.executable, "-c", UNRAISABLE], cwd=ROOT, capture_output=True, text=True
+        [sys.executable, "-c", UNRAISABLE],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        preexec_fn=_default_signals,
+        timeout=60,
     )
     assert out.stdout.strip() == "raised once, where it can be handled"
     assert out.stderr == ""
