@@ -16,12 +16,18 @@ from runtime.telemetry import TelemetryWriter
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _default_signals() -> None:
-    """In the child: SIGINT and SIGTERM at their defaults. A parent that ignores SIGINT
-    (a job started in the background of a non-interactive shell) passes SIG_IGN on, and
-    the commands, like Python itself, keep a signal their parent ignored."""
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, signal.SIG_DFL)
+@pytest.fixture(autouse=True)
+def _children_interruptible():
+    """Children start with SIGINT and SIGTERM at their defaults. A test run that ignores
+    SIGINT (a background job of a non-interactive shell) would pass SIG_IGN on, and the
+    commands, like Python itself, keep a signal their parent ignored. A handled signal
+    is reset to its default across exec (no preexec_fn: forking jax is unsafe)."""
+    previous = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    yield
+    signal.signal(signal.SIGINT, previous[0])
+    signal.signal(signal.SIGTERM, previous[1])
 
 
 def _communicate(proc: subprocess.Popen, timeout: float) -> str:
@@ -43,7 +49,6 @@ def _start(args: list[str]) -> subprocess.Popen:
         text=True,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
-        preexec_fn=_default_signals,
     )
 
 
@@ -146,7 +151,6 @@ def test_an_interrupt_inside_a_finalizer_is_raised_later_without_a_traceback():
         cwd=ROOT,
         capture_output=True,
         text=True,
-        preexec_fn=_default_signals,
         timeout=60,
     )
     assert out.stdout.strip() == "raised once, where it can be handled"
