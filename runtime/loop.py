@@ -39,6 +39,7 @@ from runtime.control.schedule import (
     outer_tick,
     schedule_init,
 )
+from runtime.io.protocol import CONTENT_REJECTS, CommandFlags, DeviceStatus  # not per tick
 from runtime.paper import INNER_RATE_HZ
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
@@ -192,7 +193,6 @@ class UdpPlant:
     # -- commands and frames --------------------------------------------------------------
 
     def _send(self, tick: int, duties, flags) -> int:
-        from runtime.io.protocol import CommandFlags
 
         if flags is not CommandFlags.ARM:
             duties = _ZERO  # duties must be zero without ARM (docs/protocol.md)
@@ -204,7 +204,6 @@ class UdpPlant:
 
     def _poll(self, tick: int):
         """Poll the bridge, apply the host's frame checks; the newest acceptable frame."""
-        from runtime.io.protocol import CONTENT_REJECTS, CommandFlags, DeviceStatus
 
         poll = self.bridge.poll()
         self.invalid = poll.invalid
@@ -254,7 +253,6 @@ class UdpPlant:
         VENTs without the device's LATCHED bit (the device refuses ARM after power-up or a
         watchdog stage until it has seen a safe command); returns that frame, or None when
         none came within ``timeout`` (the run is then refused)."""
-        from runtime.io.protocol import CommandFlags
 
         deadline = self.clock() + timeout
         first = None
@@ -285,7 +283,6 @@ class UdpPlant:
         )
 
     def apply(self, k: int, duty, mode: sv.Mode) -> None:
-        from runtime.io.protocol import CommandFlags
 
         flags = sv.command_flags(mode)
         if flags is CommandFlags.ARM:
@@ -304,7 +301,6 @@ class UdpPlant:
         at ambient), then CLOSED until a frame acknowledges it. Stops early when no fresh
         frame comes for :data:`SHUTDOWN_LOST_S` (the device is gone; its watchdog vents),
         and sends no CLOSED unless the vent completed (the device keeps venting)."""
-        from runtime.io.protocol import CommandFlags, DeviceStatus
 
         t0 = self.clock()
         result = {"vented": False, "closed_acknowledged": False, "device_lost": False}
@@ -345,8 +341,6 @@ class UdpPlant:
         every reason listed) and the host's frame checks; the device's status bits seen."""
         import dataclasses
 
-        from runtime.io.protocol import DeviceStatus
-
         counters = dataclasses.asdict(self.bridge.counters)
         return {
             **counters,
@@ -360,7 +354,6 @@ class UdpPlant:
 
 
 def _bits(status: int) -> list[str]:
-    from runtime.io.protocol import DeviceStatus
 
     return [b.name for b in DeviceStatus if status & b]
 
