@@ -336,8 +336,8 @@ class OsqpData(NamedTuple):
     at x_0 = 0, u_prev = 0 (scaled alike); offset: (5N, n + 1) so that the bounds at
     (x_0, u_prev) are ``lower - offset @ [x_0, u_prev]`` (same for upper). slack_unit:
     the slack's unit, chosen so its cost curvature (or, if w2 = 0, its slope) matches
-    the input's. The two scalings precondition ADMM: on the closed loop of the benchmark
-    they halved the p99 iteration count when the alpha bound is active.
+    the input's. The two scalings precondition ADMM (their effect on the iteration count
+    is measured in the README, "Controllers").
     """
 
     hessian: sparse.csc_matrix
@@ -508,11 +508,9 @@ class DaqpSettings:
     """Limits of the runtime DAQP solve (JSON-friendly); DAQP's tolerances stay its own.
 
     DAQP is a dual active-set method: it ends on the exact solution of its final active
-    set (to rounding, measured 1e-13 against a cold solve), so no tolerance enters the
-    input, and an artifact stores no DAQP settings. The limits bound a tick: measured on
-    the 10,000 closed-loop states of ``synthesize bench mpc``, warm-started, iterations
-    p99 29-32 and worst 79-88 (two runs), about 2.5 us each; on a machine loaded 6-10 on
-    2 cores, 0-1 of those 10,000 solves hit the time limit (preempted mid-solve).
+    set (to rounding), so no tolerance enters the input, and an artifact stores no DAQP
+    settings. The limits only bound the time of a tick; the iteration counts and time-limit
+    hits they leave room for are measured by ``synthesize bench mpc`` (README).
 
     Attributes:
         iter_limit: iteration limit (DAQP exit -4); reaching it makes the tick not ok.
@@ -554,17 +552,15 @@ class DaqpMpc(MpcSolver):
     as general constraints, in the order of :func:`osqp_data`. The one-sided rows get
     -inf / +inf there (fixed at setup: DAQP drops infinite sides from the working set for
     good). Each tick updates the bounds only; the model keeps its working set, which is
-    the warm start. ``daqp.Model`` was chosen by measurement over ``daqp.solve`` (which
-    sets the problem up on every call): p50 16.7 vs 59.9 us, p99 139 vs 4800 us, on 3,000
-    closed-loop states of the benchmark on a loaded machine. A tick whose bounds admit
-    z = 0 (the LQR plan; the optimum then, as v = 0 minimises h |v|^2 and s = 0 the slack
-    cost) returns it without calling DAQP, leaving the working set as it was: on the
-    benchmark's closed loop 87 % of the ticks, p50 7 instead of 23 us.
+    the warm start (``daqp.Model`` rather than ``daqp.solve``, which sets the problem up
+    on every call: chosen by measurement, README). A tick whose bounds admit z = 0 (the
+    LQR plan; the optimum then, as v = 0 minimises h |v|^2 and s = 0 the slack cost)
+    returns it without calling DAQP, leaving the working set as it was.
 
     A returned z is accepted only when DAQP exits with 1 (solved) and z meets every row
-    within DAQP's own primal tolerance: measured on daqp 0.11, a model whose bounds were
-    updated to an infeasible set reported exit 1 with rows violated by 11. With the
-    input bounds clipped this cannot happen for a finite state; it is checked anyway.
+    within DAQP's own primal tolerance: daqp 0.11 was seen to report exit 1 on a model
+    whose bounds had been updated to an infeasible set. With the input bounds clipped this
+    cannot happen for a finite state; it is checked anyway.
     """
 
     def __init__(self, params: MpcParams, *, settings: DaqpSettings | None = None):
