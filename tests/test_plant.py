@@ -20,13 +20,17 @@ from runtime.physics.plant import (
     BETA,
     M_A,
     M_B,
+    MIN_COVERED_DELAY,
     NX,
     P_A,
     P_B,
     StepConfig,
     advance_tick_unrolled,
+    end_tick,
     initial_state,
+    mocap_measurement,
     plant_rhs,
+    pressure_measurement,
     restriction_flows,
     stored_air_mass,
 )
@@ -337,3 +341,53 @@ def test_bladder_volume_slopes_are_the_derivatives_of_the_volumes():
         fd = (v_up - v_down) / (2 * h)
         smooth = np.sign(v_up - bladder.V_min) == np.sign(v_down - bladder.V_min)
         assert np.all(np.abs(fd - slope)[smooth] <= 1e-6 * np.abs(bladder.V1))
+
+
+def test_initial_state_sensors_and_tick_end_are_what_they_say():
+    """The plant's bookkeeping, each against its definition: the rest state holds the given
+    angles and pressures with every rate, bristle and mass counter at zero and the Delta-p
+    history filled with the initial difference; the sensors are truth plus sigma times the
+    given standard-normal noise (motion capture: alpha, beta; pressures: p_src, p_A, p_B);
+    closing a period makes its duties the previous ones."""
+    config = StepConfig(substeps=4, history=9)
+    state = initial_state(P, config, xp=np, alpha=0.1, beta=-0.2, p_a=3.0e5, p_b=2.2e5, batch=(3,))
+    expect = np.zeros(NX)
+    expect[[P_A, P_B, ALPHA, BETA]] = 3.0e5, 2.2e5, 0.1, -0.2
+    assert state.x.shape == (3, NX) and np.array_equal(state.x, np.tile(expect, (3, 1)))
+    assert state.dp_history.shape == (3, config.history) and np.all(state.dp_history == 0.8e5)
+    assert np.array_equal(state.duty_prev, np.zeros((3, 4)))
+    ambient = initial_state(P, config, xp=np)
+    assert ambient.x[P_A] == ambient.x[P_B] == P.gas.p0
+
+    rng = np.random.default_rng(3)
+    noise2, noise3 = rng.standard_normal((3, 2)), rng.standard_normal((3, 3))
+    mocap = mocap_measurement(P, state.x, noise2, xp=np)
+    assert np.array_equal(mocap, [0.1, -0.2] + P.sensors.mocap_sigma * noise2)
+    pressures = pressure_measurement(P, state.x, noise3, xp=np)
+    truth = np.array([P.supply.p_src, 3.0e5, 2.2e5])
+    assert np.allclose(pressures, truth + P.sensors.pressure_sigma * noise3, rtol=1e-15, atol=0)
+
+    duty = np.array([0.3, 0.0, 0.7, 0.1])
+    closed = end_tick(state._replace(duty_prev=np.full((3, 4), 0.9)), duty)
+    assert np.array_equal(closed.duty_prev, np.tile(duty, (3, 1)))
+    assert closed.x is state.x and closed.dp_history is state.dp_history
+
+
+@pytest.mark.parametrize("substeps", [1, 2, 20])
+@pytest.mark.parametrize("delay", [0.0, 0.004, MIN_COVERED_DELAY, 0.023])
+def test_step_config_covers_the_delay_it_is_built_for(substeps, delay):
+    """dt = 1 / (200 Hz * substeps) (Sec. III: 200 Hz PWM); the history represents the delay
+    asked for, and at least MIN_COVERED_DELAY, with one sample to interpolate beyond it."""
+    config = StepConfig.covering(substeps, delay=delay, pwm="resolved")
+    assert config.dt == 1.0 / (200.0 * substeps) and config.pwm == "resolved"
+    covered = max(delay, MIN_COVERED_DELAY)
+    assert config.max_delay() >= covered + config.dt * (1 - 1e-9)
+    assert config.max_delay() < covered + 2 * config.dt - 1e-12  # and no longer
+
+
+@pytest.mark.parametrize(
+    "fields", [{"pwm": "pulsed"}, {"substeps": 0}, {"history": 1}, {"substeps": -2, "history": 9}]
+)
+def test_step_config_refuses_what_it_cannot_integrate(fields):
+    with pytest.raises(ValueError, match="pwm|substeps"):
+        StepConfig(**fields)

@@ -55,3 +55,14 @@ def test_mpc_law_falls_back_to_the_lqg_input():
         new, u, flag = mpc_law((LAW, lambda x, u_prev, ok=ok: (0.123, ok)), state, y, xp=np)
         assert flag is ok and float(u) == pytest.approx(expect, abs=1e-15)
         assert float(new.u_prev[0]) == pytest.approx(expect, abs=1e-15)
+
+
+def test_a_law_that_measures_angles_only_gets_the_angles():
+    """The paper's LQG measures (alpha, beta), not Delta p (Sec. IV-B): the schedule hands it
+    the first two measurements, scaled, whatever the length of its state."""
+    paper = design("lqg-paper").law
+    assert paper.C.shape[0] == 2 and paper.C.shape[1] > 2
+    y = np.array([0.02, -0.05, 0.2e5])
+    _, u, ok = lqg_law(paper, lqg_init(paper, xp=np), y, xp=np)
+    _, u_direct = lqg_update(paper, lqg_init(paper, xp=np), y[:2] / paper.y_scale, xp=np)
+    assert ok is True and float(u) == float(u_direct[0])

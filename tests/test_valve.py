@@ -23,11 +23,14 @@ def flow(p1, p2, xp=np):
     return iso6358_flow(p1, p2, V.C, V.b, V.r_lam, GAS, xp=xp)
 
 
-def test_choked_flow_is_iso6358_closed_form():
-    p_up = 4.0e5
+@pytest.mark.parametrize("p_up", [4.0e5, 1.0e5, 0.5])
+def test_choked_flow_is_iso6358_closed_form(p_up):
+    """Any positive upstream pressure, down to a fraction of a pascal: the zero-pressure
+    guard of the pressure ratio must not reach into the positive range."""
     expected = V.C * GAS.rho0 * p_up * np.sqrt(GAS.T0 / GAS.T)
     for r in (0.05, 0.2, V.b):
         assert flow(p_up, r * p_up) == pytest.approx(expected, rel=1e-14)
+        assert flow(r * p_up, p_up) == pytest.approx(-expected, rel=1e-14)
 
 
 def test_subsonic_flow_has_the_standard_square():
