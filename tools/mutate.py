@@ -234,6 +234,7 @@ def mutants(source: str) -> list[dict]:
             except SyntaxError:
                 continue
             seen.add((start, end, new))
+            first, last = offsets[node.lineno - 1], offsets[node.end_lineno]
             found.append(
                 {
                     "line": node.lineno,
@@ -243,6 +244,8 @@ def mutants(source: str) -> list[dict]:
                     "new": new,
                     "start": start,
                     "end": end,
+                    "before": " ".join(source[first:last].split()),
+                    "after": " ".join((source[first:start] + new + source[end:last]).split()),
                 }
             )
     found.sort(key=lambda m: (m["start"], m["kind"]))
@@ -252,11 +255,15 @@ def mutants(source: str) -> list[dict]:
 
 
 def equivalent(module: str) -> dict[tuple[str, str, str], str]:
-    """(func, old, new) -> reason, for the module's survivors argued equivalent."""
+    """(func, before, after) -> reason, for the module's survivors argued equivalent.
+
+    ``before`` and ``after`` are the mutated line(s), whitespace collapsed, as in
+    :func:`mutants`: unique per mutant and unaffected by lines moving.
+    """
     if not EQUIVALENT_FILE.exists():
         return {}
     table = tomllib.loads(EQUIVALENT_FILE.read_text(encoding="utf-8"))
-    return {(e["func"], e["old"], e["new"]): e["reason"] for e in table.get(module, [])}
+    return {(e["func"], e["before"], e["after"]): e["reason"] for e in table.get(module, [])}
 
 
 def _copy_tree(out: Path) -> Path:
@@ -440,7 +447,10 @@ def cmd_run(args) -> int:
     out = Path(args.out)
     _prepare_out(out)
     results = _results_path(out, module)
-    done = set(_current_results(results, source)) if results.exists() else set()
+    current = _current_results(results, source) if results.exists() else {}
+    if args.survivors:  # after a new test: run again what survived, nothing else
+        todo = [m for m in todo if current.get(m["id"], {}).get("verdict") == "survived"]
+        current = {}
     tree = _copy_tree(out)
     _preimport(tree)
     null = _run_one(tree, module, source, None, args.timeout)
@@ -451,7 +461,7 @@ def cmd_run(args) -> int:
     print(f"{module}: unmutated source passes its selection in {null['seconds']} s", flush=True)
     with results.open("a", encoding="utf-8") as sink:
         for m in todo:
-            if m["id"] in done:
+            if m["id"] in current:
                 continue
             r = _run_one(tree, module, source, m, args.timeout)
             r.update(start=m["start"], end=m["end"])
@@ -482,9 +492,14 @@ def summarize(out: Path) -> dict:
         latest = _current_results(path, source)
         generated = len(mutants(source))
         argued = equivalent(module)
+        lines = {m["id"]: (m["func"], m["before"], m["after"]) for m in mutants(source)}
         survivors = [r for r in latest.values() if r["verdict"] == "survived"]
-        eq = [r for r in survivors if (r["func"], r["old"], r["new"]) in argued]
-        live = [r for r in survivors if (r["func"], r["old"], r["new"]) not in argued]
+        eq = [r for r in survivors if lines[r["id"]] in argued]
+        live = [
+            {**r, "before": lines[r["id"]][1], "after": lines[r["id"]][2]}
+            for r in survivors
+            if lines[r["id"]] not in argued
+        ]
         errors = [r for r in latest.values() if r["verdict"].startswith("error")]
         killed = sum(r["verdict"] == "killed" for r in latest.values())
         modules[module] = {
@@ -494,7 +509,8 @@ def summarize(out: Path) -> dict:
             "equivalent": len(eq),
             "errors": len(errors),
             "surviving": [
-                {k: r[k] for k in ("id", "line", "func", "kind", "old", "new")} for r in live
+                {k: r[k] for k in ("id", "line", "func", "kind", "old", "new", "before", "after")}
+                for r in live
             ],
         }
     killed = sum(m["killed"] for m in modules.values())
@@ -553,6 +569,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="directory for the scratch tree and results")
     p.add_argument("--sample", type=int, help="run only this many mutants, drawn uniformly")
     p.add_argument("--seed", type=int, default=0, help="seed of the draw order (default 0)")
+    p.add_argument("--survivors", action="store_true", help="run again only the survivors")
     p.add_argument(
         "--timeout", type=float, default=300.0, help="seconds per mutant; a timeout kills"
     )

@@ -85,7 +85,9 @@ def resolved_open_fraction(duty, duty_prev, mdot_f0, t0, t1, valve, *, xp: Any):
     switching delay t_d = P (a0 + a1 |mdot_f0|), so it is open on [t_d, t_d + dc P] and
     the mean flow is dc*mdot_f0 as in eq. (3); a pulse shorter than t_d never opens it,
     which is the dead band. A pulse that runs past the period end (t_d + dc P > P) keeps
-    the valve open into the next period: ``duty_prev`` supplies that tail.
+    the valve open into the next period: ``duty_prev`` supplies that tail. The tail ends
+    by t_d (dc_prev <= 1), where the current pulse opens at the earliest, so the two never
+    overlap and their open times add.
     """
     period = 1.0 / valve.f_pwm
     threshold = dead_band_duty(mdot_f0, valve)
@@ -98,5 +100,4 @@ def resolved_open_fraction(duty, duty_prev, mdot_f0, t0, t1, valve, *, xp: Any):
     tail_end = xp.where(opened_prev, t_d + dc_prev * period - period, 0.0)
     cur = xp.where(opens, _overlap(t0, t1, t_d, cur_end, xp), 0.0)
     tail = _overlap(t0, t1, 0.0, tail_end, xp)
-    both = xp.where(opens, _overlap(t0, t1, t_d, tail_end, xp), 0.0)
-    return (cur + tail - both) / (t1 - t0)
+    return (cur + tail) / (t1 - t0)
