@@ -32,9 +32,9 @@ def weights(candidate: Candidate) -> tuple[np.ndarray, np.ndarray]:
 
 def outer_design(candidate: Candidate):
     """The candidate's outer design (a ``synthesis.lqg.DesignResult``); for ``mpc`` the
-    pressure-aware LQG whose estimator the MPC runs on."""
+    pressure-aware LQG whose estimator the MPC runs on (and the NMPC, ``nmpc``)."""
     q, r = weights(candidate)
-    if candidate.design in ("lqg-aware", "mpc"):
+    if candidate.design in ("lqg-aware", "mpc", "nmpc"):
         tau = candidate.design_tau_p if candidate.design_tau_p is not None else candidate.tau_p
         return design("lqg-aware", u_max=U_MAX, Q=q, R=r, tau_p=tau, delay=AWARE_DELAY)
     return design(candidate.design, u_max=U_MAX, Q=q, R=r)
@@ -89,12 +89,34 @@ def mpc_params(candidate: Candidate, plant: PlantParams, law):
     )  # fmt: skip
 
 
+def artifact_parts(candidate: Candidate, plant: PlantParams, law) -> dict:
+    """An ``nmpc`` candidate's artifact parts for ``synthesis.emit.emit`` (``nmpc``: its
+    runtime.control.nmpc.NmpcParams, ``nmpc_code``: C source and library bytes); ``mpc``
+    for an ``mpc`` candidate; nothing for an LQG."""
+    if candidate.design == "mpc":
+        return {"mpc": mpc_params(candidate, plant, law)}
+    if candidate.design != "nmpc":
+        return {}
+    from synthesis.nmpc import for_candidate, runtime_params
+
+    nmpc, code = for_candidate(candidate, plant, law)
+    return {"nmpc": runtime_params(nmpc), "nmpc_code": (code.source, code.library)}
+
+
 def outer_controller(candidate: Candidate, plant: PlantParams):
-    """The jax outer controller of a candidate: LQG, or MPC on the LQG's estimate."""
+    """The jax outer controller of a candidate: LQG, or (N)MPC on the LQG's estimate (the
+    NMPC's generated library through ``synthesis.nmpc_loop``)."""
     from synthesis.closed_loop import lqg_outer, mpc_outer
     from synthesis.mpc import jax_qp
 
     law = outer_design(candidate).law
     if candidate.design == "mpc":
         return mpc_outer(law, jax_qp(mpc_params(candidate, plant, law)))
+    if candidate.design == "nmpc":
+        from synthesis.nmpc import for_candidate, runtime_params
+        from synthesis.nmpc_loop import load_tick, nmpc_outer
+
+        nmpc, code = for_candidate(candidate, plant, law)
+        params = runtime_params(nmpc)
+        return nmpc_outer(law, load_tick(code.library, code.sha256, code.symbol, params), params)
     return lqg_outer(law)

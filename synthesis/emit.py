@@ -8,7 +8,6 @@ are compared: one controller, two engines, one trace.
 
 from __future__ import annotations
 
-import math
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +23,7 @@ from runtime.physics.params import PlantParams
 from runtime.physics.plant import BETA, StepConfig, initial_state
 from synthesis.closed_loop import LoopConfig, lqg_outer, mpc_outer, simulate_closed_loop
 from synthesis.mpc import jax_qp
+from synthesis.nmpc_loop import nmpc_outer
 
 EQUIVALENCE_TOL = 1e-6  # rad, max |beta_jax - beta_numpy| over the replay
 
@@ -57,7 +57,7 @@ def replay(
     options: RunOptions,
 ) -> Replay:
     """Run ``controller`` on the jax closed loop and in the runtime's lockstep loop (an
-    NMPC in the lockstep loop only: its jax trace is NaN and the difference undefined)."""
+    NMPC's jax face calls the artifact's own library: ``synthesis.nmpc_loop``)."""
     n_outer = int(round(options.duration * controller.outer_hz))
     config = LoopConfig(
         step=step,
@@ -66,10 +66,6 @@ def replay(
         n_outer=n_outer,
     )
     noise = noise_rows(seed, config.n_ticks)
-    if controller.nmpc is not None:  # no jax face of the NMPC yet (issue 14, item 2)
-        cols, summary = run_simulated(controller, plant, step, noise, options=options)
-        beta_np = cols["beta_true"]
-        return Replay(np.full_like(beta_np, np.nan), beta_np, math.nan, summary)
     s0 = initial_state(plant, step, xp=jnp, beta=options.beta0)
     kicks = jnp.zeros(config.n_ticks)
     sim = jax.jit(
@@ -77,11 +73,13 @@ def replay(
             plant, controller.pressure, o, s0, jnp.asarray(noise), kicks, config
         )
     )
-    outer = (
-        lqg_outer(controller.law)
-        if controller.mpc is None
-        else mpc_outer(controller.law, jax_qp(controller.mpc))
-    )
+    if controller.nmpc is not None:
+        nmpc = controller.nmpc
+        outer = nmpc_outer(controller.law, nmpc.tick(), nmpc.params)
+    elif controller.mpc is None:
+        outer = lqg_outer(controller.law)
+    else:
+        outer = mpc_outer(controller.law, jax_qp(controller.mpc))
     beta_jax = np.asarray(sim(outer).x)[:, BETA]
     cols, summary = run_simulated(controller, plant, step, noise, options=options)
     beta_np = cols["beta_true"]
@@ -116,8 +114,8 @@ def emit(
     to ~1e-5 of u_max (eps 1e-5), so an OSQP replay's difference is reported, not gated.
 
     With ``nmpc`` (runtime.control.nmpc.NmpcParams) and ``nmpc_code`` (C source, library
-    bytes: synthesis.nmpc.generate) the artifact is kind "nmpc"; its replay runs the
-    runtime only and is reported, not gated.
+    bytes: synthesis.nmpc.generate) the artifact is kind "nmpc": both engines run its
+    library (jax through ``jax.pure_callback``), so its replay is gated like an LQG one.
 
     ``out`` is a new directory inside the caller's stage (runtime.outdir.staged_output),
     which discards it if this raises.
@@ -161,7 +159,7 @@ def emit(
     )
     controller = artifact.load(out)
     result = replay(controller, plant, step, seed=seed, options=options)
-    gated = controller.nmpc is None and (controller.mpc is None or controller.solver == "daqp")
+    gated = controller.mpc is None or controller.solver == "daqp"
     if gated and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
         fallbacks = result.summary.get("mpc_fallbacks", 0)
         raise RuntimeError(

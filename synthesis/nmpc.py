@@ -397,20 +397,39 @@ def generate(nmpc: Nmpc) -> GeneratedLibrary:
         return GeneratedLibrary(src.read_text(), data, hashlib.sha256(data).hexdigest())
 
 
-def candidate_config(plant: PlantParams, law, **overrides: Any) -> NmpcConfig:
+def candidate_config(plant: PlantParams, law, candidate=None, **overrides: Any) -> NmpcConfig:
     """The NMPC with the linear MPC's data (``synthesis.candidates.mpc_params``): the
-    paper's Q, R (Sec. V-B) extended to the 6 states and scaled by dt, the +-3 bar eq. (15)
-    range of ``candidates.U_MAX``, the valve-capacity slew ``candidates.du_max`` and a
-    soft 50 deg bound on alpha; ``overrides`` replace any :class:`NmpcConfig` field."""
-    from synthesis.candidates import U_MAX, du_max, extended_weights
+    candidate's Q, R (default: the paper's, Sec. V-B) extended to the 6 states and scaled by
+    dt, its design tau_p, the +-3 bar eq. (15) range of ``candidates.U_MAX``, the
+    valve-capacity slew ``candidates.du_max`` and a soft 50 deg bound on alpha;
+    ``overrides`` replace any :class:`NmpcConfig` field."""
+    from synthesis.candidates import AWARE_DELAY, U_MAX, du_max, extended_weights
     from synthesis.study import Candidate
 
-    q, r = extended_weights(Candidate(name="nmpc", design="mpc"), NX)
+    candidate = candidate or Candidate(name="nmpc", design="nmpc")
+    q, r = extended_weights(candidate, NX)
+    tau = candidate.design_tau_p if candidate.design_tau_p is not None else candidate.tau_p
     base = {
         "Q": q * law.dt, "R": r * law.dt, "u_min": -U_MAX, "u_max": U_MAX,
-        "du_max": du_max(plant, law.dt), "dt": law.dt,
+        "du_max": du_max(plant, law.dt), "dt": law.dt, "tau_p": tau, "delay": AWARE_DELAY,
     }  # fmt: skip
     return NmpcConfig(**{**base, **overrides})
+
+
+_BUILT: dict = {}  # (candidate without its name, plant digest) -> (Nmpc, GeneratedLibrary)
+
+
+def for_candidate(candidate, plant: PlantParams, law) -> tuple[Nmpc, GeneratedLibrary]:
+    """The study candidate's NMPC (:func:`candidate_config` on the nominal ``plant``) and its
+    generated library, built once per process: the evaluation and the emitted artifact
+    run the same bytes."""
+    import dataclasses
+
+    key = (dataclasses.replace(candidate, name="", group=""), plant.digest())
+    if key not in _BUILT:
+        nmpc = build(plant, candidate_config(plant, law, candidate))
+        _BUILT[key] = (nmpc, generate(nmpc))
+    return _BUILT[key]
 
 
 def runtime_params(nmpc: Nmpc, *, time_limit: float = 2e-3) -> NmpcParams:

@@ -32,7 +32,7 @@ from runtime.fileio import json_ready, write_json
 from runtime.loop import RunOptions
 from runtime.tables import write_parquet
 from synthesis import report
-from synthesis.candidates import mpc_params, outer_design, plant_for, pressure_loop
+from synthesis.candidates import artifact_parts, outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
 from synthesis.evaluate import RunSet, evaluate_candidate, run_set, step_config
 from synthesis.metrics import WHEN_BALANCED
@@ -376,7 +376,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
             seed=seed,
             options=RunOptions(duration=REPLAY_SECONDS, beta0=study.scenarios.beta0),
             metrics=metrics,
-            mpc=mpc_params(c, study.plant, law) if c.design == "mpc" else None,
+            **artifact_parts(c, study.plant, law),
         )
         replay_dbeta = replay.max_abs_dbeta
         timings["emit_s"] = time.perf_counter() - t0

@@ -41,8 +41,8 @@ from synthesis.config import (
     show,
 )
 
-CANDIDATE_DESIGNS = ("lqg-paper", "lqg-aware", "mpc")  # a study candidate's `design`
-EMITTABLE = CANDIDATE_DESIGNS  # what the runtime artifact holds: all (LQG; MPC with its LQG)
+CANDIDATE_DESIGNS = ("lqg-paper", "lqg-aware", "mpc", "nmpc")  # a study candidate's `design`
+EMITTABLE = CANDIDATE_DESIGNS  # what the runtime artifact holds: all (LQG; (N)MPC with its LQG)
 METRICS = (
     "balanced_rate",
     "fell_time_s",

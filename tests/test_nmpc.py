@@ -13,6 +13,7 @@ import hashlib
 import json
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +27,8 @@ from runtime.physics.params import reference_params
 from runtime.physics.plant import StepConfig
 from synthesis import nmpc as N
 from synthesis.candidates import outer_design, pressure_loop
-from synthesis.emit import emit
+from synthesis.cli import main
+from synthesis.emit import EQUIVALENCE_TOL, emit
 from synthesis.linearize import STATE_SCALE, arm_pendulum_rhs
 from synthesis.mpc import design_mpc
 from synthesis.study import Candidate
@@ -136,12 +138,15 @@ def emitted(built, tmp_path_factory):
 
 
 def test_lockstep_nmpc_artifact_balances(emitted):
-    """The artifact loads (kind nmpc) and the runtime loop balances from beta0 = 5 deg on
-    the reference plant: no fallback, no trip, |beta| inside the supervisor's beta_max
+    """The artifact loads (kind nmpc), the runtime's lockstep run reproduces the jax
+    closed loop (its NMPC through jax.pure_callback) to 1e-6 rad, and it balances from
+    beta0 = 5 deg on the reference plant: no fallback, no trip, |beta| inside the
+    supervisor's beta_max
     throughout (the uncalibrated dead band and friction keep a limit cycle: measured
     second-half max |beta| 14 deg, the linear DAQP MPC 10 deg on the same run)."""
     _, controller, replay = emitted
     assert controller.kind == "nmpc" and controller.nmpc is not None
+    assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # the jax face runs the same library
     assert replay.summary["balanced"] and replay.summary["completed"]
     assert replay.summary["trip"] is None
     assert replay.summary["mpc_fallbacks"] == 0
@@ -201,3 +206,51 @@ def test_bad_config_is_refused_naming_the_field(override, key):
     with pytest.raises(ConfigError) as info:
         N.candidate_config(PLANT, LAW, **override)
     assert info.value.key == key
+
+
+NMPC_STUDY = """
+[study]
+name = "nmpc-20s"
+params = "calibrated_plant.toml"
+duration = { value = 20.0, unit = "s" }
+substeps = 2
+pwm = "averaged"
+
+[scenarios]
+beta0 = { value = 5.0, unit = "deg" }
+heldout_seeds = 2
+train_draws = 0
+heldout_draws = 0
+
+[[candidate]]
+name = "nmpc-aware"
+design = "nmpc"
+
+[selection]
+require = { balanced_rate = [">=", 1.0] }
+minimize = "alpha_p2p_deg"
+baseline = "nmpc-aware"
+"""
+
+
+@pytest.mark.slow
+def test_study_nmpc_candidate_balances_20s_and_is_emitted(tmp_path, capsys):
+    """Issue 14, item 2 and its test list: a study candidate ``design = "nmpc"`` runs in
+    the jax closed loop (vmapped over the held-out runs, the generated C through
+    jax.pure_callback), balances the nonlinear plant from beta0 = 5 deg for 20 s in every
+    held-out run, and, ranked first, is what the study emits: an NMPC artifact whose
+    lockstep replay matches the jax trace within 1e-6 rad."""
+    studies = Path(__file__).resolve().parents[1] / "studies"
+    shutil.copy(studies / "calibrated_plant.toml", tmp_path)
+    (tmp_path / "study.toml").write_text(NMPC_STUDY)
+    out = tmp_path / "out"
+    assert main(["run", str(tmp_path / "study.toml"), "--out", str(out), "--quick", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    (first,) = summary["candidates"]
+    assert first["qualified"] and first["balanced_runs"] == first["held_out_runs"] == 2
+    assert first["metrics"]["fell_time_s"] >= 20.0 - 1 / 200  # the last tick: never fell
+    print(summary["timings"])
+    assert summary["chosen"] == "nmpc-aware"
+    controller = artifact.load(out / "controller")
+    assert (controller.name, controller.kind) == ("nmpc-aware", "nmpc")
+    assert summary["replay_max_abs_dbeta_rad"] <= EQUIVALENCE_TOL

@@ -19,7 +19,7 @@ import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -100,6 +100,105 @@ def open_library(path: Path, sha256: str, symbol: str, params: NmpcParams) -> ct
     return lib
 
 
+class NmpcTick:
+    """The generated tick through ctypes, stateless: ``tick(x0, u_prev, X, U)``.
+
+    Args:
+        path: the shared library. sha256: its recorded digest. symbol: the tick's name.
+        params: :class:`NmpcParams` (the sizes the signature must have).
+
+    Raises:
+        ArtifactError: from :func:`open_library`.
+    """
+
+    def __init__(self, path: Path, sha256: str, symbol: str, params: NmpcParams):
+        self.params, self.sha256 = params, sha256
+        self._lib = open_library(path, sha256, symbol, params)
+        lib, n, n_h = self._lib, params.n_states, params.horizon
+        getattr(lib, f"{symbol}_incref")()
+        self._mem = int(getattr(lib, f"{symbol}_checkout")())
+        sizes = [_INT() for _ in range(4)]
+        getattr(lib, f"{symbol}_work")(*(ctypes.byref(s) for s in sizes))
+        n_arg, n_res, n_iw, n_w = (s.value for s in sizes)
+        self._in = [np.zeros(n), np.zeros(1), np.zeros(n * (n_h + 1)), np.zeros(n_h)]
+        self._out = [np.zeros(n * (n_h + 1)), np.zeros(n_h), np.zeros(n_h), np.zeros(1)]
+        self._iw = (_INT * max(n_iw, 1))()
+        self._w = (ctypes.c_double * max(n_w, 1))()
+        self._arg = (_REAL_P * max(n_arg, 4))(*(a.ctypes.data_as(_REAL_P) for a in self._in))
+        self._res = (_REAL_P * max(n_res, 4))(*(r.ctypes.data_as(_REAL_P) for r in self._out))
+        self._fn = getattr(lib, symbol)
+        self._fn.restype = ctypes.c_int
+
+    def __call__(self, x0, u_prev: float, plan_x, plan_u):
+        """One real-time-iteration step from the warm start (``plan_x`` (n (N+1),),
+        ``plan_u`` (N,)) at ``x0`` (n,) after ``u_prev``.
+
+        Returns:
+            (code (int, 0 on success), X+ (n (N+1),), U+ (N,), u0): fresh arrays.
+        """
+        self._in[0][:], self._in[1][0], self._in[2][:], self._in[3][:] = x0, u_prev, plan_x, plan_u
+        code = int(self._fn(self._arg, self._res, self._iw, self._w, self._mem))
+        return code, self._out[0].copy(), self._out[1].copy(), float(self._out[3][0])
+
+
+class Plan(NamedTuple):
+    """The NMPC's warm start between ticks: states X (n (N+1),), inputs U (N,) and whether
+    they are a plan (False: the next tick cold-starts from x0 held, u = 0)."""
+
+    x: np.ndarray
+    u: np.ndarray
+    warm: bool
+
+
+def cold_plan(params: NmpcParams) -> Plan:
+    """The plan before the first tick (and after a failed one)."""
+    n, n_h = params.n_states, params.horizon
+    return Plan(np.zeros(n * (n_h + 1)), np.zeros(n_h), False)
+
+
+def nmpc_step(tick, params: NmpcParams, x0, u_prev: float, plan: Plan):
+    """One outer tick of the NMPC, the same arithmetic for every driver (the runtime's
+    :class:`NmpcSolver`, the jax closed loop's callback).
+
+    The warm start is ``plan`` shifted by one sample, or x0 held with u = 0 when it is not
+    warm; ``u_prev`` is clipped to [u_min, u_max]. Never raises on bad values: a
+    non-finite state, a nonzero return code or a plan that breaks the input bounds or the
+    slew limit by more than FEASIBILITY_TOL (NaN included) is a failed tick.
+
+    Args:
+        tick: ``tick(x0, u_prev, X, U) -> (code, X+, U+, u0)`` (:class:`NmpcTick`).
+        x0: (n,) LQG estimate (normalised); u_prev: the input applied last tick.
+    Returns:
+        (u0 (NaN when failed), ok, status (str), the next :class:`Plan`).
+    """
+    n = params.n_states
+    try:
+        x0 = np.asarray(x0, float).reshape(n)
+        u_prev = min(max(float(u_prev), params.u_min), params.u_max)
+    except (TypeError, ValueError):
+        return math.nan, False, "malformed input", cold_plan(params)
+    if not (math.isfinite(float(x0 @ x0)) and math.isfinite(u_prev)):
+        return math.nan, False, "non-finite state", cold_plan(params)
+    if plan.warm:  # shift the previous plan by one sample
+        xs = np.concatenate([plan.x[n:], plan.x[-n:]])
+        us = np.concatenate([plan.u[1:], plan.u[-1:]])
+    else:
+        xs, us = np.tile(x0, params.horizon + 1), np.zeros(params.horizon)
+    code, x_next, u_next, u0 = tick(x0, u_prev, xs, us)
+    if code != 0:
+        return math.nan, False, f"return code {code}", cold_plan(params)
+    before = np.concatenate([[u_prev], u_next[:-1]])
+    violation = max(
+        float(np.max(u_next - params.u_max)),
+        float(np.max(params.u_min - u_next)),
+        float(np.max(np.abs(u_next - before))) - params.du_max,
+    )
+    if not violation <= FEASIBILITY_TOL:  # NaN fails here too
+        status = f"infeasible plan (violated by {violation:.3g})"
+        return math.nan, False, status, cold_plan(params)
+    return u0, True, "solved", Plan(x_next, u_next, True)
+
+
 class NmpcSolver:
     """The generated tick, warm-started, with the ``MpcSolver`` interface (``solve``).
 
@@ -113,78 +212,33 @@ class NmpcSolver:
 
     def __init__(self, path: Path, sha256: str, symbol: str, params: NmpcParams):
         self.params = params
-        self._lib = open_library(path, sha256, symbol, params)
-        lib, n, n_h = self._lib, params.n_states, params.horizon
-        getattr(lib, f"{symbol}_incref")()
-        self._mem = int(getattr(lib, f"{symbol}_checkout")())
-        sizes = [_INT() for _ in range(4)]
-        getattr(lib, f"{symbol}_work")(*(ctypes.byref(s) for s in sizes))
-        n_arg, n_res, n_iw, n_w = (s.value for s in sizes)
-        self._x0, self._u_prev = np.zeros(n), np.zeros(1)
-        self._x, self._u = np.zeros(n * (n_h + 1)), np.zeros(n_h)
-        self._out = [np.zeros(n * (n_h + 1)), np.zeros(n_h), np.zeros(n_h), np.zeros(1)]
-        self._iw = (_INT * max(n_iw, 1))()
-        self._w = (ctypes.c_double * max(n_w, 1))()
-        inputs = [self._x0, self._u_prev, self._x, self._u]
-        self._arg = (_REAL_P * max(n_arg, 4))(*(a.ctypes.data_as(_REAL_P) for a in inputs))
-        self._res = (_REAL_P * max(n_res, 4))(*(r.ctypes.data_as(_REAL_P) for r in self._out))
-        self._fn = getattr(lib, symbol)
-        self._fn.restype = ctypes.c_int
-        self._warm = False
+        self._tick = NmpcTick(path, sha256, symbol, params)
+        self._plan = cold_plan(params)
 
     def reset(self) -> None:
         """Forget the warm start: the next tick starts from x0 held over the horizon, u = 0."""
-        self._warm = False
+        self._plan = cold_plan(self.params)
 
     def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
-        """One outer tick at the estimate ``x0`` (n,) after the input ``u_prev``.
-
-        Never raises on bad values: a non-finite state, a nonzero return code, a plan that
-        breaks the input bounds or slew limit by more than FEASIBILITY_TOL, or a tick over
-        ``time_limit`` returns ok False (and resets the warm start). ``u0`` is then NaN and
-        the caller uses its LQG input.
+        """One outer tick at the estimate ``x0`` (n,) after the input ``u_prev``
+        (:func:`nmpc_step`); a tick over ``time_limit`` is failed as well. A failed tick
+        returns u0 NaN, ok False and resets the warm start; the caller uses its LQG input.
 
         Returns:
             (u0, ok, info) with info's ``status`` (str) and ``solve_time_s`` [s].
         """
         start = time.perf_counter()
-        p, n = self.params, self.params.n_states
-        try:
-            self._x0[:] = x0
-            self._u_prev[0] = min(max(float(u_prev), p.u_min), p.u_max)
-        except (TypeError, ValueError):
-            return self._fail("malformed input", start)
-        if not math.isfinite(float(self._x0 @ self._x0)):
-            return self._fail("non-finite state", start)
-        if self._warm:  # shift the previous plan by one sample
-            self._x[:-n] = self._out[0][n:]
-            self._x[-n:] = self._out[0][-n:]
-            self._u[:-1] = self._out[1][1:]
-            self._u[-1] = self._out[1][-1]
-        else:
-            self._x[:] = np.tile(self._x0, p.horizon + 1)
-            self._u[:] = 0.0
-        code = self._fn(self._arg, self._res, self._iw, self._w, self._mem)
+        u0, ok, status, plan = nmpc_step(self._tick, self.params, x0, u_prev, self._plan)
         elapsed = time.perf_counter() - start
-        if code != 0:
-            return self._fail(f"return code {code}", start)
-        plan = self._out[1]
-        before = np.concatenate([self._u_prev, plan[:-1]])
-        violation = max(
-            float(np.max(plan - p.u_max)),
-            float(np.max(p.u_min - plan)),
-            float(np.max(np.abs(plan - before))) - p.du_max,
-        )
-        if not violation <= FEASIBILITY_TOL:  # NaN fails here too
-            return self._fail(f"infeasible plan (violated by {violation:.3g})", start)
-        if elapsed > p.time_limit:
-            return self._fail(f"overrun ({elapsed * 1e3:.3f} ms)", start)
-        self._warm = True
-        return float(self._out[3][0]), True, {"status": "solved", "solve_time_s": elapsed}
-
-    def _fail(self, status: str, start: float):
-        self.reset()
-        return math.nan, False, {"status": status, "solve_time_s": time.perf_counter() - start}
+        if ok and elapsed > self.params.time_limit:
+            u0, ok, status, plan = (
+                math.nan,
+                False,
+                f"overrun ({elapsed * 1e3:.3f} ms)",
+                cold_plan(self.params),
+            )
+        self._plan = plan
+        return u0, ok, {"status": status, "solve_time_s": elapsed}
 
 
 @dataclass(frozen=True)
@@ -202,3 +256,7 @@ class NmpcArtifact:
         """A fresh :class:`NmpcSolver` (``overrides``: fields of ``params``, e.g. time_limit)."""
         params = NmpcParams(**{**self.params.__dict__, **overrides})
         return NmpcSolver(self.library, self.sha256, self.symbol, params)
+
+    def tick(self) -> NmpcTick:
+        """The library's stateless :class:`NmpcTick` (for a driver that keeps the plan)."""
+        return NmpcTick(self.library, self.sha256, self.symbol, self.params)
