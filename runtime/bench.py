@@ -3,9 +3,11 @@
 For each artifact a 10 s run at 200 Hz against the in-process simulated plant (2 sub-steps
 per tick), paced to absolute deadlines. Reported: tick lateness (start minus deadline)
 p50 / p99 / max, and the per-tick compute time of the supervisor and controllers (the
-simulated plant's own step excluded) p99 on outer-loop ticks (LQG or MPC, by the
-artifact's kind) and on inner-only ticks. Targets: lateness p99 <= 50 us, compute p99 <=
-200 us on LQG ticks and <= 1 ms on MPC ticks. Give an LQG and an MPC artifact to get both.
+simulated plant's own step excluded) p99 on outer-loop ticks (LQG, MPC or NMPC, by the
+artifact's kind; p50 too for the NMPC) and on inner-only ticks. Targets: lateness p99 <= 50
+us, compute p99 <= 200 us on LQG ticks and <= 1 ms on MPC ticks; an NMPC (issue 14) at most
+1 % fallbacks (overruns of its 2 ms limit or failed ticks). Give one artifact per kind to
+get each.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ def _run(args) -> int:
         )
     runs = [_bench_one(p, duration=args.duration, seed=args.seed) for p in args.artifacts]
     by_kind = {r["kind"]: r for r in runs}
+    nmpc = by_kind.get("nmpc", {})
     lateness = np.concatenate([[r["lateness_p99_us"]] for r in runs])
     summary = {
         "ticks": sum(r["ticks"] for r in runs),
@@ -56,6 +59,10 @@ def _run(args) -> int:
         "compute_p99_us_mpc": by_kind.get("mpc", {}).get("compute_p99_us_outer_ticks"),
         "compute_p99_us_inner": max(r["compute_p99_us_inner_ticks"] for r in runs),
         "mpc_fallbacks": by_kind.get("mpc", {}).get("mpc_fallbacks"),
+        "compute_p50_us_nmpc": nmpc.get("compute_p50_us_outer_ticks"),
+        "compute_p99_us_nmpc": nmpc.get("compute_p99_us_outer_ticks"),
+        "nmpc_fallbacks": nmpc.get("mpc_fallbacks"),
+        "nmpc_fallback_rate": nmpc["mpc_fallbacks"] / nmpc["mpc_solves"] if nmpc else None,
         "max_consecutive_outer_overruns": max(r["max_consecutive_outer_overruns"] for r in runs),
         "balanced": all(r["balanced"] for r in runs),
     }
@@ -64,7 +71,10 @@ def _run(args) -> int:
     else:
         for key, value in summary.items():
             print(f"{key:32s} {value}")
-        print("targets: lateness p99 <= 50 us; compute p99 <= 200 us (LQG), <= 1 ms (MPC ticks)")
+        print(
+            "targets: lateness p99 <= 50 us; compute p99 <= 200 us (LQG), <= 1 ms (MPC ticks); "
+            "NMPC fallbacks <= 1 %"
+        )
     return 0
 
 

@@ -778,6 +778,7 @@ def summarize(
         "lateness_p50_us": pct(late, 50),
         "lateness_p99_us": pct(late, 99),
         "lateness_max_us": float(np.max(late) * 1e6) if late.size else None,
+        "compute_p50_us_outer_ticks": pct(outer, 50),
         "compute_p99_us_outer_ticks": pct(outer, 99),
         "compute_p99_us_inner_ticks": pct(inner, 99),
     }

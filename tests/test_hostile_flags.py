@@ -35,6 +35,10 @@ SYNTHESIZE_FLAGS = [
     (["bench", "mpc"], "--seed"),
     (["bench", "mpc"], "--solves"),
     (["bench", "mpc"], "--cvxpy-solves"),
+    (["bench", "nmpc"], "--seed"),
+    (["bench", "nmpc"], "--solves"),
+    (["bench", "nmpc"], "--horizon"),
+    (["design", "--controller", "nmpc"], "--horizon"),
 ]
 
 

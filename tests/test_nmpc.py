@@ -254,3 +254,44 @@ def test_study_nmpc_candidate_balances_20s_and_is_emitted(tmp_path, capsys):
     controller = artifact.load(out / "controller")
     assert (controller.name, controller.kind) == ("nmpc-aware", "nmpc")
     assert summary["replay_max_abs_dbeta_rad"] <= EQUIVALENCE_TOL
+
+
+def test_design_cli_prints_the_nmpc_and_its_tick_times(capsys):
+    """``synthesize design --controller nmpc --json``: the design (its terminal LQR is the
+    DARE gain of the model's linearisation, recomputed here) and the solve-time figures
+    of both faces, the generated C agreeing with casadi in Python within 1e-8 of u_max."""
+    assert main(["design", "--controller", "nmpc", "--horizon", "5", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["horizon"] == 5 and s["library_sha256"] and s["c_source_chars"] > 0
+    nmpc = N.build(PLANT, N.candidate_config(PLANT, LAW, horizon=5))
+    np.testing.assert_allclose(s["K_terminal_lqr"], nmpc.K, rtol=1e-12)
+    t = s["timing"]
+    assert t["nmpc_c_failures"] == 0 and t["compared_ticks"] == t["solves"]
+    assert t["max_input_error_rel"] <= 1e-8
+    for face in ("nmpc_c", "nmpc_python", "mpc_daqp"):
+        assert 0 < t[f"{face}_p50_us"] <= t[f"{face}_p99_us"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag"),
+    [
+        (["design", "--controller", "nmpc", "--rate", "25"], "--rate"),
+        (["design", "--controller", "nmpc", "--model", "ours"], "--model"),
+        (["design", "--controller", "lqg-aware", "--horizon", "5"], "--horizon"),
+    ],
+)
+def test_design_cli_refuses_flags_of_the_other_designs(argv, flag, capsys):
+    assert main(argv) == 2
+    assert flag in capsys.readouterr().err
+
+
+def test_bench_nmpc_reports_the_issues_keys(capsys):
+    """``synthesize bench nmpc --json`` (issue 14, item 4): both faces and the linear MPC
+    timed on the same ticks, their agreement, the targets and verdicts from the numbers."""
+    assert main(["bench", "nmpc", "--json", "--solves", "40", "--horizon", "5"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    for key in ("nmpc_python_p50_us", "nmpc_python_p99_us", "nmpc_c_p50_us", "nmpc_c_p99_us",
+                "mpc_daqp_p50_us", "mpc_daqp_p99_us", "max_input_error_rel"):  # fmt: skip
+        assert isinstance(s[key], float), key
+    assert s["targets_met"]["max_input_error_rel"] == (s["max_input_error_rel"] <= 1e-8)
+    assert s["targets_met"]["nmpc_c_p99_us"] == (s["nmpc_c_p99_us"] <= 2000.0)

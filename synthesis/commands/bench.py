@@ -7,6 +7,7 @@ import importlib
 BENCHMARKS = {
     "sim": "simulator throughput: jax batches vs numpy vectorised vs scipy solve_ivp",
     "mpc": "MPC solve time: runtime OSQP problem vs cvxpy re-solve",
+    "nmpc": "NMPC tick time: casadi in Python vs the generated C vs the linear MPC (DAQP)",
 }
 
 

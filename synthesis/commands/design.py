@@ -6,7 +6,8 @@ import argparse
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, number, print_json
+from runtime.cliutil import add_json_flag, integer, number, print_json
+from runtime.errors import ConfigError
 from synthesis.lqg import LQG_DESIGNS, MODELS, DesignResult, design
 
 
@@ -17,7 +18,7 @@ def add_parser(sub) -> None:
         description=__doc__,
     )
     parser.add_argument(
-        "--controller", required=True, choices=list(LQG_DESIGNS), help="design name"
+        "--controller", required=True, choices=[*LQG_DESIGNS, "nmpc"], help="design name"
     )
     parser.add_argument(
         "--model", choices=MODELS, help="eq. (7) as printed, or ours (default paper)"
@@ -32,12 +33,25 @@ def add_parser(sub) -> None:
         type=number(0.0, 200.0, "Hz", open_lo=True),
         help="outer-loop rate [Hz], 200 / integer",
     )
+    parser.add_argument(
+        "--horizon",
+        type=integer(1, 200),
+        help="NMPC horizon N, in [1, 200] (nmpc only; default 20)",
+    )
     add_json_flag(parser)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the design with the options given on the command line; print it; return 0."""
+    if args.controller == "nmpc":
+        from synthesis.commands.design_nmpc import run as run_nmpc
+
+        return run_nmpc(args)
+    if args.horizon is not None:
+        raise ConfigError(
+            "--horizon", f"applies to --controller nmpc only, not {args.controller!r}"
+        )
     given = {"model": args.model, "tau_p": args.tau_p, "rate": args.rate}
     result = design(args.controller, **{k: v for k, v in given.items() if v is not None})
     summary = summarize(result)

@@ -7,7 +7,7 @@ from pathlib import Path
 from runtime.cliutil import add_json_flag, integer, number, output_stage, print_json, seed
 from runtime.errors import ConfigError
 
-EMITTABLE = ("lqg-paper", "lqg-aware", "mpc")
+EMITTABLE = ("lqg-paper", "lqg-aware", "mpc", "nmpc")  # synthesis.study.EMITTABLE
 SOLVERS = ("daqp", "osqp")  # runtime.artifact.SOLVERS, not imported: the CLI starts lazily
 
 
@@ -18,7 +18,8 @@ def add_parser(sub) -> None:
         description="Design a controller, evaluate it on the jax closed loop, write it through "
         "the runtime's artifact save(), and check that the runtime's numpy loop reproduces "
         "the jax trace of the same seed (max |dbeta| <= 1e-6 rad; an MPC on OSQP, whose "
-        "input is accurate to its tolerance only, is reported, not checked).",
+        "input is accurate to its tolerance only, is reported, not checked). An NMPC's tick "
+        "is generated as C by casadi and compiled (gcc); both engines run that library.",
     )
     p.add_argument("--controller", required=True, choices=EMITTABLE)
     p.add_argument(
@@ -60,7 +61,7 @@ def run(args) -> int:
     from runtime.loop import RunOptions
     from runtime.physics.params import reference_params
     from runtime.physics.plant import StepConfig
-    from synthesis.candidates import mpc_params, outer_design, pressure_loop
+    from synthesis.candidates import artifact_parts, outer_design, pressure_loop
     from synthesis.emit import emit
     from synthesis.study import Candidate
 
@@ -71,7 +72,7 @@ def run(args) -> int:
         name=args.controller, design=args.controller, jitter_amp=args.jitter_bar * 1e5
     )
     law = outer_design(candidate).law
-    mpc = mpc_params(candidate, plant, law) if candidate.design == "mpc" else None
+    parts = artifact_parts(candidate, plant, law)  # the (N)MPC's problem and code
     pressure = pressure_loop(candidate, plant)
     step = StepConfig.covering(args.substeps)
     with output_stage(args) as stage:
@@ -86,8 +87,8 @@ def run(args) -> int:
             seed=args.seed,
             options=RunOptions(duration=args.duration),
             metrics={},
-            mpc=mpc,
             solver=args.solver,
+            **parts,
         )
     summary = {
         "artifact": str(args.out),
