@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import hashlib
 import json
 import os
 import random
@@ -145,12 +146,14 @@ def _docstrings(tree: ast.AST) -> set[int]:
     return skip
 
 
-def _owners(tree: ast.Module) -> dict[int, str]:
+def _owners(tree: ast.Module, source: str) -> dict[int, tuple[str, str]]:
+    """node id -> (name, digest) of the top-level statement holding it."""
     owner = {}
     for top in tree.body:
         name = getattr(top, "name", "<module>")
+        digest = hashlib.sha256(ast.get_source_segment(source, top).encode()).hexdigest()[:16]
         for node in ast.walk(top):
-            owner.setdefault(id(node), name)
+            owner.setdefault(id(node), (name, digest))
     return owner
 
 
@@ -209,7 +212,7 @@ def mutants(source: str) -> list[dict]:
     new (the replaced and replacing text), start and end (character offsets).
     """
     tree = ast.parse(source)
-    skip, owner = _docstrings(tree), _owners(tree)
+    skip, owner = _docstrings(tree), _owners(tree, source)
     lines = source.splitlines(keepends=True)
     offsets = [0]
     for line in lines:
@@ -235,17 +238,22 @@ def mutants(source: str) -> list[dict]:
                 continue
             seen.add((start, end, new))
             first, last = offsets[node.lineno - 1], offsets[node.end_lineno]
+            func, digest = owner.get(id(node), ("?", ""))
+            before = " ".join(source[first:last].split())
+            after = " ".join((source[first:start] + new + source[end:last]).split())
             found.append(
                 {
                     "line": node.lineno,
-                    "func": owner.get(id(node), "?"),
+                    "func": func,
                     "kind": kind,
                     "old": source[start:end],
                     "new": new,
                     "start": start,
                     "end": end,
-                    "before": " ".join(source[first:last].split()),
-                    "after": " ".join((source[first:start] + new + source[end:last]).split()),
+                    "before": before,
+                    "after": after,
+                    # a result stays valid while the statement holding the mutant is unchanged
+                    "key": [func, digest, before, after],
                 }
             )
     found.sort(key=lambda m: (m["start"], m["kind"]))
@@ -404,14 +412,18 @@ def _results_path(out: Path, module: str) -> Path:
 
 
 def _current_results(path: Path, source: str) -> dict[int, dict]:
-    """id -> latest result, keeping only results of mutants the current source still has."""
-    generated = {m["id"]: m for m in mutants(source)}
+    """Current mutant id -> its latest result.
+
+    A result counts while the top-level statement holding its mutant is unchanged (its
+    ``key``); edits elsewhere in the module do not void it.
+    """
+    by_key = {tuple(m["key"]): m for m in mutants(source)}
     latest = {}
     for line in path.read_text(encoding="utf-8").splitlines():
         r = json.loads(line)
-        m = generated.get(r["id"])
-        if m is not None and (m["start"], m["end"], m["new"]) == (r["start"], r["end"], r["new"]):
-            latest[r["id"]] = r
+        m = by_key.get(tuple(r.get("key", ())))
+        if m is not None:
+            latest[m["id"]] = {**r, "id": m["id"], "line": m["line"]}
     return latest
 
 
@@ -464,7 +476,7 @@ def cmd_run(args) -> int:
             if m["id"] in current:
                 continue
             r = _run_one(tree, module, source, m, args.timeout)
-            r.update(start=m["start"], end=m["end"])
+            r["key"] = m["key"]
             sink.write(json.dumps(r) + "\n")
             sink.flush()
             print(
