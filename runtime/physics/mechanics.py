@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 
-def lugre(velocity, z, friction, *, xp: Any, dt: float = 0.0):
+def lugre(velocity, z, friction, *, xp: Any, dt: float):
     """LuGre friction as an equivalent pressure difference.
 
     The bristle state obeys dz/dt = v - lam z with lam = sigma0 |v| / g(v) and
@@ -18,6 +18,7 @@ def lugre(velocity, z, friction, *, xp: Any, dt: float = 0.0):
 
     Args:
         velocity: joint angular velocity [rad/s]; z: bristle deflection [rad].
+        dt: the integrator step [s], or 0 for the continuous rate lam.
     Returns:
         (force [Pa], dz/dt [rad/s]).
     """
