@@ -33,9 +33,10 @@ def test_choked_flow_is_iso6358_closed_form(p_up):
         assert flow(r * p_up, p_up) == pytest.approx(-expected, rel=1e-14)
 
 
-def test_subsonic_flow_has_the_standard_square():
+@pytest.mark.parametrize("p_up", [3.0e5, 0.5])
+def test_subsonic_flow_has_the_standard_square(p_up):
     # ISO 6358 subsonic term sqrt(1 - ((r - b)/(1 - b))^2); the seed's eq. (2) drops the square
-    p_up, r = 3.0e5, 0.7
+    r = 0.7
     x = (r - V.b) / (1 - V.b)
     expected = V.C * GAS.rho0 * p_up * np.sqrt(GAS.T0 / GAS.T) * np.sqrt(1 - x**2)
     assert flow(p_up, r * p_up) == pytest.approx(expected, rel=1e-14)
