@@ -274,9 +274,10 @@ def equivalent(module: str) -> dict[tuple[str, str, str], str]:
     return {(e["func"], e["before"], e["after"]): e["reason"] for e in table.get(module, [])}
 
 
-def _copy_tree(out: Path) -> Path:
-    """A scratch copy of the repository's tracked files (plus the lead's uncommitted edits)."""
-    tree = out / "tree"
+def _copy_tree(out: Path, module: str) -> Path:
+    """A scratch copy of the repository's files (tracked, and untracked ones git does not
+    ignore), one per module so that runs of different modules may go on side by side."""
+    tree = out / "trees" / module.replace("/", "_").removesuffix(".py")
     if tree.exists():
         shutil.rmtree(tree)
     files = subprocess.run(
@@ -357,7 +358,7 @@ def _run_one(tree: Path, module: str, source: str, mutant: dict | None, timeout:
         except BaseException:
             import traceback
 
-            (tree.parent / "child_error.txt").write_text(traceback.format_exc(), encoding="utf-8")
+            (tree / "mutate-child-error.txt").write_text(traceback.format_exc(), encoding="utf-8")
             os._exit(99)
     status: int | str = "timeout"
     while time.monotonic() < started + timeout:
@@ -463,7 +464,7 @@ def cmd_run(args) -> int:
     if args.survivors:  # after a new test: run again what survived, nothing else
         todo = [m for m in todo if current.get(m["id"], {}).get("verdict") == "survived"]
         current = {}
-    tree = _copy_tree(out)
+    tree = _copy_tree(out, module)
     _preimport(tree)
     null = _run_one(tree, module, source, None, args.timeout)
     if null["verdict"] != "survived":
