@@ -129,13 +129,17 @@ class Evaluation:
     trace: dict[str, np.ndarray]
 
 
-def evaluate_candidate(study: Study, candidate: Candidate, runs: RunSet) -> Evaluation:
-    """Simulate one candidate over a run set (one vmapped call) and compute its metrics."""
+def evaluate_candidate(
+    study: Study, candidate: Candidate, runs: RunSet, labels: list[tuple[int, int]] | None = None
+) -> Evaluation:
+    """Simulate one candidate over a run set (one vmapped call) and compute its metrics;
+    ``labels``: the (seed, plant index) runs of one task (``synthesis.tasks``), all by
+    default. Metrics and trace follow ``labels`` order (the trace: its first run)."""
     config = loop_config(study)
     outer = outer_controller(candidate, study.plant)
     plants = [plant_for(candidate, p) for p in runs.plants]
     pressure = pressure_loop(candidate, study.plant)
-    labels = runs.labels
+    labels = runs.labels if labels is None else labels
     batch = stack([plants[i] for _, i in labels])
     keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)

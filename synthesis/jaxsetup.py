@@ -28,3 +28,33 @@ def require_float64() -> None:
             "synthesis computes in float64: call synthesis.jaxsetup.enable_float64() "
             "before using it (the synthesize command does)"
         )
+
+
+CACHE_ENV = "SOFTARM_JAX_CACHE"  # a directory, or "off"
+
+
+def compilation_cache_dir() -> str | None:
+    """Where compiled jax programs persist across processes: ``$SOFTARM_JAX_CACHE`` when
+    set ("off" or empty: none), else ``$XDG_CACHE_HOME/softarm-workbench/jax`` (XDG's
+    default ``~/.cache``). A user cache, not an output: it is outside ``--out`` on purpose
+    (README "Compilation cache")."""
+    import os
+    from pathlib import Path
+
+    given = os.environ.get(CACHE_ENV)
+    if given is not None:
+        return None if given.strip().lower() in ("", "off") else given
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return str(Path(base) / "softarm-workbench" / "jax")
+
+
+def enable_compilation_cache(path: str | None) -> None:
+    """Persist every compiled program under ``path`` (None: leave jax as it is), so that a
+    law shape compiles once per machine (per worker: once per node), not once per process."""
+    import jax
+
+    if path is None:
+        return
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

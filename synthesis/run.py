@@ -34,7 +34,7 @@ from runtime.tables import write_parquet
 from synthesis import report
 from synthesis.candidates import artifact_parts, outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
-from synthesis.evaluate import RunSet, evaluate_candidate, run_set, step_config
+from synthesis.evaluate import RunSet, run_set, step_config
 from synthesis.metrics import WHEN_BALANCED
 from synthesis.select import (
     AIR,
@@ -50,6 +50,14 @@ from synthesis.select import (
     undefined_reason,
 )
 from synthesis.study import EMITTABLE, METRICS, Candidate, Study
+from synthesis.taskcache import TaskCache
+from synthesis.tasks import (
+    DEFAULT_RUNS_PER_TASK,
+    Executor,
+    TaskFailure,
+    evaluate_tasks,
+    in_process,
+)
 from synthesis.tune import tune
 
 TABLE_COLUMNS = (
@@ -310,8 +318,32 @@ def _candidate_summary(r: Ranked) -> dict:
     }
 
 
-def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True) -> StudyResult:
-    """Run ``study`` and write everything under ``out`` (a staging directory)."""
+class BaselineFailed(Exception):
+    """A task of the baseline candidate raised: no verdict can be given."""
+
+    def __init__(self, failures: list[TaskFailure]):
+        super().__init__(f"{len(failures)} task(s) failed, the baseline's among them")
+        self.failures = failures
+
+
+def run_study(
+    study: Study,
+    out: Path,
+    *,
+    seed: int,
+    show_progress: bool = True,
+    runs_per_task: int = DEFAULT_RUNS_PER_TASK,
+    executor: Executor = in_process,
+    cache: TaskCache | None = None,
+) -> StudyResult:
+    """Run ``study`` and write everything under ``out`` (a staging directory); the
+    evaluation goes through ``synthesis.tasks`` (``executor``: in-process or a cluster;
+    ``cache``: finished tasks kept for ``--resume``). Candidates with a failed task are
+    left out of the ranking and listed in the summary's ``failed_tasks``.
+
+    Raises:
+        BaselineFailed: a task of the baseline raised.
+    """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     sets = {"train": run_set(study, "train"), "heldout": run_set(study, "heldout")}
@@ -327,23 +359,26 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
             candidates.append(tuned)
             timings["tuning_s"] = time.perf_counter() - t0
             timings["tuning_cost_first_last"] = [history[0], history[-1]]
-        results: dict[str, dict[str, dict[str, np.ndarray]]] = {"train": {}, "heldout": {}}
-        traces: dict[str, dict[str, np.ndarray]] = {}
-        task = progress.add_task("evaluating", total=(1 if study.quick else 2) * len(candidates))
-        first_call: dict[str, float] = {}
-        t0 = time.perf_counter()
         which_sets = ("heldout",) if study.quick else ("train", "heldout")
-        for c in candidates:
-            for which in which_sets:
-                t1 = time.perf_counter()
-                evaluation = evaluate_candidate(study, c, sets[which])
-                results[which][c.name] = evaluation.metrics
-                if which == "heldout":
-                    traces[c.name] = evaluation.trace
-                first_call.setdefault(c.design, time.perf_counter() - t1)
-                progress.advance(task)
+        task = progress.add_task("evaluating", total=len(which_sets) * len(candidates))
+        t0 = time.perf_counter()
+        evaluated = evaluate_tasks(
+            study,
+            candidates,
+            {w: sets[w] for w in which_sets},
+            runs_per_task=runs_per_task,
+            executor=executor,
+            cache=cache,
+            on_done=lambda t, _: progress.advance(task, len(t.labels) / len(sets[t.which].labels)),
+        )
+        results = {"train": {}, **evaluated.metrics}
+        traces, first_call = evaluated.traces, evaluated.first_task_per_design_s
         timings["evaluation_s"] = time.perf_counter() - t0
         timings["first_call_per_design_s"] = first_call  # includes compilation
+    failures = evaluated.failures
+    candidates = [c for c in candidates if c.name in results["heldout"]]
+    if study.selection.baseline not in results["heldout"]:
+        raise BaselineFailed(failures)
     groups = {c.name: c.group for c in candidates}
     ranked = rank(results["heldout"], groups, study.selection)
     designs = {c.name: c.design for c in candidates}
@@ -402,6 +437,7 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         f"{', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
     ]
     lines += _choice_lines(study, ranked, chosen, budget, front)
+    lines += [f"Task {f.name} failed ({f.error}); inputs {f.inputs}." for f in failures]
     if replay_dbeta is not None:
         lines.append(
             f"Runtime replay of the chosen controller: max |dbeta| = {replay_dbeta:.2e} rad over "
@@ -424,6 +460,8 @@ def run_study(study: Study, out: Path, *, seed: int, show_progress: bool = True)
         ],
         "timings": timings,
         "replay_max_abs_dbeta_rad": replay_dbeta,
+        "failed_tasks": [{"task": f.name, "inputs": f.inputs, "error": f.error} for f in failures],
+        "tasks_from_cache": evaluated.cached,
     }
     if replay_dbeta is None:
         summary["replay_max_abs_dbeta_rad_reason"] = "no controller was emitted"

@@ -585,7 +585,8 @@ def _tuning(data: dict, names: set[str]) -> Tuning:
 
 def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> Study:
     """Validate a parsed study; ``quick`` shrinks it (seeds, draws, duration, sweeps)."""
-    extra = set(data) - {"study", "scenarios", "candidate", "sweep", "tuning", "selection"}
+    tables = {"study", "scenarios", "candidate", "sweep", "tuning", "selection", "cluster"}
+    extra = set(data) - tables  # [cluster]: synthesis.cluster (where tasks run)
     if extra:
         raise ConfigError(sorted(extra)[0], "unknown table")
     st = get_table(data, "study", {"kind", "name", "params", "duration", "substeps", "pwm", "seed"})

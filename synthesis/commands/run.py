@@ -5,7 +5,14 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from runtime.cliutil import EXIT_NO_CANDIDATE, add_json_flag, output_stage, print_json, seed
+from runtime.cliutil import (
+    EXIT_NO_CANDIDATE,
+    EXIT_PARTIAL,
+    add_json_flag,
+    output_stage,
+    print_json,
+    seed,
+)
 from runtime.errors import ConfigError
 
 
@@ -17,7 +24,9 @@ def add_parser(sub) -> None:
         "seeds and parameter draws), tune one by gradient, rank on held-out runs, write "
         "OUT/report.html and OUT/metrics.parquet, and emit the chosen controller to "
         "OUT/controller after replaying it through the runtime. Exit 0 done, 2 bad input, "
-        "3 no candidate met the study's requirements (the report says why).",
+        "3 no candidate met the study's requirements (the report says why), 5 partial: "
+        "some tasks raised (named in OUT/summary.json's failed_tasks, with their inputs; "
+        "their candidates are left out; --resume reruns only them).",
     )
     p.add_argument("study", type=Path, help="study TOML (default main job: studies/paper.toml)")
     p.add_argument(
@@ -37,12 +46,30 @@ def add_parser(sub) -> None:
         help="plant TOML or 'reference' (overrides the study's [study] params), e.g. the "
         "plant.toml of `synthesize calibrate`",
     )
+    p.add_argument(
+        "--cluster",
+        default=None,
+        metavar="SPEC",
+        help="run the evaluation's tasks on a Dask cluster: local:N (N worker processes "
+        "here) or tcp://HOST:PORT (a running `dask scheduler`); overrides the study's "
+        "[cluster] address; the numbers are the in-process run's, bit for bit",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="reuse the finished tasks of an interrupted or partial run of the same study "
+        "into the same --out (kept in .OUT.tasks/ beside it, or OUT/tasks/); refused for "
+        "another study's --out",
+    )
     add_json_flag(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
+    from synthesis.jaxsetup import compilation_cache_dir, enable_compilation_cache
     from synthesis.study import read_toml
+
+    enable_compilation_cache(compilation_cache_dir())
 
     data = read_toml(args.study)
     if data.get("study", {}).get("kind", "compare") == "figure":
@@ -70,11 +97,19 @@ def _run_figure(args, data) -> int:
 
 
 def _run_comparison(args, data: dict) -> int:
+    import contextlib
     import math
     import sys
 
-    from synthesis.run import run_study
+    from synthesis.cluster import cluster_table, connect, dask_executor, parse_spec
+    from synthesis.run import BaselineFailed, run_study
     from synthesis.study import study_from_mapping
+    from synthesis.taskcache import TaskCache
+    from synthesis.tasks import in_process, study_key
+
+    table = cluster_table(data)
+    spec = parse_spec(args.cluster) if args.cluster is not None else table.spec
+    data = {k: v for k, v in data.items() if k != "cluster"}  # validated just above
 
     if args.params is not None:  # as [study] params, but relative to the working directory
         given = str(args.params)
@@ -84,8 +119,32 @@ def _run_comparison(args, data: dict) -> int:
     study = study_from_mapping(data, base_dir=args.study.parent, quick=args.quick)
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
-    with output_stage(args) as stage:
-        result = run_study(study, stage, seed=study.seed, show_progress=not args.json)
+    with contextlib.ExitStack() as stack:
+        executor = in_process if spec is None else dask_executor(stack.enter_context(connect(spec)))
+        key = study_key(study, table.runs_per_task)
+        cache = TaskCache.open(args.out, key, study.name, resume=args.resume)
+        try:
+            with output_stage(args) as stage:
+                result = run_study(
+                    study,
+                    stage,
+                    seed=study.seed,
+                    show_progress=not args.json,
+                    runs_per_task=table.runs_per_task,
+                    executor=executor,
+                    cache=cache,
+                )
+                cache.copy_into(stage)
+        except BaselineFailed as exc:
+            for f in exc.failures:
+                print(f"task {f.name} failed: {f.error}; inputs {f.inputs}", file=sys.stderr)
+            print(
+                f"partial: the baseline {study.selection.baseline!r} has no metrics, so nothing "
+                f"was written; finished tasks kept for --resume in {cache.directory}",
+                file=sys.stderr,
+            )
+            return EXIT_PARTIAL
+    cache.discard()
     summary = {**result.summary, "out": str(args.out)}  # OUT/summary.json, plus OUT
     if args.json:
         print_json(summary)
@@ -111,6 +170,11 @@ def _run_comparison(args, data: dict) -> int:
             print(f"{i:3d} {r.name:45s} {' '.join(cells)}{flag}")
         print(f"chosen: {result.chosen}; {result.bar['verdict']}")
         print(f"total {result.timings['total_s']:.1f} s -> {args.out}/report.html")
+    for f in summary["failed_tasks"]:
+        print(f"task {f['task']} failed: {f['error']}", file=sys.stderr)
+    if summary["failed_tasks"]:
+        print(f"partial: {len(summary['failed_tasks'])} task(s) failed", file=sys.stderr)
+        return EXIT_PARTIAL
     if result.chosen is None:
         print(f"no controller emitted: {result.bar['verdict']}", file=sys.stderr)
         return EXIT_NO_CANDIDATE
