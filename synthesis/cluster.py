@@ -155,7 +155,7 @@ def connect(spec: ClusterSpec, *, timeout: float | None = None) -> Iterator:
         yield client
 
 
-def _on_worker(study, candidate, runs, task: Task):
+def worker_task(study, candidate, runs, task: Task):
     """:func:`run_task` on a worker, its jax set up first: float64 and the worker's own
     compilation cache (its ``SOFTARM_JAX_CACHE`` or user cache), idempotent."""
     import jax
@@ -177,7 +177,7 @@ def dask_executor(client):
         token = uuid.uuid4().hex  # one per study run: keys never collide across runs
         for task in tasks:
             future = client.submit(
-                _on_worker,
+                worker_task,
                 study,
                 candidates[task.candidate],
                 sets[task.which],

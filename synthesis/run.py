@@ -31,7 +31,7 @@ from rich.progress import Progress
 from runtime.fileio import json_ready, write_json
 from runtime.loop import RunOptions
 from runtime.tables import write_parquet
-from synthesis import report
+from synthesis import report, robustness
 from synthesis.candidates import artifact_parts, outer_design, plant_for, pressure_loop
 from synthesis.emit import emit
 from synthesis.evaluate import RunSet, run_set, step_config
@@ -73,6 +73,7 @@ TABLE_COLUMNS = (
     "p_peak_bar",
 )
 REPLAY_SECONDS = 3.0
+ROBUSTNESS_SHOWN = 4  # candidates in the robustness map, in rank order
 
 
 @dataclass(frozen=True)
@@ -393,6 +394,9 @@ def run_study(
     front = pareto_front(ranked, study.selection.minimize)
     t0 = time.perf_counter()
     figures = _figures(study, candidates, ranked, chosen, out, traces, budget, front)
+    shown = {r.name: results["heldout"][r.name] for r in ranked[:ROBUSTNESS_SHOWN]}
+    if robustness.plot_maps(shown, sets["heldout"].drawn(drawn), out / "robustness.png"):
+        figures.append(out / "robustness.png")
     timings["report_s"] = time.perf_counter() - t0
     replay_dbeta = None
     if chosen is not None:

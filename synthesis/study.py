@@ -117,6 +117,7 @@ class Draw:
 
 DRAW_SOURCES = ("ci95",)  # values of an uncertainty entry's `from`
 MAX_REDRAWS = 1000  # rejection sampling of draws that break a cross-field plant check
+MAX_DRAWS = 100_000  # Monte-Carlo plants per set (10^4 and more: a cluster study, README)
 
 
 def _field_unit(plant: PlantParams, key: str) -> tuple[type, str, str]:
@@ -627,8 +628,8 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         kick=get_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
         train_seeds=get_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
         heldout_seeds=get_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
-        train_draws=get_integer(sc, "scenarios", "train_draws", lo=0, hi=64, default=2),
-        heldout_draws=get_integer(sc, "scenarios", "heldout_draws", lo=0, hi=64, default=2),
+        train_draws=get_integer(sc, "scenarios", "train_draws", lo=0, hi=MAX_DRAWS, default=2),
+        heldout_draws=get_integer(sc, "scenarios", "heldout_draws", lo=0, hi=MAX_DRAWS, default=2),
         uncertainty=uncertainty,
     )
     entries = data.get("candidate", [])

@@ -8,6 +8,7 @@ BENCHMARKS = {
     "sim": "simulator throughput: jax batches vs numpy vectorised vs scipy solve_ivp",
     "mpc": "MPC solve time: runtime OSQP problem vs cvxpy re-solve",
     "nmpc": "NMPC tick time: casadi in Python vs the generated C vs the linear MPC (DAQP)",
+    "cluster": "a study in-process vs on 1 and 2 local Dask workers: speedup, overhead per task",
 }
 
 

@@ -1,0 +1,165 @@
+"""``synthesize bench cluster``: one study in-process and on local Dask clusters, one run.
+
+The study (default ``studies/robustness_quick.toml``: 3 candidates x 272 runs, 51 tasks of
+16 runs) is evaluated, every candidate on both run sets, three ways: in this process, on a
+``LocalCluster`` of 1 worker and of 2 workers (single-threaded processes). Each way is
+timed warm: before the clock starts, every worker (or this process) runs the first task
+of each law design, so compilation (or its load from the jax persistent cache) is not
+timed. Reported: the wall times, ``speedup_2_workers`` (1-worker over 2-worker wall time),
+``overhead_per_task_ms`` (the 1-worker wall time less the tasks' own time on the worker,
+per task: submission, scheduling, transfer and the client's gathering),
+``scheduler_ms_per_task`` (the 2-worker cluster's round trip of empty tasks),
+``bytes_per_task`` (a task's pickled inputs) and ``bytes_per_result``, and
+``identical_results``: whether the three ways gave the same metrics, bit for bit. Target
+(issue 15): speedup >= 1.6 with 2 workers on 2 cores.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+
+from runtime.cliutil import add_json_flag, integer, print_json, seed
+from synthesis.cluster import ClusterSpec, cluster_table, connect, dask_executor, worker_task
+from synthesis.tasks import Evaluated, evaluate_tasks, in_process, plan, run_task
+
+DEFAULT_STUDY = Path(__file__).resolve().parents[2] / "studies" / "robustness_quick.toml"
+TARGET_SPEEDUP = 1.6
+EMPTY_TASKS = 200
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument(
+        "--study", type=Path, default=DEFAULT_STUDY, help="comparison study TOML (a [cluster] "
+        "runs_per_task sets the task size)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--workers", type=integer(2, 64), default=2, help="workers of the second cluster"
+    )
+    parser.add_argument("--seed", type=seed, default=None, help="study seed (overrides the file)")
+    add_json_flag(parser)
+
+
+def _first_tasks(study, candidates, sets, size):
+    """The first task of each law design (what compiles)."""
+    seen, first = set(), []
+    for task in plan(candidates, sets, size):
+        design = next(c.design for c in candidates if c.name == task.candidate)
+        if (design, task.size) not in seen:
+            seen.add((design, task.size))
+            first.append(task)
+    return first
+
+
+def _warm_workers(client, study, by_name, sets, warm) -> None:
+    for worker in client.scheduler_info()["workers"]:
+        futures = [
+            client.submit(
+                worker_task, study, by_name[t.candidate], sets[t.which], t, workers=[worker],
+                allow_other_workers=False, pure=False,
+            )
+            for t in warm
+        ]  # fmt: skip
+        client.gather(futures)
+
+
+def _timed(study, candidates, sets, size, executor) -> tuple[float, Evaluated]:
+    t0 = time.perf_counter()
+    evaluated = evaluate_tasks(study, candidates, sets, runs_per_task=size, executor=executor)
+    return time.perf_counter() - t0, evaluated
+
+
+def _same(a: Evaluated, b: Evaluated) -> bool:
+    return (
+        not a.failures
+        and not b.failures
+        and all(
+            np.array_equal(a.metrics[w][c][k], b.metrics[w][c][k], equal_nan=True)
+            for w in a.metrics
+            for c in a.metrics[w]
+            for k in a.metrics[w][c]
+        )
+    )
+
+
+def _on_cluster(spec, study, candidates, sets, size, warm):
+    """Warm wall time, Σ task seconds, evaluation; and the empty-task round trip [s]."""
+    by_name = {c.name: c for c in candidates}
+    with connect(spec) as client:
+        _warm_workers(client, study, by_name, sets, warm)
+        seconds: list[float] = []
+        execute = dask_executor(client)
+
+        def recording(*a):
+            for task, outcome in execute(*a):
+                seconds.append(getattr(outcome, "seconds", 0.0))
+                yield task, outcome
+
+        wall, evaluated = _timed(study, candidates, sets, size, recording)
+        t0 = time.perf_counter()
+        client.gather(client.map(int, range(EMPTY_TASKS), pure=False))
+        round_trip = (time.perf_counter() - t0) / EMPTY_TASKS
+    return wall, sum(seconds), evaluated, round_trip
+
+
+def run(args) -> int:
+    from synthesis.evaluate import run_set
+    from synthesis.jaxsetup import compilation_cache_dir, enable_compilation_cache
+    from synthesis.study import read_toml, study_from_mapping
+
+    enable_compilation_cache(compilation_cache_dir())
+    data = read_toml(args.study)
+    size = cluster_table(data).runs_per_task
+    study = study_from_mapping(
+        {k: v for k, v in data.items() if k != "cluster"}, base_dir=args.study.parent
+    )
+    if args.seed is not None:
+        study = dataclasses.replace(study, seed=args.seed)
+    sets = {w: run_set(study, w) for w in ("train", "heldout")}
+    candidates = list(study.candidates)
+    tasks = plan(candidates, sets, size)
+    warm = _first_tasks(study, candidates, sets, size)
+    t0 = time.perf_counter()
+    for t in warm:
+        run_task(study, next(c for c in candidates if c.name == t.candidate), sets[t.which], t)
+    compile_s = time.perf_counter() - t0
+    local_s, local = _timed(study, candidates, sets, size, in_process)
+    one_s, busy_s, one, _ = _on_cluster(ClusterSpec(workers=1), study, candidates, sets, size, warm)
+    many = _on_cluster(ClusterSpec(workers=args.workers), study, candidates, sets, size, warm)
+    t = tasks[0]
+    inputs = (study, next(c for c in candidates if c.name == t.candidate), sets[t.which], t)
+    result = run_task(*inputs)
+    speedup = one_s / many[0]
+    summary = {
+        "study": study.name,
+        "tasks": len(tasks),
+        "runs": sum(len(t.labels) for t in tasks),
+        "runs_per_task": size,
+        "first_tasks_in_process_s": compile_s,  # compilation (or its cache load) included
+        "in_process_s": local_s,
+        "cluster_1_worker_s": one_s,
+        f"cluster_{args.workers}_workers_s": many[0],
+        "task_seconds_on_1_worker": busy_s,
+        f"speedup_{args.workers}_workers": speedup,
+        "speedup_vs_in_process": local_s / many[0],
+        "overhead_per_task_ms": 1e3 * (one_s - busy_s) / len(tasks),
+        "scheduler_ms_per_task": 1e3 * many[3],
+        "bytes_per_task": len(pickle.dumps(inputs)),
+        "bytes_per_result": len(pickle.dumps(result)),
+        "identical_results": _same(local, one) and _same(local, many[2]),
+        "target_speedup": TARGET_SPEEDUP,
+    }
+    summary["meets_target"] = speedup >= TARGET_SPEEDUP
+    if args.workers != 2:
+        summary["speedup_2_workers"] = None
+        summary["speedup_2_workers_reason"] = f"--workers {args.workers}"
+    if args.json:
+        print_json(summary)
+    else:
+        for key, value in summary.items():
+            print(f"{key:32s} {value}")
+    return 0
