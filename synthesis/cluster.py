@@ -21,7 +21,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 from runtime.errors import ConfigError
-from synthesis.tasks import DEFAULT_RUNS_PER_TASK, Task, TaskFailure, run_task
+from synthesis.tasks import DEFAULT_RUNS_PER_TASK, Task, TaskFailure, run_task, task_inputs
 
 CONNECT_TIMEOUT_S = 10.0
 MAX_LOCAL_WORKERS = 256
@@ -178,10 +178,7 @@ def dask_executor(client):
         for task in tasks:
             future = client.submit(
                 worker_task,
-                study,
-                candidates[task.candidate],
-                sets[task.which],
-                task,
+                *task_inputs(study, candidates, sets, task),
                 key=f"task-{task.name}-{token}",
             )
             futures[future] = task

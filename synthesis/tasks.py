@@ -98,6 +98,18 @@ def plan(
     return tasks
 
 
+def task_inputs(
+    study: Study, candidates: dict[str, Candidate], sets: dict[str, RunSet], task: Task
+) -> tuple[Study, Candidate, RunSet, Task]:
+    """The arguments of :func:`run_task` for ``task``, carrying only the plants it runs
+    (its labels renumbered to them): what a worker is sent, whatever the set's size."""
+    used = sorted({i for _, i in task.labels})
+    index = {i: k for k, i in enumerate(used)}
+    runs = RunSet(plants=[sets[task.which].plants[i] for i in used], seeds=[])
+    own = dataclasses.replace(task, labels=tuple((s, index[i]) for s, i in task.labels))
+    return study, candidates[task.candidate], runs, own
+
+
 def run_task(study: Study, candidate: Candidate, runs: RunSet, task: Task) -> TaskResult:
     """Evaluate one task (the function a worker runs; float64 is switched on here)."""
     from synthesis.jaxsetup import enable_float64
@@ -123,7 +135,7 @@ def in_process(
     """The default executor: the tasks one after another in this process."""
     for task in tasks:
         try:
-            result = run_task(study, candidates[task.candidate], sets[task.which], task)
+            result = run_task(*task_inputs(study, candidates, sets, task))
         except Exception as exc:  # reported by name with its inputs; the rest goes on
             yield task, TaskFailure(task.name, task.inputs(), f"{type(exc).__name__}: {exc}")
         else:

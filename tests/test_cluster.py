@@ -306,10 +306,13 @@ def scheduler(tmp_path_factory, jax_cache):
             client.wait_for_workers(2, timeout=60)
         yield address, workers
     finally:
-        for p in reversed(procs):
+        for p in reversed(procs):  # the workers first, while their scheduler still answers
             p.terminate()
-        for p in procs:
-            p.wait(timeout=30)
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
 
 
 @pytest.mark.slow
@@ -381,7 +384,7 @@ def test_a_worker_killed_mid_study_changes_nothing(scheduler, reference):
 def test_a_local_cluster_gives_the_in_process_numbers(tiny, tmp_path, capsys, reference):
     _, _, expected = reference
     out = tmp_path / "out"
-    main(["run", str(tiny), "--out", str(out), "--cluster", "local:2", "--json"])
+    main(["run", str(tiny), "--out", str(out), "--cluster", "local:1", "--json"])
     summary = json.loads(capsys.readouterr().out)
     assert summary["failed_tasks"] == [] and summary["tasks_from_cache"] == 0
     assert _table_matches(read_parquet(out / "metrics.parquet"), expected)

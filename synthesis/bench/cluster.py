@@ -10,13 +10,15 @@ timed. Reported: the wall times, ``speedup_2_workers`` (1-worker over 2-worker w
 per task: submission, scheduling, transfer and the client's gathering),
 ``scheduler_ms_per_task`` (the 2-worker cluster's round trip of empty tasks),
 ``bytes_per_task`` (a task's pickled inputs) and ``bytes_per_result``, and
-``identical_results``: whether the three ways gave the same metrics, bit for bit. Target
+``identical_results``: whether the three ways gave the same metrics, bit for bit, and the
+machine's 1-minute load average before and after (a speedup needs idle cores). Target
 (issue 15): speedup >= 1.6 with 2 workers on 2 cores.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import pickle
 import time
 from pathlib import Path
@@ -25,7 +27,7 @@ import numpy as np
 
 from runtime.cliutil import add_json_flag, integer, print_json, seed
 from synthesis.cluster import ClusterSpec, cluster_table, connect, dask_executor, worker_task
-from synthesis.tasks import Evaluated, evaluate_tasks, in_process, plan, run_task
+from synthesis.tasks import Evaluated, evaluate_tasks, in_process, plan, run_task, task_inputs
 
 DEFAULT_STUDY = Path(__file__).resolve().parents[2] / "studies" / "robustness_quick.toml"
 TARGET_SPEEDUP = 1.6
@@ -59,7 +61,7 @@ def _warm_workers(client, study, by_name, sets, warm) -> None:
     for worker in client.scheduler_info()["workers"]:
         futures = [
             client.submit(
-                worker_task, study, by_name[t.candidate], sets[t.which], t, workers=[worker],
+                worker_task, *task_inputs(study, by_name, sets, t), workers=[worker],
                 allow_other_workers=False, pure=False,
             )
             for t in warm
@@ -121,17 +123,18 @@ def run(args) -> int:
         study = dataclasses.replace(study, seed=args.seed)
     sets = {w: run_set(study, w) for w in ("train", "heldout")}
     candidates = list(study.candidates)
+    load_before = os.getloadavg()[0]
     tasks = plan(candidates, sets, size)
     warm = _first_tasks(study, candidates, sets, size)
+    by_name = {c.name: c for c in candidates}
     t0 = time.perf_counter()
     for t in warm:
-        run_task(study, next(c for c in candidates if c.name == t.candidate), sets[t.which], t)
+        run_task(*task_inputs(study, by_name, sets, t))
     compile_s = time.perf_counter() - t0
     local_s, local = _timed(study, candidates, sets, size, in_process)
     one_s, busy_s, one, _ = _on_cluster(ClusterSpec(workers=1), study, candidates, sets, size, warm)
     many = _on_cluster(ClusterSpec(workers=args.workers), study, candidates, sets, size, warm)
-    t = tasks[0]
-    inputs = (study, next(c for c in candidates if c.name == t.candidate), sets[t.which], t)
+    inputs = task_inputs(study, by_name, sets, tasks[-1])
     result = run_task(*inputs)
     speedup = one_s / many[0]
     summary = {
@@ -152,6 +155,8 @@ def run(args) -> int:
         "bytes_per_result": len(pickle.dumps(result)),
         "identical_results": _same(local, one) and _same(local, many[2]),
         "target_speedup": TARGET_SPEEDUP,
+        "cpu_cores": os.cpu_count(),
+        "load_average_1min": [load_before, os.getloadavg()[0]],  # before, after: other work
     }
     summary["meets_target"] = speedup >= TARGET_SPEEDUP
     if args.workers != 2:
