@@ -5,8 +5,9 @@ A run writes its outputs into a stage that replaces ``--out`` only on success
 ``.OUT.tasks/`` (as the stages do, ``.OUT.stage-*``), one ``.npz`` per finished task, named
 by a hash of (study key, task name, its runs), written atomically (a temporary file, then
 a rename), and ``study.json`` saying which study (:func:`synthesis.tasks.study_key`) it
-holds. When the run succeeds the cache is copied into ``OUT/tasks/`` (part of the output,
-listed in its manifest) and the side directory is removed.
+holds; it is made when the first task finishes (an interrupt before that leaves nothing).
+When the run succeeds the cache is copied into ``OUT/tasks/`` (part of the output, listed
+in its manifest) and the side directory is removed.
 
 ``--resume`` reads the side directory an interrupted run left or else ``OUT/tasks/`` of a
 finished one, and refuses (exit 2) a cache of another study. Without ``--resume`` a side
@@ -59,9 +60,10 @@ def _ours(directory: Path) -> bool:
 class TaskCache:
     """The task results of one study (``key``) under ``--out`` (see the module doc)."""
 
-    def __init__(self, directory: Path, key: str):
+    def __init__(self, directory: Path, key: str, study_name: str):
         self.directory = directory
         self.key = key
+        self.study_name = study_name
 
     @classmethod
     def open(cls, out: Path, key: str, study_name: str, *, resume: bool) -> TaskCache:
@@ -100,15 +102,19 @@ class TaskCache:
                     f"{str(side)!r} holds files the workbench did not write: move it away",
                 )
             shutil.rmtree(side)
-        if not side.exists():
-            tmp = Path(tempfile.mkdtemp(prefix=f"{side.name}.", dir=side.parent))
-            if resume and source == finished:
-                for p in finished.glob("*.npz"):
-                    shutil.copy2(p, tmp / p.name)
-            doc = {"tool": TOOL, "study": study_name, "key": key}
-            (tmp / MARK).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-            tmp.rename(side)
-        return cls(side, key)
+        cache = cls(side, key, study_name)
+        if resume and source == finished:
+            cache._create(finished.glob("*.npz"))
+        return cache
+
+    def _create(self, files=()) -> None:
+        """Make the side directory (with its mark and ``files``) in one rename."""
+        tmp = Path(tempfile.mkdtemp(prefix=f"{self.directory.name}.", dir=self.directory.parent))
+        for p in files:
+            shutil.copy2(p, tmp / p.name)
+        doc = {"tool": TOOL, "study": self.study_name, "key": self.key}
+        (tmp / MARK).write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        tmp.rename(self.directory)
 
     def _path(self, task: Task) -> Path:
         text = repr((self.key, task.name, task.labels, task.size))
@@ -132,6 +138,8 @@ class TaskCache:
         """Write ``result`` atomically (an interrupt leaves no half-written task)."""
         arrays = {f"m.{k}": v for k, v in result.metrics.items()}
         arrays.update({f"t.{k}": v for k, v in (result.trace or {}).items()})
+        if not self.directory.exists():
+            self._create()
         path = self._path(task)
         fd, tmp = tempfile.mkstemp(suffix=".tmp", dir=self.directory)
         try:
@@ -145,6 +153,8 @@ class TaskCache:
     def copy_into(self, stage: Path) -> None:
         """Copy the finished tasks and the mark into ``stage/tasks`` (the output)."""
         target = stage / "tasks"
+        if not self.directory.exists():
+            self._create()  # nothing finished (every task failed): the mark alone
         target.mkdir()
         for p in self.directory.iterdir():
             if p.name == MARK or p.suffix == ".npz":

@@ -180,9 +180,26 @@ def test_a_bad_cluster_table_names_its_key(table, key):
     assert err.value.key == key
 
 
-def test_resume_refuses_the_cache_of_another_study(tmp_path):
+def _cache_with_one_task(out, key, name):
+    cache = TaskCache.open(out, key, name, resume=False)
+    task = tasks.Task("c", "heldout", 0, ((1000, 0),), 1)
+    cache.store(task, tasks.TaskResult({"balanced_rate": np.ones(1)}, None, 0.5))
+    return cache, task
+
+
+def test_a_cache_is_made_by_the_first_finished_task_and_read_back(tmp_path):
     out = tmp_path / "out"
     TaskCache.open(out, "a" * 64, "first", resume=False)
+    assert list(tmp_path.iterdir()) == []  # nothing finished, nothing written
+    cache, task = _cache_with_one_task(out, "a" * 64, "first")
+    again = TaskCache.open(out, "a" * 64, "first", resume=True).load(task)
+    assert again.metrics["balanced_rate"].tolist() == [1.0] and again.seconds == 0.5
+    assert TaskCache.open(out, "a" * 64, "first", resume=False).load(task) is None  # anew
+
+
+def test_resume_refuses_the_cache_of_another_study(tmp_path):
+    out = tmp_path / "out"
+    _cache_with_one_task(out, "a" * 64, "first")
     with pytest.raises(ConfigError) as err:
         TaskCache.open(out, "b" * 64, "second", resume=True)
     assert err.value.key == "--resume" and "'first'" in str(err.value)
@@ -191,7 +208,7 @@ def test_resume_refuses_the_cache_of_another_study(tmp_path):
 
 def test_a_cache_beside_out_with_foreign_files_is_not_removed(tmp_path):
     out = tmp_path / "out"
-    side = TaskCache.open(out, "a" * 64, "first", resume=False).directory
+    side = _cache_with_one_task(out, "a" * 64, "first")[0].directory
     (side / "notes.txt").write_text("mine")
     with pytest.raises(ConfigError) as err:
         TaskCache.open(out, "a" * 64, "first", resume=False)
