@@ -5,8 +5,9 @@ Exit codes (every command): 0 done; 1 internal error, or stdout closed early; 2 
 study finished but no candidate met its requirements; 4 a run ended in a safe state
 (supervisor trip, device lost, refused to arm); 5 partial: the input was damaged (a
 corrupted log) and the outputs cover only its readable part, or some tasks of a study
-raised and the outputs cover the rest (``synthesize run``: ``failed_tasks``); 130 interrupted by SIGINT (Ctrl-C), 143
-by SIGTERM: one line on stderr, the previous ``--out`` intact, the stage removed.
+raised and the outputs cover the rest (``synthesize run``: ``failed_tasks``); 130
+interrupted by SIGINT (Ctrl-C), 143 by SIGTERM: one line on stderr, the previous
+``--out`` intact, the stage removed.
 ``--out`` is checked before any work starts (:func:`runtime.outdir.check_output_dir`)
 and written through :func:`runtime.outdir.staged_output`.
 """
