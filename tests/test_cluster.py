@@ -405,3 +405,12 @@ def test_a_local_cluster_gives_the_in_process_numbers(tiny, tmp_path, capsys, re
     summary = json.loads(capsys.readouterr().out)
     assert summary["failed_tasks"] == [] and summary["tasks_from_cache"] == 0
     assert _table_matches(read_parquet(out / "metrics.parquet"), expected)
+
+
+def test_cluster_flags_on_a_figure_study_are_refused(tmp_path, capsys):
+    fig = Path(__file__).resolve().parents[1] / "studies" / "fig4.toml"
+    out = tmp_path / "out"
+    for flags in (["--cluster", "local:2"], ["--resume"]):
+        assert main(["run", str(fig), "--out", str(out), *flags]) == EXIT_BAD_INPUT
+        assert f"{flags[0]}: applies to comparison studies" in capsys.readouterr().err
+    assert not out.exists()

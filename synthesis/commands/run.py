@@ -75,6 +75,9 @@ def run(args) -> int:
     if data.get("study", {}).get("kind", "compare") == "figure":
         if args.params is not None:
             raise ConfigError("--params", "applies to comparison studies; figures: [figure] params")
+        for flag, given in (("--cluster", args.cluster is not None), ("--resume", args.resume)):
+            if given:
+                raise ConfigError(flag, "applies to comparison studies; a figure runs in-process")
         return _run_figure(args, data)
     return _run_comparison(args, data)
 
