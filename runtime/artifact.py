@@ -65,7 +65,7 @@ TOP_KEYS = {
 # kind "nmpc": the "nmpc" table's keys; the library and source files sit beside the json
 NMPC_KEYS = {
     "library", "source", "sha256", "source_sha256", "symbol", "horizon", "u_min", "u_max",
-    "du_max", "time_limit",
+    "du_max", "time_limit", "startup_iterations",
 }  # fmt: skip
 NMPC_LIBRARY, NMPC_SOURCE = "nmpc_tick.so", "nmpc_tick.c"
 ARRAY_RANKS = {
@@ -227,6 +227,7 @@ def save(
             "source_sha256": hashlib.sha256(source.encode()).hexdigest(),
             "symbol": NMPC_SYMBOL,
             "horizon": int(nmpc.horizon),
+            "startup_iterations": int(nmpc.startup_iterations),
             **{k: float(getattr(nmpc, k)) for k in ("u_min", "u_max", "du_max", "time_limit")},
         }
     if solver == "daqp":
@@ -580,6 +581,7 @@ def _load_nmpc(doc: dict, directory: Path, law: LqgParams) -> NmpcArtifact:
         u_max=_finite_number(doc, "nmpc.u_max", lo=0.0, hi=u_lim),
         du_max=_finite_number(doc, "nmpc.du_max", lo=0.0, hi=2 * u_lim),
         time_limit=_finite_number(doc, "nmpc.time_limit", lo=0.0, hi=1.0),
+        startup_iterations=_integer(doc, "nmpc.startup_iterations", lo=1, hi=10),
     )
     if not (params.du_max > 0 and params.time_limit > 0 and params.u_min < params.u_max):
         raise ArtifactError("nmpc.du_max", "du_max, time_limit > 0 and u_min < u_max required")

@@ -74,6 +74,9 @@ class NmpcConfig:
         alpha_max: soft bound on |alpha| [rad]; slack_linear, slack_quadratic: w1 > 0, w2 >= 0.
         terminal_weight: factor (>= 0) on the LQR's DARE solution P as terminal cost.
         sqp_iterations: Gauss-Newton SQP steps per tick (1: real-time iteration).
+        startup_iterations: calls of the tick on a cold start (the first tick, the one
+            after a failure), each from the previous plan: the globalisation of the RTI's
+            start (runtime.control.nmpc.nmpc_step).
     """
 
     Q: np.ndarray
@@ -92,6 +95,7 @@ class NmpcConfig:
     slack_quadratic: float = 1e4
     terminal_weight: float = 1.0
     sqp_iterations: int = 1
+    startup_iterations: int = 3
 
     def __post_init__(self):
         validate_config(self)
@@ -125,6 +129,7 @@ def validate_config(c: NmpcConfig) -> None:
     _count("horizon", c.horizon, 500, "give the number of shooting intervals, e.g. 20")
     _count("rk4_steps", c.rk4_steps, 100, "give RK4 steps per interval, e.g. 4")
     _count("sqp_iterations", c.sqp_iterations, 50, "1 is the real-time iteration")
+    _count("startup_iterations", c.startup_iterations, 10, "e.g. 3 (each one tick's cost)")
     inner = _number("inner_dt", c.inner_dt, lo=0, open_lo=True, fix="the 200 Hz loop: 0.005 s")
     dt = _number("dt", c.dt, lo=0, open_lo=True, fix="the outer period in s, e.g. 0.02")
     ratio = dt / inner
@@ -250,8 +255,13 @@ class Nmpc:
         return tuple(np.asarray(o).ravel() for o in out[:3]) + (float(out[3]),)
 
 
-def _sqp_step(plant: PlantParams, c: NmpcConfig, p_term: np.ndarray, qp: ca.Function):
-    """One Gauss-Newton SQP step as an SX/MX Function (x0, u_prev, X, U) -> (X+, U+, S)."""
+def _condensed(plant: PlantParams, c: NmpcConfig, p_term: np.ndarray, x0, u_prev, xg, ug):
+    """The Gauss-Newton QP at the guess (X ``xg``, U ``ug``) condensed onto (du, s), as MX.
+
+    Returns:
+        (qp, xbar, phi, gam): ``qp`` the conic's arguments (h, g, a, lba, uba, lbx, ubx);
+        per node k the guess ``xbar[k]`` and the affine map dx_k = phi_k + gam_k du.
+    """
     n_h, nx = c.horizon, NX
     f = step_function(plant, c)
     xs, us = ca.SX.sym("x", nx), ca.SX.sym("u")
@@ -260,8 +270,6 @@ def _sqp_step(plant: PlantParams, c: NmpcConfig, p_term: np.ndarray, qp: ca.Func
     )
     # MX, with the node Jacobians as calls of one SX Function: the generated C loops over
     # nodes instead of expanding the condensing products into scalar code
-    x0, u_prev = ca.MX.sym("x0", nx), ca.MX.sym("u_prev")
-    xg, ug = ca.MX.sym("X", nx * (n_h + 1)), ca.MX.sym("U", n_h)
     q, r = ca.DM(np.asarray(c.Q, float)), float(np.asarray(c.R)[0, 0])
     pt = ca.DM(c.terminal_weight * p_term)
     # condensed deltas: dx_k = phi_k + gam_k du (gam_k (nx, N)), dx_0 = x0 - xbar_0
@@ -283,21 +291,50 @@ def _sqp_step(plant: PlantParams, c: NmpcConfig, p_term: np.ndarray, qp: ca.Func
     slew = ug - ca.vertcat(u_prev, ug[:-1])
     x1_max = c.alpha_max / STATE_SCALE[0]
     inf = ca.inf * ca.DM.ones(n_h)
-    sol = qp(
-        h=ca.blockcat([[hess, zero], [zero, 2 * c.slack_quadratic * eye]]),
-        g=ca.vertcat(grad, c.slack_linear * ca.DM.ones(n_h)),
-        a=ca.vertcat(ca.horzcat(diff, zero), ca.horzcat(g1, -eye), ca.horzcat(g1, eye)),
-        lba=ca.vertcat(-c.du_max - slew, -inf, -x1_max - x1),
-        uba=ca.vertcat(c.du_max - slew, x1_max - x1, inf),
-        lbx=ca.vertcat(c.u_min - ug, ca.DM.zeros(n_h)),
-        ubx=ca.vertcat(c.u_max - ug, inf),
-    )
+    qp = {
+        "h": ca.blockcat([[hess, zero], [zero, 2 * c.slack_quadratic * eye]]),
+        "g": ca.vertcat(grad, c.slack_linear * ca.DM.ones(n_h)),
+        "a": ca.vertcat(ca.horzcat(diff, zero), ca.horzcat(g1, -eye), ca.horzcat(g1, eye)),
+        "lba": ca.vertcat(-c.du_max - slew, -inf, -x1_max - x1),
+        "uba": ca.vertcat(c.du_max - slew, x1_max - x1, inf),
+        "lbx": ca.vertcat(c.u_min - ug, ca.DM.zeros(n_h)),
+        "ubx": ca.vertcat(c.u_max - ug, inf),
+    }
+    return qp, xbar, phi, gam
+
+
+def _symbols(n_h: int):
+    """The tick's MX inputs: x0 (6,), u_prev, X (6 (N+1),), U (N,)."""
+    return (
+        ca.MX.sym("x0", NX), ca.MX.sym("u_prev"), ca.MX.sym("X", NX * (n_h + 1)),
+        ca.MX.sym("U", n_h),
+    )  # fmt: skip
+
+
+def _sqp_step(plant: PlantParams, c: NmpcConfig, p_term: np.ndarray, qp: ca.Function):
+    """One Gauss-Newton SQP step as an MX Function (x0, u_prev, X, U) -> (X+, U+, S)."""
+    n_h = c.horizon
+    x0, u_prev, xg, ug = _symbols(n_h)
+    args, xbar, phi, gam = _condensed(plant, c, p_term, x0, u_prev, xg, ug)
+    sol = qp(**args)
     du, slack = sol["x"][:n_h], sol["x"][n_h:]
     x_next = ca.vertcat(*[xbar[k] + phi[k] + gam[k] @ du for k in range(n_h + 1)])
     return ca.Function(
         "sqp_step", [x0, u_prev, xg, ug], [x_next, ug + du, slack],
         ["x0", "u_prev", "X", "U"], ["X_next", "U_next", "S"],
     )  # fmt: skip
+
+
+def qp_data(nmpc: Nmpc) -> ca.Function:
+    """The condensed QP the tick hands its QP plugin, unsolved: (x0, u_prev, X, U) ->
+    (h (2N, 2N), g (2N,), a (3N, 2N), lba, uba (3N,), lbx, ubx (2N,)), for checking the
+    plugin against a reference solver."""
+    x0, u_prev, xg, ug = _symbols(nmpc.config.horizon)
+    args = _condensed(nmpc.plant, nmpc.config, nmpc.P, x0, u_prev, xg, ug)[0]
+    names = ["h", "g", "a", "lba", "uba", "lbx", "ubx"]
+    return ca.Function(
+        "qp_data", [x0, u_prev, xg, ug], [args[k] for k in names], ["x0", "u_prev", "X", "U"], names
+    )
 
 
 def qp_solver(c: NmpcConfig) -> ca.Function:
@@ -313,9 +350,7 @@ def build(plant: PlantParams, config: NmpcConfig) -> Nmpc:
     validate_config(config)
     p_term, k = terminal_lqr(plant, config)
     step = _sqp_step(plant, config, p_term, qp_solver(config))
-    n_h = config.horizon
-    x0, u_prev = ca.MX.sym("x0", NX), ca.MX.sym("u_prev")
-    xg, ug = ca.MX.sym("X", NX * (n_h + 1)), ca.MX.sym("U", n_h)
+    x0, u_prev, xg, ug = _symbols(config.horizon)
     xs, us, ss = xg, ug, None
     for _ in range(config.sqp_iterations):
         xs, us, ss = step(x0, u_prev, xs, us)
@@ -436,4 +471,7 @@ def runtime_params(nmpc: Nmpc, *, time_limit: float = 2e-3) -> NmpcParams:
     """The :class:`runtime.control.nmpc.NmpcParams` of a built NMPC (``time_limit`` [s]:
     the 2 ms per-tick target of issue 14)."""
     c = nmpc.config
-    return NmpcParams(NX, c.horizon, c.u_min, c.u_max, c.du_max, time_limit=time_limit)
+    return NmpcParams(
+        NX, c.horizon, c.u_min, c.u_max, c.du_max, time_limit=time_limit,
+        startup_iterations=c.startup_iterations,
+    )  # fmt: skip

@@ -13,6 +13,7 @@ import hashlib
 import json
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +21,13 @@ import pytest
 
 from runtime import artifact
 from runtime.control.mpc import DaqpMpc, DaqpSettings
-from runtime.control.nmpc import NmpcSolver
+from runtime.control.nmpc import NmpcSolver, cold_plan, nmpc_step
 from runtime.errors import ArtifactError, ConfigError
 from runtime.loop import RunOptions
 from runtime.physics.params import reference_params
 from runtime.physics.plant import StepConfig
 from synthesis import nmpc as N
+from synthesis.bench.nmpc import casadi_tick
 from synthesis.candidates import outer_design, pressure_loop
 from synthesis.cli import main
 from synthesis.emit import EQUIVALENCE_TOL, emit
@@ -102,26 +104,25 @@ def test_large_angle_input_differs_as_the_nonlinearity_demands(built):
 
 
 def test_generated_c_equals_casadi(built, tmp_path):
-    """The library through ctypes returns casadi's u0 to 1e-9 on 200 warm-started ticks."""
+    """The library through ctypes returns casadi's u0 to 1e-10 on 1,000 warm-started
+    ticks (issue 14's test), both through the runtime's per-tick arithmetic (nmpc_step:
+    shift, cold-start iterations, checks)."""
     nmpc, code = built
     path = tmp_path / "lib.so"
     path.write_bytes(code.library)
-    solver = NmpcSolver(path, code.sha256, code.symbol, N.runtime_params(nmpc, time_limit=1.0))
+    params = N.runtime_params(nmpc, time_limit=1.0)
+    solver = NmpcSolver(path, code.sha256, code.symbol, params)
+    tick, plan = casadi_tick(nmpc), cold_plan(params)
     rng = np.random.default_rng(3)
-    xs, us = None, None
     worst = 0.0
     x0 = np.zeros(6)
-    for k in range(200):
+    for _ in range(1000):
         x0 = 0.9 * x0 + rng.standard_normal(6) * np.array([0.01, 0.02, 0.01, 0.02, 0.05, 0.05])
         u_c, ok, _ = solver.solve(x0, 0.0)
-        assert ok
-        if k == 0:
-            xs, us = np.tile(x0, HORIZON + 1), np.zeros(HORIZON)
-        else:  # the runtime's shift
-            xs, us = np.concatenate([xs[6:], xs[-6:]]), np.concatenate([us[1:], us[-1:]])
-        xs, us, _, u_py = nmpc.solve(x0, 0.0, xs, us)
+        u_py, ok_py, _, plan = nmpc_step(tick, params, x0, 0.0, plan)
+        assert ok and ok_py
         worst = max(worst, abs(u_c - u_py))
-    assert worst <= 1e-9
+    assert worst <= 1e-10
 
 
 @pytest.fixture(scope="module")
@@ -200,6 +201,10 @@ def test_wrong_symbol_is_refused(emitted, tmp_path):
         ({"dt": 0.0225}, "nmpc.dt"),
         ({"u_min": 1.0, "u_max": 0.5}, "nmpc.u_min"),
         ({"du_max": 0.0}, "nmpc.du_max"),
+        ({"u_min": 0.5}, "nmpc.u_min"),  # no feasible trim: the range excludes u = 0
+        ({"R": np.zeros((1, 1))}, "nmpc.R"),
+        ({"alpha_max": 0.0}, "nmpc.alpha_max"),
+        ({"startup_iterations": 0}, "nmpc.startup_iterations"),
     ],
 )
 def test_bad_config_is_refused_naming_the_field(override, key):
@@ -295,3 +300,94 @@ def test_bench_nmpc_reports_the_issues_keys(capsys):
         assert isinstance(s[key], float), key
     assert s["targets_met"]["max_input_error_rel"] == (s["max_input_error_rel"] <= 1e-8)
     assert s["targets_met"]["nmpc_c_p99_us"] == (s["nmpc_c_p99_us"] <= 2000.0)
+
+
+def _tight_reference(h, g, a, lba, uba, lbx, ubx):
+    """The QP min 1/2 z'Hz + g'z, lba <= Az <= uba, lbx <= z <= ubx (infinite bounds
+    dropped) by CLARABEL at 1e-12. Returns (z, number of constraints active at z)."""
+    import cvxpy as cp
+
+    z = cp.Variable(g.size)
+    rows = np.vstack([a, np.eye(g.size)])
+    lo, hi = np.concatenate([lba, lbx]), np.concatenate([uba, ubx])
+    fin_lo, fin_hi = np.isfinite(lo), np.isfinite(hi)
+    problem = cp.Problem(
+        cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(0.5 * (h + h.T))) + g @ z),
+        [rows[fin_lo] @ z >= lo[fin_lo], rows[fin_hi] @ z <= hi[fin_hi]],
+    )
+    problem.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    assert problem.status == "optimal"
+    value = rows @ z.value
+    active = np.sum(np.abs(value - lo) < 1e-7) + np.sum(np.abs(value - hi) < 1e-7)
+    return z.value, int(active)
+
+
+def test_daqp_plugin_matches_a_tight_reference(built):
+    """Issue 14: every QP plugin checked against a tight reference before it is trusted.
+    The tick's condensed QP (synthesis.nmpc.qp_data) at 60 random states, previous inputs
+    and perturbed guesses, every one with constraints active, solved by casadi's daqp
+    plugin and by CLARABEL at 1e-12 (infinite bounds dropped): DAQP's point is feasible
+    to 1e-9 and its objective within 1e-9 (relative) of the reference's, lower on most
+    states; the inputs agree within 1e-7 of u_max (measured 6e-8 where DAQP's objective
+    is the lower: the reference's own inexactness)."""
+    nmpc, _ = built
+    data, daqp = N.qp_data(nmpc), N.qp_solver(nmpc.config)
+    names = ["h", "g", "a", "lba", "uba", "lbx", "ubx"]
+    rng = np.random.default_rng(5)
+    spread = np.array([0.1, 0.1, 0.08, 0.1, 1.0, 1.0])
+    worst, active = 0.0, []
+    for _ in range(60):
+        x0, u_prev = spread * rng.standard_normal(6), rng.uniform(-3.0, 3.0)
+        xs = np.tile(x0, HORIZON + 1) + 0.01 * rng.standard_normal(6 * (HORIZON + 1))
+        us = rng.uniform(-3.0, 3.0, HORIZON)
+        h, g, a, lba, uba, lbx, ubx = (np.asarray(v) for v in data(x0, u_prev, xs, us))
+        g, lba, uba, lbx, ubx = (v.ravel() for v in (g, lba, uba, lbx, ubx))
+        qp = (h, g, a, lba, uba, lbx, ubx)
+        z = np.asarray(daqp(**dict(zip(names, qp, strict=True)))["x"]).ravel()
+        assert daqp.stats()["success"]
+        ref, n_active = _tight_reference(*qp)
+        violation = np.concatenate([lba - a @ z, a @ z - uba, lbx - z, z - ubx])
+        assert np.max(violation) <= 1e-9  # measured 6e-12
+        f_daqp, f_ref = 0.5 * z @ h @ z + g @ z, 0.5 * ref @ h @ ref + g @ ref
+        assert f_daqp <= f_ref + 1e-9 * (1.0 + abs(f_ref))  # measured 6e-11 relative
+        worst = max(worst, float(np.max(np.abs(z[:HORIZON] - ref[:HORIZON]))) / 3.0)
+        active.append(n_active)
+    assert min(active) > 0
+    assert worst <= 1e-7, worst
+
+
+def test_cold_start_iterations_approach_the_converged_input(built):
+    """The start-up globalisation: on a cold start (first tick, after a failure) the
+    default 3 SQP steps bring u0 within a fifth of the single RTI step's distance to the
+    converged plan's u0 at beta = 10 and 18 deg (measured 0.12 and 0.09 of it)."""
+    nmpc, _ = built
+    tick = casadi_tick(nmpc)
+    for beta in (10.0, 18.0):
+        x0 = np.array([0.0, 0.0, np.radians(beta) / np.pi, 0.0, 0.0, 0.0])
+        converged = _converged(nmpc, x0, iterations=40)
+        params = N.runtime_params(nmpc)
+        assert params.startup_iterations == 3
+        rti = replace(params, startup_iterations=1)
+        u_rti = nmpc_step(tick, rti, x0, 0.0, cold_plan(rti))[0]
+        u_start = nmpc_step(tick, params, x0, 0.0, cold_plan(params))[0]
+        assert abs(u_start - converged) <= 0.2 * abs(u_rti - converged)
+
+
+@pytest.mark.parametrize(
+    ("tick", "status"),
+    [
+        (lambda x0, u, xs, us: (1, xs, us, 0.0), "return code 1"),
+        (lambda x0, u, xs, us: (0, xs, us + np.nan, np.nan), "infeasible plan"),
+        (lambda x0, u, xs, us: (0, xs, us + 5.0, 5.0), "infeasible plan"),
+    ],
+)
+def test_a_failed_tick_is_a_fallback_not_an_exception(built, tick, status):
+    """A solver failure (nonzero return code), a NaN plan or one outside the bounds is a
+    failed tick (u0 NaN, ok False: mpc_law applies the LQG's input and the loop counts
+    it) and resets the warm start; so is a non-finite state."""
+    params = N.runtime_params(built[0])
+    warm = cold_plan(params)._replace(warm=True)
+    u0, ok, got, plan = nmpc_step(tick, params, np.zeros(6), 0.0, warm)
+    assert np.isnan(u0) and not ok and got.startswith(status) and not plan.warm
+    u0, ok, got, _ = nmpc_step(tick, params, np.full(6, np.nan), 0.0, warm)
+    assert np.isnan(u0) and not ok and got == "non-finite state"

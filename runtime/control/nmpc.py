@@ -39,6 +39,8 @@ class NmpcParams:
         n_states: n, the LQG estimate's size the library takes as x0.
         horizon: N. u_min, u_max: input range; du_max: slew per outer tick.
         time_limit: a tick slower than this [s] is an overrun: ok False, LQG input used.
+        startup_iterations: SQP steps (calls of the generated step) on a cold start, the
+            first tick and the one after a failure; 1 on a warm start (real-time iteration).
     """
 
     n_states: int
@@ -47,6 +49,7 @@ class NmpcParams:
     u_max: float
     du_max: float
     time_limit: float = 2e-3
+    startup_iterations: int = 1
 
 
 def sha256_file(path: Path) -> str:
@@ -160,8 +163,9 @@ def nmpc_step(tick, params: NmpcParams, x0, u_prev: float, plan: Plan):
     """One outer tick of the NMPC, the same arithmetic for every driver (the runtime's
     :class:`NmpcSolver`, the jax closed loop's callback).
 
-    The warm start is ``plan`` shifted by one sample, or x0 held with u = 0 when it is not
-    warm; ``u_prev`` is clipped to [u_min, u_max]. Never raises on bad values: a
+    The warm start is ``plan`` shifted by one sample; when it is not warm, x0 held with
+    u = 0, from which ``params.startup_iterations`` SQP steps are taken (each from the
+    previous one's plan); ``u_prev`` is clipped to [u_min, u_max]. Never raises on bad values: a
     non-finite state, a nonzero return code or a plan that breaks the input bounds or the
     slew limit by more than FEASIBILITY_TOL (NaN included) is a failed tick.
 
@@ -182,11 +186,15 @@ def nmpc_step(tick, params: NmpcParams, x0, u_prev: float, plan: Plan):
     if plan.warm:  # shift the previous plan by one sample
         xs = np.concatenate([plan.x[n:], plan.x[-n:]])
         us = np.concatenate([plan.u[1:], plan.u[-1:]])
+        steps = 1
     else:
         xs, us = np.tile(x0, params.horizon + 1), np.zeros(params.horizon)
-    code, x_next, u_next, u0 = tick(x0, u_prev, xs, us)
-    if code != 0:
-        return math.nan, False, f"return code {code}", cold_plan(params)
+        steps = params.startup_iterations
+    for _ in range(steps):
+        code, xs, us, u0 = tick(x0, u_prev, xs, us)
+        if code != 0:
+            return math.nan, False, f"return code {code}", cold_plan(params)
+    x_next, u_next = xs, us
     before = np.concatenate([[u_prev], u_next[:-1]])
     violation = max(
         float(np.max(u_next - params.u_max)),

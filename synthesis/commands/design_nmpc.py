@@ -22,6 +22,7 @@ def summarize(nmpc, code, timing: dict, seconds: dict) -> dict:
         "horizon": c.horizon,
         "rk4_steps": c.rk4_steps,
         "sqp_iterations": c.sqp_iterations,
+        "startup_iterations": c.startup_iterations,
         "tau_p": c.tau_p,
         "delay": c.delay,
         "Q_diag": np.diag(c.Q),
