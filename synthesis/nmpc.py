@@ -23,7 +23,8 @@ with no active constraint and small states the NMPC is the LQR. The hard constra
 u_min <= u_k <= u_max and |u_k - u_{k-1}| <= du_max (u_{-1}: the input applied last tick).
 
 The per-tick solver is a real-time iteration: ``sqp_iterations`` Gauss-Newton SQP steps
-(1 = RTI) from the shifted previous plan. Each step linearises the shooting gaps, condenses
+(1 = RTI) from the shifted previous plan; on a cold start (first tick, or after a failure)
+the runtime calls it ``startup_iterations`` times (``runtime.control.nmpc.nmpc_step``). Each step linearises the shooting gaps, condenses
 the QP onto (delta u, s) (2N variables, 3N rows; the states follow from the linear
 recursion with the gaps closed) and solves it with casadi's ``daqp`` plugin (dual active
 set, exact on its final active set). The step is a casadi Function that code-generates,

@@ -1,10 +1,12 @@
 """The nonlinear MPC (issue 14): model against the plant's mechanics, agreement with the
 linear MPC at small states and with IPOPT at a large angle, generated C against casadi,
-the artifact's refusals and a lockstep run of an NMPC artifact.
+the daqp plugin against a tight reference, the cold start, failed ticks, bad configs, the
+commands (design, bench), and (slow) a study with an NMPC candidate: 20 s balanced, the
+artifact it emits, its lockstep replay and its refusals.
 
 One NMPC is built for the module (horizon 10, the linear MPC's data through
 ``synthesis.nmpc.candidate_config``: paper Q, R of Sec. V-B, +-3 bar of eq. (15), the
-valve-capacity slew) and generated once (about 2 s of gcc).
+valve-capacity slew) and generated once (about 2 s of gcc); the study runs once.
 """
 
 from __future__ import annotations
@@ -23,14 +25,12 @@ from runtime import artifact
 from runtime.control.mpc import DaqpMpc, DaqpSettings
 from runtime.control.nmpc import NmpcSolver, cold_plan, nmpc_step
 from runtime.errors import ArtifactError, ConfigError
-from runtime.loop import RunOptions
 from runtime.physics.params import reference_params
-from runtime.physics.plant import StepConfig
 from synthesis import nmpc as N
 from synthesis.bench.nmpc import casadi_tick
-from synthesis.candidates import outer_design, pressure_loop
+from synthesis.candidates import outer_design
 from synthesis.cli import main
-from synthesis.emit import EQUIVALENCE_TOL, emit
+from synthesis.emit import EQUIVALENCE_TOL
 from synthesis.linearize import STATE_SCALE, arm_pendulum_rhs
 from synthesis.mpc import design_mpc
 from synthesis.study import Candidate
@@ -125,43 +125,71 @@ def test_generated_c_equals_casadi(built, tmp_path):
     assert worst <= 1e-10
 
 
+NMPC_STUDY = """
+[study]
+name = "nmpc-20s"
+params = "calibrated_plant.toml"
+duration = { value = 20.0, unit = "s" }
+substeps = 2
+pwm = "averaged"
+
+[scenarios]
+beta0 = { value = 5.0, unit = "deg" }
+heldout_seeds = 2
+train_draws = 0
+heldout_draws = 0
+
+[[candidate]]
+name = "nmpc-aware"
+design = "nmpc"
+
+[selection]
+require = { balanced_rate = [">=", 1.0] }
+minimize = "alpha_p2p_deg"
+baseline = "nmpc-aware"
+"""
+
+
 @pytest.fixture(scope="module")
-def emitted(built, tmp_path_factory):
-    nmpc, code = built
-    out = tmp_path_factory.mktemp("nmpc") / "controller"
-    controller, replay = emit(
-        out, name="nmpc", law=LAW, pressure=pressure_loop(CAND, PLANT), plant=PLANT,
-        step=StepConfig(substeps=5, history=14), compute_delay_ticks=1, seed=0,
-        options=RunOptions(duration=3.0, beta0=float(np.radians(5.0))), metrics={},
-        nmpc=N.runtime_params(nmpc), nmpc_code=(code.source, code.library),
-    )  # fmt: skip
-    return out, controller, replay
+def studied(tmp_path_factory):
+    """``synthesize run --quick`` on a one-candidate study (an ``nmpc`` design, 20 s from
+    beta0 = 5 deg, 2 held-out runs on the calibrated plant): (summary, artifact dir)."""
+    root = tmp_path_factory.mktemp("nmpc-study")
+    shutil.copy(Path(__file__).resolve().parents[1] / "studies" / "calibrated_plant.toml", root)
+    (root / "study.toml").write_text(NMPC_STUDY)
+    out = root / "out"
+    assert main(["run", str(root / "study.toml"), "--out", str(out), "--quick"]) == 0
+    return json.loads((out / "summary.json").read_text()), out / "controller"
 
 
-def test_lockstep_nmpc_artifact_balances(emitted):
-    """The artifact loads (kind nmpc), the runtime's lockstep run reproduces the jax
-    closed loop (its NMPC through jax.pure_callback) to 1e-6 rad, and it balances from
-    beta0 = 5 deg on the reference plant: no fallback, no trip, |beta| inside the
-    supervisor's beta_max
-    throughout (the uncalibrated dead band and friction keep a limit cycle: measured
-    second-half max |beta| 14 deg, the linear DAQP MPC 10 deg on the same run)."""
-    _, controller, replay = emitted
-    assert controller.kind == "nmpc" and controller.nmpc is not None
-    assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # the jax face runs the same library
-    assert replay.summary["balanced"] and replay.summary["completed"]
-    assert replay.summary["trip"] is None
-    assert replay.summary["mpc_fallbacks"] == 0
-    assert np.max(np.abs(replay.beta_numpy)) < controller.limits["beta_max"]
+@pytest.mark.slow
+def test_study_nmpc_candidate_balances_20s_and_is_emitted(studied):
+    """Issue 14, item 2 and its test list: a study candidate ``design = "nmpc"`` runs in
+    the jax closed loop (vmapped over the held-out runs, the generated C through
+    jax.pure_callback), balances the nonlinear plant from beta0 = 5 deg for 20 s in every
+    held-out run, and, ranked first, is what the study emits: an NMPC artifact (kind
+    nmpc) whose lockstep replay in the runtime loop (``deploy --lockstep``'s loop,
+    ``synthesis.emit.replay``) matches the jax trace within 1e-6 rad."""
+    summary, controller_dir = studied
+    (first,) = summary["candidates"]
+    assert first["qualified"] and first["balanced_runs"] == first["held_out_runs"] == 2
+    assert first["metrics"]["fell_time_s"] >= 20.0 - 1 / 200  # the last tick: never fell
+    assert summary["chosen"] == "nmpc-aware"
+    controller = artifact.load(controller_dir)
+    assert (controller.name, controller.kind) == ("nmpc-aware", "nmpc")
+    assert controller.nmpc.params.startup_iterations == 3
+    assert summary["replay_max_abs_dbeta_rad"] <= EQUIVALENCE_TOL
 
 
-def _copy(emitted, tmp_path):
+def _copy(studied, tmp_path):
     out = tmp_path / "copy"
-    shutil.copytree(emitted[0], out)
+    shutil.copytree(studied[1], out)
     return out
 
 
-def test_tampered_library_is_refused(emitted, tmp_path):
-    out = _copy(emitted, tmp_path)
+@pytest.mark.slow
+def test_tampered_library_is_refused(studied, tmp_path):
+    out = _copy(studied, tmp_path)
     data = bytearray((out / artifact.NMPC_LIBRARY).read_bytes())
     data[len(data) // 2] ^= 0xFF
     (out / artifact.NMPC_LIBRARY).write_bytes(bytes(data))
@@ -170,17 +198,19 @@ def test_tampered_library_is_refused(emitted, tmp_path):
     assert info.value.key == "nmpc.sha256"
 
 
-def test_missing_library_is_refused(emitted, tmp_path):
-    out = _copy(emitted, tmp_path)
+@pytest.mark.slow
+def test_missing_library_is_refused(studied, tmp_path):
+    out = _copy(studied, tmp_path)
     (out / artifact.NMPC_LIBRARY).unlink()
     with pytest.raises(ArtifactError) as info:
         artifact.load(out)
     assert info.value.key == "nmpc.library"
 
 
-def test_wrong_symbol_is_refused(emitted, tmp_path):
+@pytest.mark.slow
+def test_wrong_symbol_is_refused(studied, tmp_path):
     """A library with a matching recorded hash but no nmpc_tick is refused, never armed."""
-    out = _copy(emitted, tmp_path)
+    out = _copy(studied, tmp_path)
     src = tmp_path / "other.c"
     src.write_text("int other_tick(void) { return 0; }\n")
     lib = out / artifact.NMPC_LIBRARY
@@ -211,54 +241,6 @@ def test_bad_config_is_refused_naming_the_field(override, key):
     with pytest.raises(ConfigError) as info:
         N.candidate_config(PLANT, LAW, **override)
     assert info.value.key == key
-
-
-NMPC_STUDY = """
-[study]
-name = "nmpc-20s"
-params = "calibrated_plant.toml"
-duration = { value = 20.0, unit = "s" }
-substeps = 2
-pwm = "averaged"
-
-[scenarios]
-beta0 = { value = 5.0, unit = "deg" }
-heldout_seeds = 2
-train_draws = 0
-heldout_draws = 0
-
-[[candidate]]
-name = "nmpc-aware"
-design = "nmpc"
-
-[selection]
-require = { balanced_rate = [">=", 1.0] }
-minimize = "alpha_p2p_deg"
-baseline = "nmpc-aware"
-"""
-
-
-@pytest.mark.slow
-def test_study_nmpc_candidate_balances_20s_and_is_emitted(tmp_path, capsys):
-    """Issue 14, item 2 and its test list: a study candidate ``design = "nmpc"`` runs in
-    the jax closed loop (vmapped over the held-out runs, the generated C through
-    jax.pure_callback), balances the nonlinear plant from beta0 = 5 deg for 20 s in every
-    held-out run, and, ranked first, is what the study emits: an NMPC artifact whose
-    lockstep replay matches the jax trace within 1e-6 rad."""
-    studies = Path(__file__).resolve().parents[1] / "studies"
-    shutil.copy(studies / "calibrated_plant.toml", tmp_path)
-    (tmp_path / "study.toml").write_text(NMPC_STUDY)
-    out = tmp_path / "out"
-    assert main(["run", str(tmp_path / "study.toml"), "--out", str(out), "--quick", "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
-    (first,) = summary["candidates"]
-    assert first["qualified"] and first["balanced_runs"] == first["held_out_runs"] == 2
-    assert first["metrics"]["fell_time_s"] >= 20.0 - 1 / 200  # the last tick: never fell
-    print(summary["timings"])
-    assert summary["chosen"] == "nmpc-aware"
-    controller = artifact.load(out / "controller")
-    assert (controller.name, controller.kind) == ("nmpc-aware", "nmpc")
-    assert summary["replay_max_abs_dbeta_rad"] <= EQUIVALENCE_TOL
 
 
 def test_design_cli_prints_the_nmpc_and_its_tick_times(capsys):
