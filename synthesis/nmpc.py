@@ -23,8 +23,9 @@ with no active constraint and small states the NMPC is the LQR. The hard constra
 u_min <= u_k <= u_max and |u_k - u_{k-1}| <= du_max (u_{-1}: the input applied last tick).
 
 The per-tick solver is a real-time iteration: ``sqp_iterations`` Gauss-Newton SQP steps
-(1 = RTI) from the shifted previous plan; on a cold start (first tick, or after a failure)
-the runtime calls it ``startup_iterations`` times (``runtime.control.nmpc.nmpc_step``). Each step linearises the shooting gaps, condenses
+(1 = RTI) from the shifted previous plan; on a cold start (first tick, or after a
+failure) the runtime calls it ``startup_iterations`` times
+(``runtime.control.nmpc.nmpc_step``). Each step linearises the shooting gaps, condenses
 the QP onto (delta u, s) (2N variables, 3N rows; the states follow from the linear
 recursion with the gaps closed) and solves it with casadi's ``daqp`` plugin (dual active
 set, exact on its final active set). The step is a casadi Function that code-generates,
@@ -452,18 +453,24 @@ def candidate_config(plant: PlantParams, law, candidate=None, **overrides: Any) 
     return NmpcConfig(**{**base, **overrides})
 
 
-_BUILT: dict = {}  # (candidate without its name, plant digest) -> (Nmpc, GeneratedLibrary)
+_BUILT: dict = {}  # (candidate without its name, plant digest, overrides) -> built, code
 
 
-def for_candidate(candidate, plant: PlantParams, law) -> tuple[Nmpc, GeneratedLibrary]:
-    """The study candidate's NMPC (:func:`candidate_config` on the nominal ``plant``) and its
-    generated library, built once per process: the evaluation and the emitted artifact
-    run the same bytes."""
+def for_candidate(
+    candidate, plant: PlantParams, law, **overrides: Any
+) -> tuple[Nmpc, GeneratedLibrary]:
+    """The candidate's NMPC (:func:`candidate_config` on the nominal ``plant``, with
+    ``overrides`` of scalar fields such as ``horizon``) and its generated library, built
+    once per process: the evaluation and the emitted artifact run the same bytes."""
     import dataclasses
 
-    key = (dataclasses.replace(candidate, name="", group=""), plant.digest())
+    key = (
+        dataclasses.replace(candidate, name="", group=""),
+        plant.digest(),
+        tuple(sorted(overrides.items())),
+    )
     if key not in _BUILT:
-        nmpc = build(plant, candidate_config(plant, law, candidate))
+        nmpc = build(plant, candidate_config(plant, law, candidate, **overrides))
         _BUILT[key] = (nmpc, generate(nmpc))
     return _BUILT[key]
 

@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from runtime import artifact
+from runtime.cli import main as deploy_main
 from runtime.control.mpc import DaqpMpc, DaqpSettings
 from runtime.control.nmpc import NmpcSolver, cold_plan, nmpc_step
 from runtime.errors import ArtifactError, ConfigError
@@ -44,8 +46,9 @@ UNTIMED = 10.0  # s: the time limit lifted where a test asks for answers, not ti
 
 @pytest.fixture(scope="module")
 def built():
-    nmpc = N.build(PLANT, N.candidate_config(PLANT, LAW, horizon=HORIZON))
-    return nmpc, N.generate(nmpc)
+    """The NMPC and its library, as the design and bench commands build them (one build
+    per process: synthesis.nmpc.for_candidate)."""
+    return N.for_candidate(Candidate(name="nmpc", design="nmpc"), PLANT, LAW, horizon=HORIZON)
 
 
 def _converged(nmpc, x0, u_prev=0.0, iterations=30):
@@ -181,6 +184,16 @@ def test_study_nmpc_candidate_balances_20s_and_is_emitted(studied):
     assert summary["replay_max_abs_dbeta_rad"] <= EQUIVALENCE_TOL
 
 
+@pytest.mark.slow
+def test_deploy_lockstep_runs_the_emitted_nmpc(studied, capsys):
+    """``deploy ARTIFACT --lockstep`` on the study's NMPC artifact (the reference plant,
+    2 s from 5 deg): every NMPC tick solved, none fell back to the LQG, no trip."""
+    assert deploy_main([str(studied[1]), "--lockstep", "--duration", "2", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["completed"] and s["balanced"] and s["trip"] is None
+    assert s["mpc_solves"] == 100 and s["mpc_fallbacks"] == 0
+
+
 def _copy(studied, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(studied[1], out)
@@ -243,15 +256,18 @@ def test_bad_config_is_refused_naming_the_field(override, key):
     assert info.value.key == key
 
 
-def test_design_cli_prints_the_nmpc_and_its_tick_times(capsys):
+def test_design_cli_prints_the_nmpc_and_its_tick_times(built, capsys):
     """``synthesize design --controller nmpc --json``: the design (its terminal LQR is the
     DARE gain of the model's linearisation, recomputed here) and the solve-time figures
     of both faces, the generated C agreeing with casadi in Python within 1e-8 of u_max."""
-    assert main(["design", "--controller", "nmpc", "--horizon", "5", "--json"]) == 0
+    assert main(["design", "--controller", "nmpc", "--horizon", str(HORIZON), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["horizon"] == 5 and s["library_sha256"] and s["c_source_chars"] > 0
-    nmpc = N.build(PLANT, N.candidate_config(PLANT, LAW, horizon=5))
-    np.testing.assert_allclose(s["K_terminal_lqr"], nmpc.K, rtol=1e-12)
+    assert s["horizon"] == HORIZON and s["library_sha256"] and s["c_source_chars"] > 0
+    a, b = N.linearization(PLANT, built[0].config)  # the DARE gain, recomputed
+    c = built[0].config
+    p = scipy.linalg.solve_discrete_are(a, b, c.Q, c.R)
+    k = np.linalg.solve(c.R + b.T @ p @ b, b.T @ p @ a)
+    np.testing.assert_allclose(s["K_terminal_lqr"], k, rtol=1e-10)
     t = s["timing"]
     assert t["nmpc_c_failures"] == 0 and t["compared_ticks"] == t["solves"]
     assert t["max_input_error_rel"] <= 1e-8
@@ -272,10 +288,10 @@ def test_design_cli_refuses_flags_of_the_other_designs(argv, flag, capsys):
     assert flag in capsys.readouterr().err
 
 
-def test_bench_nmpc_reports_the_issues_keys(capsys):
+def test_bench_nmpc_reports_the_issues_keys(built, capsys):
     """``synthesize bench nmpc --json`` (issue 14, item 4): both faces and the linear MPC
     timed on the same ticks, their agreement, the targets and verdicts from the numbers."""
-    assert main(["bench", "nmpc", "--json", "--solves", "40", "--horizon", "5"]) == 0
+    assert main(["bench", "nmpc", "--json", "--solves", "40", "--horizon", str(HORIZON)]) == 0
     s = json.loads(capsys.readouterr().out)
     for key in ("nmpc_python_p50_us", "nmpc_python_p99_us", "nmpc_c_p50_us", "nmpc_c_p99_us",
                 "mpc_daqp_p50_us", "mpc_daqp_p99_us", "max_input_error_rel"):  # fmt: skip

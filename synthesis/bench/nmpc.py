@@ -150,27 +150,25 @@ def time_faces(nmpc, code, daqp_params, *, solves: int, seed: int) -> dict:
 
 
 def build_parts(horizon: int, *, tau_p: float | None = None):
-    """(Nmpc, linear MpcParams) of the default ``nmpc`` candidate on the reference plant
-    (its law: the pressure-aware LQG; ``tau_p`` [s]: the candidate's, default eq. (9)'s)."""
+    """(Nmpc, GeneratedLibrary, linear MpcParams) of the default ``nmpc`` candidate on
+    the reference plant (its law: the pressure-aware LQG; ``tau_p`` [s]: the candidate's,
+    default eq. (9)'s), built once per process (``synthesis.nmpc.for_candidate``)."""
     from synthesis.candidates import mpc_params, outer_design
-    from synthesis.nmpc import build, candidate_config
+    from synthesis.nmpc import for_candidate
     from synthesis.study import Candidate
 
     plant = reference_params()
     extra = {} if tau_p is None else {"tau_p": tau_p}
     candidate = Candidate(name="nmpc", design="nmpc", **extra)
     law = outer_design(candidate).law
-    nmpc = build(plant, candidate_config(plant, law, candidate, horizon=horizon))
+    nmpc, code = for_candidate(candidate, plant, law, horizon=horizon)
     linear = mpc_params(Candidate(name="mpc", design="mpc", **extra), plant, law)
-    return nmpc, linear
+    return nmpc, code, linear
 
 
 def run_benchmark(*, solves: int, horizon: int, seed: int) -> dict:
     """The benchmark summary (module docstring) with its targets and whether each is met."""
-    from synthesis.nmpc import generate
-
-    nmpc, linear = build_parts(horizon)
-    code = generate(nmpc)
+    nmpc, code, linear = build_parts(horizon)
     summary = time_faces(nmpc, code, linear, solves=solves, seed=seed)
     error = summary["max_input_error_rel"]
     summary["targets"] = TARGETS

@@ -13,7 +13,7 @@ from runtime.errors import ConfigError
 TIMING_SOLVES = 300  # closed-loop ticks timed (synthesis.bench.nmpc), each face
 
 
-def summarize(nmpc, code, timing: dict, seconds: dict) -> dict:
+def summarize(nmpc, code, timing: dict, seconds: float) -> dict:
     """The NMPC design as plain data: the problem, the terminal LQR, the code, the timing."""
     c = nmpc.config
     return {
@@ -39,8 +39,7 @@ def summarize(nmpc, code, timing: dict, seconds: dict) -> dict:
         "c_source_chars": len(code.source),
         "library_bytes": len(code.library),
         "library_sha256": code.sha256,
-        "build_s": seconds["build"],
-        "generate_s": seconds["generate"],
+        "build_and_gcc_s": seconds,
         "timing": timing,
     }
 
@@ -56,14 +55,10 @@ def run(args: argparse.Namespace) -> int:
                 "rate of Sec. V-B on the pressure-aware model (give --tau-p, --horizon)",
             )  # fmt: skip
     t0 = time.perf_counter()
-    nmpc, linear = build_parts(args.horizon or 20, tau_p=args.tau_p)
-    t1 = time.perf_counter()
-    from synthesis.nmpc import generate
-
-    code = generate(nmpc)
-    t2 = time.perf_counter()
+    nmpc, code, linear = build_parts(args.horizon or 20, tau_p=args.tau_p)
+    seconds = time.perf_counter() - t0
     timing = time_faces(nmpc, code, linear, solves=TIMING_SOLVES, seed=0)
-    summary = summarize(nmpc, code, timing, {"build": t1 - t0, "generate": t2 - t1})
+    summary = summarize(nmpc, code, timing, seconds)
     if args.json:
         print_json(summary)
     else:
@@ -85,8 +80,8 @@ def format_summary(s: dict) -> str:
             f"terminal cost {s['terminal_weight']:g} x P (DARE), LQR K = "
             f"{np.array2string(np.asarray(s['K_terminal_lqr']), precision=4)}",
             f"generated C: {s['c_source_chars']} chars, library {s['library_bytes']} bytes, "
-            f"sha256 {s['library_sha256'][:16]}... (build {s['build_s']:.2f} s, gcc "
-            f"{s['generate_s']:.2f} s)",
+            f"sha256 {s['library_sha256'][:16]}... (casadi build and gcc "
+            f"{s['build_and_gcc_s']:.2f} s)",
             f"tick time over {t['solves']} closed-loop ticks [us] p50 / p99: C "
             f"{t['nmpc_c_p50_us']:.0f} / {t['nmpc_c_p99_us']:.0f}, casadi Python "
             f"{t['nmpc_python_p50_us']:.0f} / {t['nmpc_python_p99_us']:.0f}, linear MPC DAQP "
