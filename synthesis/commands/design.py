@@ -1,4 +1,5 @@
-"""``synthesize design --controller NAME``: run one LQG design and print gains and poles."""
+"""``synthesize design --controller NAME``: run one LQG design and print gains and poles
+(``nmpc``: build the NMPC, generate its C and time its tick, ``synthesis.commands.design_nmpc``)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,7 @@ def add_parser(sub) -> None:
     parser.add_argument(
         "--tau-p",
         type=number(1e-4, 1.0, "s"),
-        help="inner-loop time constant [s], in [1e-4, 1] (lqg-aware)",
+        help="inner-loop time constant [s], in [1e-4, 1] (lqg-aware, nmpc)",
     )
     parser.add_argument(
         "--rate",
