@@ -389,3 +389,15 @@ def test_a_failed_tick_is_a_fallback_not_an_exception(built, tick, status):
     assert np.isnan(u0) and not ok and got.startswith(status) and not plan.warm
     u0, ok, got, _ = nmpc_step(tick, params, np.full(6, np.nan), 0.0, warm)
     assert np.isnan(u0) and not ok and got == "non-finite state"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("value", [0, 11, "3", 2.5, True])
+def test_bad_startup_iterations_in_the_artifact_is_refused(studied, tmp_path, value):
+    out = _copy(studied, tmp_path)
+    doc = json.loads((out / "controller.json").read_text())
+    doc["nmpc"]["startup_iterations"] = value
+    (out / "controller.json").write_text(json.dumps(doc))
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(out)
+    assert info.value.key == "nmpc.startup_iterations"
