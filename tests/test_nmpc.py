@@ -186,8 +186,9 @@ def test_study_nmpc_candidate_balances_20s_and_is_emitted(studied):
 
 @pytest.mark.slow
 def test_deploy_lockstep_runs_the_emitted_nmpc(studied, capsys):
-    """``deploy ARTIFACT --lockstep`` on the study's NMPC artifact (the reference plant,
-    2 s from 5 deg): every NMPC tick solved, none fell back to the LQG, no trip."""
+    """``deploy ARTIFACT --lockstep`` on the study's NMPC artifact (the plant it records,
+    the calibrated one; 2 s from 5 deg): every NMPC tick solved, none fell back to the
+    LQG, no trip."""
     assert deploy_main([str(studied[1]), "--lockstep", "--duration", "2", "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["completed"] and s["balanced"] and s["trip"] is None
