@@ -1,10 +1,12 @@
 """The nonlinear MPC (issue 14): model against the plant's mechanics, agreement with the
 linear MPC at small states and with IPOPT at a large angle, generated C against casadi,
-the artifact's refusals and a lockstep run of an NMPC artifact.
+the daqp plugin against a tight reference, the cold start, failed ticks, bad configs, the
+commands (design, bench), and (slow) a study with an NMPC candidate: 20 s balanced, the
+artifact it emits, its lockstep replay and its refusals.
 
 One NMPC is built for the module (horizon 10, the linear MPC's data through
 ``synthesis.nmpc.candidate_config``: paper Q, R of Sec. V-B, +-3 bar of eq. (15), the
-valve-capacity slew) and generated once (about 2 s of gcc).
+valve-capacity slew) and generated once (about 2 s of gcc); the study runs once.
 """
 
 from __future__ import annotations
@@ -13,22 +15,24 @@ import hashlib
 import json
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.linalg
 
 from runtime import artifact
+from runtime.cli import main as deploy_main
 from runtime.control.mpc import DaqpMpc, DaqpSettings
-from runtime.control.nmpc import NmpcSolver
+from runtime.control.nmpc import NmpcSolver, cold_plan, nmpc_step
 from runtime.errors import ArtifactError, ConfigError
-from runtime.loop import RunOptions
 from runtime.physics.params import reference_params
-from runtime.physics.plant import StepConfig
 from synthesis import nmpc as N
-from synthesis.candidates import outer_design, pressure_loop
+from synthesis.bench.nmpc import casadi_tick
+from synthesis.candidates import outer_design
 from synthesis.cli import main
-from synthesis.emit import EQUIVALENCE_TOL, emit
+from synthesis.emit import EQUIVALENCE_TOL
 from synthesis.linearize import STATE_SCALE, arm_pendulum_rhs
 from synthesis.mpc import design_mpc
 from synthesis.study import Candidate
@@ -42,8 +46,9 @@ UNTIMED = 10.0  # s: the time limit lifted where a test asks for answers, not ti
 
 @pytest.fixture(scope="module")
 def built():
-    nmpc = N.build(PLANT, N.candidate_config(PLANT, LAW, horizon=HORIZON))
-    return nmpc, N.generate(nmpc)
+    """The NMPC and its library, as the design and bench commands build them (one build
+    per process: synthesis.nmpc.for_candidate)."""
+    return N.for_candidate(Candidate(name="nmpc", design="nmpc"), PLANT, LAW, horizon=HORIZON)
 
 
 def _converged(nmpc, x0, u_prev=0.0, iterations=30):
@@ -102,110 +107,25 @@ def test_large_angle_input_differs_as_the_nonlinearity_demands(built):
 
 
 def test_generated_c_equals_casadi(built, tmp_path):
-    """The library through ctypes returns casadi's u0 to 1e-9 on 200 warm-started ticks."""
+    """The library through ctypes returns casadi's u0 to 1e-10 on 1,000 warm-started
+    ticks (issue 14's test), both through the runtime's per-tick arithmetic (nmpc_step:
+    shift, cold-start iterations, checks)."""
     nmpc, code = built
     path = tmp_path / "lib.so"
     path.write_bytes(code.library)
-    solver = NmpcSolver(path, code.sha256, code.symbol, N.runtime_params(nmpc, time_limit=1.0))
+    params = N.runtime_params(nmpc, time_limit=1.0)
+    solver = NmpcSolver(path, code.sha256, code.symbol, params)
+    tick, plan = casadi_tick(nmpc), cold_plan(params)
     rng = np.random.default_rng(3)
-    xs, us = None, None
     worst = 0.0
     x0 = np.zeros(6)
-    for k in range(200):
+    for _ in range(1000):
         x0 = 0.9 * x0 + rng.standard_normal(6) * np.array([0.01, 0.02, 0.01, 0.02, 0.05, 0.05])
         u_c, ok, _ = solver.solve(x0, 0.0)
-        assert ok
-        if k == 0:
-            xs, us = np.tile(x0, HORIZON + 1), np.zeros(HORIZON)
-        else:  # the runtime's shift
-            xs, us = np.concatenate([xs[6:], xs[-6:]]), np.concatenate([us[1:], us[-1:]])
-        xs, us, _, u_py = nmpc.solve(x0, 0.0, xs, us)
+        u_py, ok_py, _, plan = nmpc_step(tick, params, x0, 0.0, plan)
+        assert ok and ok_py
         worst = max(worst, abs(u_c - u_py))
-    assert worst <= 1e-9
-
-
-@pytest.fixture(scope="module")
-def emitted(built, tmp_path_factory):
-    nmpc, code = built
-    out = tmp_path_factory.mktemp("nmpc") / "controller"
-    controller, replay = emit(
-        out, name="nmpc", law=LAW, pressure=pressure_loop(CAND, PLANT), plant=PLANT,
-        step=StepConfig(substeps=5, history=14), compute_delay_ticks=1, seed=0,
-        options=RunOptions(duration=3.0, beta0=float(np.radians(5.0))), metrics={},
-        nmpc=N.runtime_params(nmpc), nmpc_code=(code.source, code.library),
-    )  # fmt: skip
-    return out, controller, replay
-
-
-def test_lockstep_nmpc_artifact_balances(emitted):
-    """The artifact loads (kind nmpc), the runtime's lockstep run reproduces the jax
-    closed loop (its NMPC through jax.pure_callback) to 1e-6 rad, and it balances from
-    beta0 = 5 deg on the reference plant: no fallback, no trip, |beta| inside the
-    supervisor's beta_max
-    throughout (the uncalibrated dead band and friction keep a limit cycle: measured
-    second-half max |beta| 14 deg, the linear DAQP MPC 10 deg on the same run)."""
-    _, controller, replay = emitted
-    assert controller.kind == "nmpc" and controller.nmpc is not None
-    assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # the jax face runs the same library
-    assert replay.summary["balanced"] and replay.summary["completed"]
-    assert replay.summary["trip"] is None
-    assert replay.summary["mpc_fallbacks"] == 0
-    assert np.max(np.abs(replay.beta_numpy)) < controller.limits["beta_max"]
-
-
-def _copy(emitted, tmp_path):
-    out = tmp_path / "copy"
-    shutil.copytree(emitted[0], out)
-    return out
-
-
-def test_tampered_library_is_refused(emitted, tmp_path):
-    out = _copy(emitted, tmp_path)
-    data = bytearray((out / artifact.NMPC_LIBRARY).read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    (out / artifact.NMPC_LIBRARY).write_bytes(bytes(data))
-    with pytest.raises(ArtifactError) as info:
-        artifact.load(out)
-    assert info.value.key == "nmpc.sha256"
-
-
-def test_missing_library_is_refused(emitted, tmp_path):
-    out = _copy(emitted, tmp_path)
-    (out / artifact.NMPC_LIBRARY).unlink()
-    with pytest.raises(ArtifactError) as info:
-        artifact.load(out)
-    assert info.value.key == "nmpc.library"
-
-
-def test_wrong_symbol_is_refused(emitted, tmp_path):
-    """A library with a matching recorded hash but no nmpc_tick is refused, never armed."""
-    out = _copy(emitted, tmp_path)
-    src = tmp_path / "other.c"
-    src.write_text("int other_tick(void) { return 0; }\n")
-    lib = out / artifact.NMPC_LIBRARY
-    subprocess.run(["gcc", "-shared", "-fPIC", str(src), "-o", str(lib)], check=True)
-    doc = json.loads((out / "controller.json").read_text())
-    doc["nmpc"]["sha256"] = hashlib.sha256(lib.read_bytes()).hexdigest()
-    (out / "controller.json").write_text(json.dumps(doc))
-    with pytest.raises(ArtifactError) as info:
-        artifact.load(out)
-    assert info.value.key == "nmpc.symbol"
-
-
-@pytest.mark.parametrize(
-    ("override", "key"),
-    [
-        ({"horizon": 0}, "nmpc.horizon"),
-        ({"Q": -np.eye(6)}, "nmpc.Q"),
-        ({"dt": 0.0225}, "nmpc.dt"),
-        ({"u_min": 1.0, "u_max": 0.5}, "nmpc.u_min"),
-        ({"du_max": 0.0}, "nmpc.du_max"),
-    ],
-)
-def test_bad_config_is_refused_naming_the_field(override, key):
-    with pytest.raises(ConfigError) as info:
-        N.candidate_config(PLANT, LAW, **override)
-    assert info.value.key == key
+    assert worst <= 1e-10
 
 
 NMPC_STUDY = """
@@ -233,38 +153,122 @@ baseline = "nmpc-aware"
 """
 
 
+@pytest.fixture(scope="module")
+def studied(tmp_path_factory):
+    """``synthesize run --quick`` on a one-candidate study (an ``nmpc`` design, 20 s from
+    beta0 = 5 deg, 2 held-out runs on the calibrated plant): (summary, artifact dir)."""
+    root = tmp_path_factory.mktemp("nmpc-study")
+    shutil.copy(Path(__file__).resolve().parents[1] / "studies" / "calibrated_plant.toml", root)
+    (root / "study.toml").write_text(NMPC_STUDY)
+    out = root / "out"
+    assert main(["run", str(root / "study.toml"), "--out", str(out), "--quick"]) == 0
+    return json.loads((out / "summary.json").read_text()), out / "controller"
+
+
 @pytest.mark.slow
-def test_study_nmpc_candidate_balances_20s_and_is_emitted(tmp_path, capsys):
+def test_study_nmpc_candidate_balances_20s_and_is_emitted(studied):
     """Issue 14, item 2 and its test list: a study candidate ``design = "nmpc"`` runs in
     the jax closed loop (vmapped over the held-out runs, the generated C through
     jax.pure_callback), balances the nonlinear plant from beta0 = 5 deg for 20 s in every
-    held-out run, and, ranked first, is what the study emits: an NMPC artifact whose
-    lockstep replay matches the jax trace within 1e-6 rad."""
-    studies = Path(__file__).resolve().parents[1] / "studies"
-    shutil.copy(studies / "calibrated_plant.toml", tmp_path)
-    (tmp_path / "study.toml").write_text(NMPC_STUDY)
-    out = tmp_path / "out"
-    assert main(["run", str(tmp_path / "study.toml"), "--out", str(out), "--quick", "--json"]) == 0
-    summary = json.loads(capsys.readouterr().out)
+    held-out run, and, ranked first, is what the study emits: an NMPC artifact (kind
+    nmpc) whose lockstep replay in the runtime loop (``deploy --lockstep``'s loop,
+    ``synthesis.emit.replay``) matches the jax trace within 1e-6 rad."""
+    summary, controller_dir = studied
     (first,) = summary["candidates"]
     assert first["qualified"] and first["balanced_runs"] == first["held_out_runs"] == 2
     assert first["metrics"]["fell_time_s"] >= 20.0 - 1 / 200  # the last tick: never fell
-    print(summary["timings"])
     assert summary["chosen"] == "nmpc-aware"
-    controller = artifact.load(out / "controller")
+    controller = artifact.load(controller_dir)
     assert (controller.name, controller.kind) == ("nmpc-aware", "nmpc")
+    assert controller.nmpc.params.startup_iterations == 3
     assert summary["replay_max_abs_dbeta_rad"] <= EQUIVALENCE_TOL
 
 
-def test_design_cli_prints_the_nmpc_and_its_tick_times(capsys):
+@pytest.mark.slow
+def test_deploy_lockstep_runs_the_emitted_nmpc(studied, capsys):
+    """``deploy ARTIFACT --lockstep`` on the study's NMPC artifact (the plant it records,
+    the calibrated one; 2 s from 5 deg): every NMPC tick solved, none fell back to the
+    LQG, no trip."""
+    assert deploy_main([str(studied[1]), "--lockstep", "--duration", "2", "--json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["completed"] and s["balanced"] and s["trip"] is None
+    assert s["mpc_solves"] == 100 and s["mpc_fallbacks"] == 0
+
+
+def _copy(studied, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(studied[1], out)
+    return out
+
+
+@pytest.mark.slow
+def test_tampered_library_is_refused(studied, tmp_path):
+    out = _copy(studied, tmp_path)
+    data = bytearray((out / artifact.NMPC_LIBRARY).read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (out / artifact.NMPC_LIBRARY).write_bytes(bytes(data))
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(out)
+    assert info.value.key == "nmpc.sha256"
+
+
+@pytest.mark.slow
+def test_missing_library_is_refused(studied, tmp_path):
+    out = _copy(studied, tmp_path)
+    (out / artifact.NMPC_LIBRARY).unlink()
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(out)
+    assert info.value.key == "nmpc.library"
+
+
+@pytest.mark.slow
+def test_wrong_symbol_is_refused(studied, tmp_path):
+    """A library with a matching recorded hash but no nmpc_tick is refused, never armed."""
+    out = _copy(studied, tmp_path)
+    src = tmp_path / "other.c"
+    src.write_text("int other_tick(void) { return 0; }\n")
+    lib = out / artifact.NMPC_LIBRARY
+    subprocess.run(["gcc", "-shared", "-fPIC", str(src), "-o", str(lib)], check=True)
+    doc = json.loads((out / "controller.json").read_text())
+    doc["nmpc"]["sha256"] = hashlib.sha256(lib.read_bytes()).hexdigest()
+    (out / "controller.json").write_text(json.dumps(doc))
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(out)
+    assert info.value.key == "nmpc.symbol"
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ({"horizon": 0}, "nmpc.horizon"),
+        ({"Q": -np.eye(6)}, "nmpc.Q"),
+        ({"dt": 0.0225}, "nmpc.dt"),
+        ({"u_min": 1.0, "u_max": 0.5}, "nmpc.u_min"),
+        ({"du_max": 0.0}, "nmpc.du_max"),
+        ({"u_min": 0.5}, "nmpc.u_min"),  # no feasible trim: the range excludes u = 0
+        ({"R": np.zeros((1, 1))}, "nmpc.R"),
+        ({"alpha_max": 0.0}, "nmpc.alpha_max"),
+        ({"startup_iterations": 0}, "nmpc.startup_iterations"),
+    ],
+)
+def test_bad_config_is_refused_naming_the_field(override, key):
+    with pytest.raises(ConfigError) as info:
+        N.candidate_config(PLANT, LAW, **override)
+    assert info.value.key == key
+
+
+def test_design_cli_prints_the_nmpc_and_its_tick_times(built, capsys):
     """``synthesize design --controller nmpc --json``: the design (its terminal LQR is the
     DARE gain of the model's linearisation, recomputed here) and the solve-time figures
     of both faces, the generated C agreeing with casadi in Python within 1e-8 of u_max."""
-    assert main(["design", "--controller", "nmpc", "--horizon", "5", "--json"]) == 0
+    assert main(["design", "--controller", "nmpc", "--horizon", str(HORIZON), "--json"]) == 0
     s = json.loads(capsys.readouterr().out)
-    assert s["horizon"] == 5 and s["library_sha256"] and s["c_source_chars"] > 0
-    nmpc = N.build(PLANT, N.candidate_config(PLANT, LAW, horizon=5))
-    np.testing.assert_allclose(s["K_terminal_lqr"], nmpc.K, rtol=1e-12)
+    assert s["horizon"] == HORIZON and s["library_sha256"] and s["c_source_chars"] > 0
+    a, b = N.linearization(PLANT, built[0].config)  # the DARE gain, recomputed
+    c = built[0].config
+    p = scipy.linalg.solve_discrete_are(a, b, c.Q, c.R)
+    k = np.linalg.solve(c.R + b.T @ p @ b, b.T @ p @ a)
+    np.testing.assert_allclose(s["K_terminal_lqr"], k, rtol=1e-10)
     t = s["timing"]
     assert t["nmpc_c_failures"] == 0 and t["compared_ticks"] == t["solves"]
     assert t["max_input_error_rel"] <= 1e-8
@@ -285,13 +289,116 @@ def test_design_cli_refuses_flags_of_the_other_designs(argv, flag, capsys):
     assert flag in capsys.readouterr().err
 
 
-def test_bench_nmpc_reports_the_issues_keys(capsys):
+def test_bench_nmpc_reports_the_issues_keys(built, capsys):
     """``synthesize bench nmpc --json`` (issue 14, item 4): both faces and the linear MPC
     timed on the same ticks, their agreement, the targets and verdicts from the numbers."""
-    assert main(["bench", "nmpc", "--json", "--solves", "40", "--horizon", "5"]) == 0
+    assert main(["bench", "nmpc", "--json", "--solves", "40", "--horizon", str(HORIZON)]) == 0
     s = json.loads(capsys.readouterr().out)
     for key in ("nmpc_python_p50_us", "nmpc_python_p99_us", "nmpc_c_p50_us", "nmpc_c_p99_us",
                 "mpc_daqp_p50_us", "mpc_daqp_p99_us", "max_input_error_rel"):  # fmt: skip
         assert isinstance(s[key], float), key
     assert s["targets_met"]["max_input_error_rel"] == (s["max_input_error_rel"] <= 1e-8)
     assert s["targets_met"]["nmpc_c_p99_us"] == (s["nmpc_c_p99_us"] <= 2000.0)
+
+
+def _tight_reference(h, g, a, lba, uba, lbx, ubx):
+    """The QP min 1/2 z'Hz + g'z, lba <= Az <= uba, lbx <= z <= ubx (infinite bounds
+    dropped) by CLARABEL at 1e-12. Returns (z, number of constraints active at z)."""
+    import cvxpy as cp
+
+    z = cp.Variable(g.size)
+    rows = np.vstack([a, np.eye(g.size)])
+    lo, hi = np.concatenate([lba, lbx]), np.concatenate([uba, ubx])
+    fin_lo, fin_hi = np.isfinite(lo), np.isfinite(hi)
+    problem = cp.Problem(
+        cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(0.5 * (h + h.T))) + g @ z),
+        [rows[fin_lo] @ z >= lo[fin_lo], rows[fin_hi] @ z <= hi[fin_hi]],
+    )
+    problem.solve(solver="CLARABEL", tol_gap_abs=1e-12, tol_gap_rel=1e-12, tol_feas=1e-12)
+    assert problem.status == "optimal"
+    value = rows @ z.value
+    active = np.sum(np.abs(value - lo) < 1e-7) + np.sum(np.abs(value - hi) < 1e-7)
+    return z.value, int(active)
+
+
+def test_daqp_plugin_matches_a_tight_reference(built):
+    """Issue 14: every QP plugin checked against a tight reference before it is trusted.
+    The tick's condensed QP (synthesis.nmpc.qp_data) at 60 random states, previous inputs
+    and perturbed guesses, every one with constraints active, solved by casadi's daqp
+    plugin and by CLARABEL at 1e-12 (infinite bounds dropped): DAQP's point is feasible
+    to 1e-9 and its objective within 1e-9 (relative) of the reference's, lower on most
+    states; the inputs agree within 1e-7 of u_max (measured 6e-8 where DAQP's objective
+    is the lower: the reference's own inexactness)."""
+    nmpc, _ = built
+    data, daqp = N.qp_data(nmpc), N.qp_solver(nmpc.config)
+    names = ["h", "g", "a", "lba", "uba", "lbx", "ubx"]
+    rng = np.random.default_rng(5)
+    spread = np.array([0.1, 0.1, 0.08, 0.1, 1.0, 1.0])
+    worst, active = 0.0, []
+    for _ in range(60):
+        x0, u_prev = spread * rng.standard_normal(6), rng.uniform(-3.0, 3.0)
+        xs = np.tile(x0, HORIZON + 1) + 0.01 * rng.standard_normal(6 * (HORIZON + 1))
+        us = rng.uniform(-3.0, 3.0, HORIZON)
+        h, g, a, lba, uba, lbx, ubx = (np.asarray(v) for v in data(x0, u_prev, xs, us))
+        g, lba, uba, lbx, ubx = (v.ravel() for v in (g, lba, uba, lbx, ubx))
+        qp = (h, g, a, lba, uba, lbx, ubx)
+        z = np.asarray(daqp(**dict(zip(names, qp, strict=True)))["x"]).ravel()
+        assert daqp.stats()["success"]
+        ref, n_active = _tight_reference(*qp)
+        violation = np.concatenate([lba - a @ z, a @ z - uba, lbx - z, z - ubx])
+        assert np.max(violation) <= 1e-9  # measured 6e-12
+        f_daqp, f_ref = 0.5 * z @ h @ z + g @ z, 0.5 * ref @ h @ ref + g @ ref
+        assert f_daqp <= f_ref + 1e-9 * (1.0 + abs(f_ref))  # measured 6e-11 relative
+        worst = max(worst, float(np.max(np.abs(z[:HORIZON] - ref[:HORIZON]))) / 3.0)
+        active.append(n_active)
+    assert min(active) > 0
+    assert worst <= 1e-7, worst
+
+
+def test_cold_start_iterations_approach_the_converged_input(built):
+    """The start-up globalisation: on a cold start (first tick, after a failure) the
+    default 3 SQP steps bring u0 within a fifth of the single RTI step's distance to the
+    converged plan's u0 at beta = 10 and 18 deg (measured 0.12 and 0.09 of it)."""
+    nmpc, _ = built
+    tick = casadi_tick(nmpc)
+    for beta in (10.0, 18.0):
+        x0 = np.array([0.0, 0.0, np.radians(beta) / np.pi, 0.0, 0.0, 0.0])
+        converged = _converged(nmpc, x0, iterations=40)
+        params = N.runtime_params(nmpc)
+        assert params.startup_iterations == 3
+        rti = replace(params, startup_iterations=1)
+        u_rti = nmpc_step(tick, rti, x0, 0.0, cold_plan(rti))[0]
+        u_start = nmpc_step(tick, params, x0, 0.0, cold_plan(params))[0]
+        assert abs(u_start - converged) <= 0.2 * abs(u_rti - converged)
+
+
+@pytest.mark.parametrize(
+    ("tick", "status"),
+    [
+        (lambda x0, u, xs, us: (1, xs, us, 0.0), "return code 1"),
+        (lambda x0, u, xs, us: (0, xs, us + np.nan, np.nan), "infeasible plan"),
+        (lambda x0, u, xs, us: (0, xs, us + 5.0, 5.0), "infeasible plan"),
+    ],
+)
+def test_a_failed_tick_is_a_fallback_not_an_exception(built, tick, status):
+    """A solver failure (nonzero return code), a NaN plan or one outside the bounds is a
+    failed tick (u0 NaN, ok False: mpc_law applies the LQG's input and the loop counts
+    it) and resets the warm start; so is a non-finite state."""
+    params = N.runtime_params(built[0])
+    warm = cold_plan(params)._replace(warm=True)
+    u0, ok, got, plan = nmpc_step(tick, params, np.zeros(6), 0.0, warm)
+    assert np.isnan(u0) and not ok and got.startswith(status) and not plan.warm
+    u0, ok, got, _ = nmpc_step(tick, params, np.full(6, np.nan), 0.0, warm)
+    assert np.isnan(u0) and not ok and got == "non-finite state"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("value", [0, 11, "3", 2.5, True])
+def test_bad_startup_iterations_in_the_artifact_is_refused(studied, tmp_path, value):
+    out = _copy(studied, tmp_path)
+    doc = json.loads((out / "controller.json").read_text())
+    doc["nmpc"]["startup_iterations"] = value
+    (out / "controller.json").write_text(json.dumps(doc))
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(out)
+    assert info.value.key == "nmpc.startup_iterations"
