@@ -34,7 +34,7 @@ from runtime.physics.plant import (
     restriction_flows,
     stored_air_mass,
 )
-from runtime.physics.valve import averaged_open_fraction
+from runtime.physics.valve import averaged_open_fraction, iso6358_flow
 from synthesis.simulate import STATUS_NONFINITE, STATUS_OK, initial_state_jax, rollout
 
 P = reference_params()
@@ -343,34 +343,53 @@ def test_bladder_volume_slopes_are_the_derivatives_of_the_volumes():
         assert np.all(np.abs(fd - slope)[smooth] <= 1e-6 * np.abs(bladder.V1))
 
 
-def test_initial_state_sensors_and_tick_end_are_what_they_say():
-    """The plant's bookkeeping, each against its definition: the rest state holds the given
-    angles and pressures with every rate, bristle and mass counter at zero and the Delta-p
-    history filled with the initial difference; the sensors are truth plus sigma times the
-    given standard-normal noise (motion capture: alpha, beta; pressures: p_src, p_A, p_B);
-    closing a period makes its duties the previous ones."""
+@pytest.mark.parametrize("batch", [(), (3,), (2, 3)])
+def test_initial_state_sensors_and_tick_end_are_what_they_say(batch):
+    """The plant's bookkeeping, each against its definition, for any batch shape: the rest
+    state holds the given angles and pressures with every rate, bristle and mass counter at
+    zero and the Delta-p history filled with the initial difference; the sensors are truth
+    plus sigma times the given standard-normal noise (motion capture: alpha, beta;
+    pressures: p_src, p_A, p_B); closing a period makes its duties the previous ones."""
     config = StepConfig(substeps=4, history=9)
-    state = initial_state(P, config, xp=np, alpha=0.1, beta=-0.2, p_a=3.0e5, p_b=2.2e5, batch=(3,))
+    state = initial_state(P, config, xp=np, alpha=0.1, beta=-0.2, p_a=3.0e5, p_b=2.2e5, batch=batch)
     expect = np.zeros(NX)
     expect[[P_A, P_B, ALPHA, BETA]] = 3.0e5, 2.2e5, 0.1, -0.2
-    assert state.x.shape == (3, NX) and np.array_equal(state.x, np.tile(expect, (3, 1)))
-    assert state.dp_history.shape == (3, config.history) and np.all(state.dp_history == 0.8e5)
-    assert np.array_equal(state.duty_prev, np.zeros((3, 4)))
+    assert np.array_equal(state.x, np.broadcast_to(expect, batch + (NX,)))
+    assert np.array_equal(state.dp_history, np.full(batch + (config.history,), 0.8e5))
+    assert np.array_equal(state.duty_prev, np.zeros(batch + (4,)))
     ambient = initial_state(P, config, xp=np)
     assert ambient.x[P_A] == ambient.x[P_B] == P.gas.p0
 
     rng = np.random.default_rng(3)
-    noise2, noise3 = rng.standard_normal((3, 2)), rng.standard_normal((3, 3))
+    noise2, noise3 = rng.standard_normal(batch + (2,)), rng.standard_normal(batch + (3,))
     mocap = mocap_measurement(P, state.x, noise2, xp=np)
-    assert np.array_equal(mocap, [0.1, -0.2] + P.sensors.mocap_sigma * noise2)
+    assert np.array_equal(mocap, np.array([0.1, -0.2]) + P.sensors.mocap_sigma * noise2)
     pressures = pressure_measurement(P, state.x, noise3, xp=np)
     truth = np.array([P.supply.p_src, 3.0e5, 2.2e5])
+    assert pressures.shape == batch + (3,)
     assert np.allclose(pressures, truth + P.sensors.pressure_sigma * noise3, rtol=1e-15, atol=0)
 
     duty = np.array([0.3, 0.0, 0.7, 0.1])
-    closed = end_tick(state._replace(duty_prev=np.full((3, 4), 0.9)), duty)
-    assert np.array_equal(closed.duty_prev, np.tile(duty, (3, 1)))
+    closed = end_tick(state._replace(duty_prev=np.full(batch + (4,), 0.9)), duty)
+    assert np.array_equal(closed.duty_prev, np.broadcast_to(duty, batch + (4,)))
     assert closed.x is state.x and closed.dp_history is state.dp_history
+
+
+@pytest.mark.parametrize("bypass", [0.0, 1.0])
+def test_each_restriction_is_iso6358_between_its_own_two_pressures(bypass):
+    """Valves 1-4 connect source->A, A->ambient, source->B, B->ambient with the valve's C
+    and b; the bypass throttles A->ambient and B->ambient with their own (Fig. 2), zero when
+    the bypass is disabled. Each column against iso6358_flow between its two pressures."""
+    params = dataclasses.replace(P, bypass=dataclasses.replace(P.bypass, enabled=bypass))
+    v, bp, gas, src, amb = params.valve, params.bypass, params.gas, params.supply.p_src, P.gas.p0
+    for p_a, p_b in ((3.0e5, 1.6e5), (1.2e5, 4.5e5), (amb, amb)):
+        flows = restriction_flows(params, np.array(p_a), np.array(p_b), xp=np)
+        valve = [(src, p_a), (p_a, amb), (src, p_b), (p_b, amb)]
+        expect = [iso6358_flow(u, d, v.C, v.b, v.r_lam, gas, xp=np) for u, d in valve]
+        expect += [
+            bypass * iso6358_flow(p, amb, bp.C, bp.b, v.r_lam, gas, xp=np) for p in (p_a, p_b)
+        ]
+        assert np.allclose(flows, expect, rtol=1e-14, atol=0), (p_a, p_b)
 
 
 @pytest.mark.parametrize("substeps", [1, 2, 20])
