@@ -462,8 +462,14 @@ def cmd_run(args) -> int:
     _prepare_out(out)
     results = _results_path(out, module)
     current = _current_results(results, source) if results.exists() else {}
-    if args.survivors:  # after a new test: run again what survived, nothing else
-        todo = [m for m in todo if current.get(m["id"], {}).get("verdict") == "survived"]
+    if args.survivors:  # after a new test: run again what survived and is not argued equivalent
+        argued = equivalent(module)
+        todo = [
+            m
+            for m in todo
+            if current.get(m["id"], {}).get("verdict") == "survived"
+            and (m["func"], m["before"], m["after"]) not in argued
+        ]
         current = {}
     tree = _copy_tree(out, module)
     _preimport(tree)
