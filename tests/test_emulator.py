@@ -398,9 +398,17 @@ def _vented(summary, name):
 
 
 def _latency_ms(event):
-    """From the host's send time of the last command the device accepted to the device tick
-    that acted (both CLOCK_MONOTONIC on this machine)."""
-    return (event["device_ns"] - event["last_command_host_ns"]) / 1e6
+    """From the arrival of the last command the device acted on to the device tick that
+    acted: what the watchdog is timed from (docs/protocol.md, *Watchdog*). The frame's own
+    delivery (host send to arrival, :func:`_transit_ms`) is the network's, not the device's:
+    on a loaded machine loopback delivery alone took over 1 ms."""
+    return event["age_ms"]
+
+
+def _transit_ms(event):
+    """Host send time of the last command acted on to its arrival (both CLOCK_MONOTONIC)."""
+    arrival_ns = event["device_ns"] - event["age_ms"] * 1e6
+    return (arrival_ns - event["last_command_host_ns"]) / 1e6
 
 
 def _run_with_host(tmp_path, duration, faults, config=TEST_CONFIG, emulator_s=None):
@@ -441,7 +449,8 @@ def test_lost_commands_vent_within_100_ms(tmp_path):
     latency_in, latency_vent = _latency_ms(inlets[0]), _latency_ms(vent[0])
     print(
         f"blackout: inlets closed {latency_in:.1f} ms, vent {latency_vent:.1f} ms after the "
-        f"last command; short blackout: {[e['event'] for e in short]}; emulator tick cost "
+        f"last command arrived ({_transit_ms(vent[0]):.2f} ms after it was sent); short "
+        f"blackout: {[e['event'] for e in short]}; emulator tick cost "
         f"{summary['tick_cost_ms']}, lateness {summary['lateness_ms']}"
     )
     assert latency_in <= 40.0 and latency_vent <= 100.0
@@ -504,7 +513,10 @@ def test_host_killed_with_sigkill_device_vents_within_100_ms(tmp_path):
     vent = [e for e in _events(summary, "watchdog_vent") if e["device_ns"] > killed_ns - 200 * MS]
     assert vent, summary["watchdog"]["events"]
     latency = _latency_ms(vent[0])
-    print(f"host SIGKILL: device vent {latency:.1f} ms after the last command it received")
+    print(
+        f"host SIGKILL: device vent {latency:.1f} ms after the last command it received "
+        f"({_transit_ms(vent[0]):.2f} ms after it was sent)"
+    )
     assert latency <= 100.0
     assert summary["peak_pa"]["p_a"] > 1.4e5  # the host had pressurised the bladders
     assert [e for e in _events(summary, "vent_complete") if e["device_ns"] > vent[0]["device_ns"]]

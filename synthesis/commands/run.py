@@ -117,8 +117,8 @@ def _run_comparison(args, data: dict) -> int:
     if args.params is not None:  # as [study] params, but relative to the working directory
         given = str(args.params)
         ref = given if given == "reference" else str(args.params.resolve())
-        table = data.get("study", {})
-        data = {**data, "study": {**(table if isinstance(table, dict) else {}), "params": ref}}
+        section = data.get("study", {})
+        data = {**data, "study": {**(section if isinstance(section, dict) else {}), "params": ref}}
     study = study_from_mapping(data, base_dir=args.study.parent, quick=args.quick)
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
