@@ -410,3 +410,17 @@ def test_step_config_covers_the_delay_it_is_built_for(substeps, delay):
 def test_step_config_refuses_what_it_cannot_integrate(fields):
     with pytest.raises(ValueError, match="pwm|substeps"):
         StepConfig(**fields)
+
+
+def test_delayed_dp_interpolates_the_history_and_clamps_at_its_ends():
+    """The transport delay reads the Delta-p history (newest first) linearly interpolated at
+    a fractional number of sub-steps back, clamped to the buffer: a delay longer than the
+    buffer reads its oldest sample (StepConfig.covering sizes the buffer so this never
+    happens in a study), a negative one the newest."""
+    from runtime.physics.plant import _history_value
+
+    history = np.array([10.0, 20.0, 40.0, 80.0, 160.0])
+    for back, expect in ((0.0, 10.0), (2.5, 60.0), (3.25, 100.0), (-1.0, 10.0)):
+        assert _history_value(history, np.array(back), xp=np) == pytest.approx(expect, rel=1e-12)
+    for back in (4.0, 5.0, 9.5):
+        assert _history_value(history, np.array(back), xp=np) == pytest.approx(160.0, rel=1e-8)

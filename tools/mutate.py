@@ -86,6 +86,7 @@ SELECTION = {
     "runtime/physics/plant.py": [
         _PLANT + "initial_state_sensors_and_tick_end_are_what_they_say",
         _PLANT + "each_restriction_is_iso6358_between_its_own_two_pressures",
+        _PLANT + "delayed_dp_interpolates_the_history_and_clamps_at_its_ends",
         _PLANT + "step_config_covers_the_delay_it_is_built_for",
         _PLANT + "step_config_refuses_what_it_cannot_integrate",
         EQ10,
