@@ -375,8 +375,10 @@ def _run_one(tree: Path, module: str, source: str, mutant: dict | None, timeout:
     target.write_text(source, encoding="utf-8")
     if status == 0:
         verdict = "survived"
-    elif status in (1, "timeout"):
+    elif status == 1:
         verdict = "killed"
+    elif status == "timeout":
+        verdict = "killed (timeout)"  # an infinite loop, or a machine too loaded: look again
     else:
         verdict = f"error (exit {status})"  # a crash of the tool itself: not counted as killed
     record = {k: mutant[k] for k in ("id", "line", "func", "kind", "old", "new")} if mutant else {}
@@ -522,7 +524,7 @@ def summarize(out: Path) -> dict:
             if lines[r["id"]] not in argued
         ]
         errors = [r for r in latest.values() if r["verdict"].startswith("error")]
-        killed = sum(r["verdict"] == "killed" for r in latest.values())
+        killed = sum(r["verdict"].startswith("killed") for r in latest.values())
         modules[module] = {
             "generated": generated,
             "run": len(latest),
