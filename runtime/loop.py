@@ -44,6 +44,7 @@ from runtime.paper import INNER_RATE_HZ
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
     ALPHA,
+    ALPHA_RATE,
     BETA,
     BETA_RATE,
     P_A,
@@ -96,15 +97,36 @@ class SimPlant:
     """The numpy plant with the sensor model of ``synthesis.closed_loop``.
 
     Motion capture sees the state through its latency (interpolated between tick states),
-    pressure sensors see the current state; noise row ``k`` serves tick ``k``.
+    pressure sensors see the current state; noise row ``k`` serves tick ``k``. Scenario
+    disturbances as in ``synthesis.closed_loop.simulate_closed_loop``: ``kicks`` and
+    ``pushes`` (n_ticks,) add to the pendulum and arm rates [rad/s] at the start of a
+    tick; ``supply`` (n_ticks,) is the source pressure [Pa absolute] of each tick (None:
+    the plant's own).
     """
 
-    def __init__(self, plant: PlantParams, step: StepConfig, noise, *, beta0: float, kicks=None):
+    def __init__(
+        self,
+        plant: PlantParams,
+        step: StepConfig,
+        noise,
+        *,
+        beta0: float,
+        kicks=None,
+        pushes=None,
+        supply=None,
+    ):
         self.plant, self.step, self.noise = plant, step, noise
         self.kicks = np.zeros(noise.shape[0]) if kicks is None else kicks
+        self.pushes = np.zeros(noise.shape[0]) if pushes is None else pushes
+        self.supply = supply
         self.state = initial_state(plant, step, xp=np, beta=beta0)
         self.x_prev = self.state.x
         self.latency = min(max(plant.sensors.mocap_latency * step.tick_rate, 0.0), 1.0)
+
+    def _plant_at(self, k: int) -> PlantParams:
+        if self.supply is None:
+            return self.plant
+        return self.plant.replace(**{"supply.p_src": float(self.supply[k])})
 
     def prepare(self) -> sv.SensorValues:
         """The first sample, before arming (the plant does not move)."""
@@ -114,7 +136,7 @@ class SimPlant:
         x, nz = self.state.x, self.noise[k]
         seen = x + self.latency * (self.x_prev - x)
         mocap = mocap_measurement(self.plant, seen, nz[0:2], xp=np)
-        p = pressure_measurement(self.plant, x, nz[2:5], xp=np)
+        p = pressure_measurement(self._plant_at(k), x, nz[2:5], xp=np)
         return sv.SensorValues(
             p_src=float(p[0]),
             p_a=float(p[1]),
@@ -127,9 +149,12 @@ class SimPlant:
     def apply(self, k: int, duty, mode: sv.Mode) -> None:
         x = self.state.x.copy()
         x[BETA_RATE] += self.kicks[k]
+        x[ALPHA_RATE] += self.pushes[k]
         self.x_prev = self.state.x
         kicked = PlantState(x, self.state.dp_history, self.state.duty_prev)
-        self.state = advance_tick_unrolled(self.plant, kicked, np.asarray(duty), self.step, xp=np)
+        self.state = advance_tick_unrolled(
+            self._plant_at(k), kicked, np.asarray(duty), self.step, xp=np
+        )
 
     def truth(self) -> dict[str, float]:
         x = self.state.x
@@ -792,12 +817,17 @@ def run_simulated(
     *,
     options: RunOptions,
     kicks: np.ndarray | None = None,
+    pushes: np.ndarray | None = None,
+    supply: np.ndarray | None = None,
     telemetry=None,
     on_tick=None,
 ) -> tuple[dict[str, np.ndarray], dict]:
-    """Run against the in-process numpy plant (see :class:`SimPlant`) for the whole noise
-    sequence: a trip does not end it (synthesis compares every tick with its own engine)."""
-    sim = SimPlant(plant, step, noise, beta0=options.beta0, kicks=kicks)
+    """Run against the in-process numpy plant (see :class:`SimPlant`, also for the
+    scenario's ``kicks``, ``pushes`` and ``supply``) for the whole noise sequence: a trip
+    does not end it (synthesis compares every tick with its own engine)."""
+    sim = SimPlant(
+        plant, step, noise, beta0=options.beta0, kicks=kicks, pushes=pushes, supply=supply
+    )
     return run(
         controller,
         sim,

@@ -79,13 +79,15 @@ def du_max(plant: PlantParams, dt: float) -> float:
 
 def mpc_params(candidate: Candidate, plant: PlantParams, law):
     """The MPC (runtime.control.mpc.MpcParams) on the estimator's model, same weights, so
-    that with no active constraint it is the LQG's state feedback."""
+    that with no active constraint it is the LQG's state feedback; the candidate's horizon
+    and soft alpha bound (defaults: 25 ticks, 50 deg)."""
     from synthesis.mpc import design_mpc
 
     q, r = extended_weights(candidate, law.A_d.shape[0])
     return design_mpc(
         law.A_d, law.B_d, Q=q * law.dt, R=r * law.dt, u_min=-U_MAX, u_max=U_MAX,
-        du_max=du_max(plant, law.dt), alpha_max=np.radians(50.0),
+        du_max=du_max(plant, law.dt), alpha_max=candidate.mpc_alpha_bound,
+        horizon=candidate.mpc_horizon,
     )  # fmt: skip
 
 

@@ -12,6 +12,7 @@ in a ``lax.while_loop``, which only forward mode differentiates).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -23,6 +24,7 @@ from runtime.control.pressure import PressureLoopParams, pressure_init, pressure
 from runtime.control.schedule import inner_tick, lqg_law, mpc_law, outer_tick, schedule_init
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
+    ALPHA_RATE,
     BETA_RATE,
     PlantState,
     StepConfig,
@@ -135,6 +137,9 @@ def simulate_closed_loop(
     noise,
     kicks,
     config: LoopConfig,
+    *,
+    pushes=None,
+    supply=None,
 ) -> Trace:
     """Roll the closed loop out for ``config.n_outer`` outer ticks (wrap in jit/vmap).
 
@@ -142,15 +147,27 @@ def simulate_closed_loop(
         noise: (n_ticks, 5) standard normals (mocap alpha, beta; p_src, p_A, p_B).
         kicks: (n_ticks,) impulsive changes of the pendulum rate [rad/s] applied at the
             start of each tick (manual disturbances, paper Fig. 9).
+        pushes: None or (n_ticks,) impulsive changes of the arm rate [rad/s], likewise.
+        supply: None (the plant's own source) or (n_ticks,) source pressure [Pa absolute]
+            during each tick (a regulator sag); the pressure sensors see it too.
     """
     require_float64()
     tick = make_tick(config.step)
     latency = plant.sensors.mocap_latency * config.step.tick_rate
+    pushes = jnp.zeros(config.n_ticks) if pushes is None else pushes
+    sourced = supply is not None
+    supply = jnp.zeros(config.n_ticks) if supply is None else supply
 
-    def measure(x_now, x_prev, nz):
-        return _measure(plant, x_now, x_prev, nz, latency)
+    def at_source(p_src):
+        """The plant with source pressure ``p_src`` (the plant itself without a schedule)."""
+        if not sourced:
+            return plant
+        return dataclasses.replace(plant, supply=dataclasses.replace(plant.supply, p_src=p_src))
 
-    mocap0, p_meas0 = measure(state0.x, state0.x, noise[0])
+    def measure(x_now, x_prev, nz, p_src):
+        return _measure(at_source(p_src), x_now, x_prev, nz, latency)
+
+    mocap0, p_meas0 = measure(state0.x, state0.x, noise[0], supply[0])
     carry0 = _LoopCarry(
         plant=state0,
         x_prev=state0.x,
@@ -162,28 +179,36 @@ def simulate_closed_loop(
     phases = jnp.arange(config.outer_every)
 
     def one_tick(c: _LoopCarry, inputs):
-        nz, kick, phase = inputs
-        mocap, p_meas = measure(c.plant.x, c.x_prev, nz)
+        nz, kick, push, p_src, phase = inputs
+        mocap, p_meas = measure(c.plant.x, c.x_prev, nz, p_src)
         ctrl, out = inner_tick(
             pressure, c.ctrl, p_meas, mocap[0], phase, config.compute_delay_ticks, xp=jnp
         )
         ps = c.plant
-        kicked = PlantState(ps.x.at[BETA_RATE].add(kick), ps.dp_history, ps.duty_prev)
+        x = ps.x.at[BETA_RATE].add(kick).at[ALPHA_RATE].add(push)
+        kicked = PlantState(x, ps.dp_history, ps.duty_prev)
         duty = jnp.stack(out.duty)
         ps_next, status, failed = _advance_guarded(
-            tick, plant, kicked, duty, c.status, c.failed, c.k
+            tick, at_source(p_src), kicked, duty, c.status, c.failed, c.k
         )
         record = (ps_next.x, duty, jnp.stack(out.p_des), out.u_total)
         return _LoopCarry(ps_next, ps.x, ctrl, status, failed, c.k + 1), record
 
     def one_period(c: _LoopCarry, inputs):
-        nz, kicks_j = inputs
-        mocap, _ = measure(c.plant.x, c.x_prev, nz[0])
+        nz, kicks_j, pushes_j, supply_j = inputs
+        mocap, _ = measure(c.plant.x, c.x_prev, nz[0], supply_j[0])
         ctrl, _ = outer_tick(outer.update, outer.params, c.ctrl, mocap[0], mocap[1], xp=jnp)
-        return jax.lax.scan(one_tick, c._replace(ctrl=ctrl), (nz, kicks_j, phases))
+        return jax.lax.scan(
+            one_tick, c._replace(ctrl=ctrl), (nz, kicks_j, pushes_j, supply_j, phases)
+        )
 
     shape = (config.n_outer, config.outer_every)
-    xs = (noise.reshape(shape + (N_NOISE,)), kicks.reshape(shape))
+    xs = (
+        noise.reshape(shape + (N_NOISE,)),
+        kicks.reshape(shape),
+        pushes.reshape(shape),
+        supply.reshape(shape),
+    )
     carry, records = jax.lax.scan(one_period, carry0, xs)
     flat = [r.reshape((config.n_ticks,) + r.shape[2:]) for r in records]
     return Trace(

@@ -55,9 +55,16 @@ def replay(
     *,
     seed: int,
     options: RunOptions,
+    kicks: np.ndarray | None = None,
+    pushes: np.ndarray | None = None,
+    supply: np.ndarray | None = None,
 ) -> Replay:
     """Run ``controller`` on the jax closed loop and in the runtime's lockstep loop (an
-    NMPC's jax face calls the artifact's own library: ``synthesis.nmpc_loop``)."""
+    NMPC's jax face calls the artifact's own library: ``synthesis.nmpc_loop``).
+
+    Both engines see the same scenario: ``kicks``, ``pushes`` [rad/s] and ``supply`` [Pa
+    absolute], each None or (n_ticks,) (``synthesis.closed_loop.simulate_closed_loop``)."""
+    scenario = {"kicks": kicks, "pushes": pushes, "supply": supply}
     n_outer = int(round(options.duration * controller.outer_hz))
     config = LoopConfig(
         step=step,
@@ -67,12 +74,14 @@ def replay(
     )
     noise = noise_rows(seed, config.n_ticks)
     s0 = initial_state(plant, step, xp=jnp, beta=options.beta0)
-    kicks = jnp.zeros(config.n_ticks)
+    traced = {k: None if v is None else jnp.asarray(v) for k, v in scenario.items()}
+    impulses = jnp.zeros(config.n_ticks) if kicks is None else traced["kicks"]
     sim = jax.jit(
         lambda o: simulate_closed_loop(
-            plant, controller.pressure, o, s0, jnp.asarray(noise), kicks, config
+            plant, controller.pressure, o, s0, jnp.asarray(noise), impulses, config,
+            pushes=traced["pushes"], supply=traced["supply"],
         )
-    )
+    )  # fmt: skip
     if controller.nmpc is not None:
         nmpc = controller.nmpc
         outer = nmpc_outer(controller.law, nmpc.tick(), nmpc.params)
@@ -81,7 +90,7 @@ def replay(
     else:
         outer = mpc_outer(controller.law, jax_qp(controller.mpc))
     beta_jax = np.asarray(sim(outer).x)[:, BETA]
-    cols, summary = run_simulated(controller, plant, step, noise, options=options)
+    cols, summary = run_simulated(controller, plant, step, noise, options=options, **scenario)
     beta_np = cols["beta_true"]
     return Replay(beta_jax, beta_np, float(np.max(np.abs(beta_jax - beta_np))), summary)
 
@@ -102,6 +111,7 @@ def emit(
     solver: str | None = None,
     nmpc=None,
     nmpc_code: tuple[str, bytes] | None = None,
+    scenario: dict | None = None,
 ) -> tuple[artifact.Controller, Replay]:
     """Write ``out`` (artifact directory) and check the two-engine replay; returns both.
 
@@ -116,6 +126,8 @@ def emit(
     With ``nmpc`` (runtime.control.nmpc.NmpcParams) and ``nmpc_code`` (C source, library
     bytes: synthesis.nmpc.generate) the artifact is kind "nmpc": both engines run its
     library (jax through ``jax.pure_callback``), so its replay is gated like an LQG one.
+    ``scenario``: the replay's ``kicks``, ``pushes`` and ``supply`` (:func:`replay`; none
+    by default).
 
     ``out`` is a new directory inside the caller's stage (runtime.outdir.staged_output),
     which discards it if this raises.
@@ -158,7 +170,7 @@ def emit(
         nmpc_code=nmpc_code,
     )
     controller = artifact.load(out)
-    result = replay(controller, plant, step, seed=seed, options=options)
+    result = replay(controller, plant, step, seed=seed, options=options, **(scenario or {}))
     gated = controller.mpc is None or controller.solver == "daqp"
     if gated and not result.max_abs_dbeta <= EQUIVALENCE_TOL:
         fallbacks = result.summary.get("mpc_fallbacks", 0)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -96,16 +97,53 @@ def stack(trees):
 
 
 def kicks_for(study: Study, config: LoopConfig):
+    """(n_ticks,) pendulum-rate kicks [rad/s] of the study's disturbances."""
+    return _impulses(study, config, study.scenarios.kick)
+
+
+def _impulses(study: Study, config: LoopConfig, size: float):
     times = study.scenarios.disturbance_times
     times = [t for t in times if t < config.n_ticks / config.step.tick_rate]
-    return kick_sequence(times, [study.scenarios.kick] * len(times), config)
+    return kick_sequence(times, [size] * len(times), config)
+
+
+class Disturbances(NamedTuple):
+    """A study's scenario as per-tick sequences (n_ticks,) for ``simulate_closed_loop``:
+    pendulum kicks and arm pushes [rad/s]; supply: None (no drop) or the source pressure
+    [Pa absolute] after the drop, NaN before it (:func:`source_pressure`)."""
+
+    kicks: Any
+    pushes: Any
+    supply: Any
+
+
+def disturbances(study: Study, config: LoopConfig) -> Disturbances:
+    """The kicks, arm pushes and supply-pressure drop of ``study.scenarios``."""
+    sc = study.scenarios
+    supply = None
+    if sc.supply_drop is not None:
+        at, p_src = sc.supply_drop
+        t = jnp.arange(config.n_ticks) / config.step.tick_rate
+        supply = jnp.where(t >= at, p_src, jnp.nan)
+    return Disturbances(kicks_for(study, config), _impulses(study, config, sc.push), supply)
+
+
+def source_pressure(supply, plant: PlantParams):
+    """(n_ticks,) source pressure [Pa] of ``plant`` under ``supply`` (:class:`Disturbances`):
+    its own p_src until the drop; None without one."""
+    if supply is None:
+        return None
+    return jnp.where(jnp.isnan(supply), plant.supply.p_src, supply)
 
 
 @partial(jax.jit, static_argnames=("config",))
-def _batch_traces(plants, pressure, outer, s0, keys, kicks, config):
+def _batch_traces(plants, pressure, outer, s0, keys, scenario: Disturbances, config):
     def one(plant, key):
         noise = jax.random.normal(key, (config.n_ticks, 5), dtype=jnp.float64)
-        tr = simulate_closed_loop(plant, pressure, outer, s0, noise, kicks, config)
+        tr = simulate_closed_loop(
+            plant, pressure, outer, s0, noise, scenario.kicks, config,
+            pushes=scenario.pushes, supply=source_pressure(scenario.supply, plant),
+        )  # fmt: skip
         return tr.x, tr.duty, tr.p_des, tr.u, tr.status
 
     return jax.vmap(one)(plants, keys)
@@ -144,7 +182,7 @@ def evaluate_candidate(
     keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
     x, duty, p_des, u, status = _batch_traces(
-        batch, pressure, outer, s0, keys, kicks_for(study, config), config
+        batch, pressure, outer, s0, keys, disturbances(study, config), config
     )
     windows = MetricWindows(
         rate=config.step.tick_rate,

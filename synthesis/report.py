@@ -145,7 +145,8 @@ def plot_bode(plant: control.StateSpace, path: Path) -> None:
     plt.close(fig)
 
 
-def _img(path: Path) -> str:
+def img_tag(path: Path) -> str:
+    """An <img> element with the PNG at ``path`` embedded (base64)."""
     data = base64.b64encode(path.read_bytes()).decode()
     return f'<img alt="{html.escape(path.stem)}" src="data:image/png;base64,{data}"/>'
 
@@ -184,7 +185,8 @@ def write_html(
     head = "".join(f"<th>{html.escape(c)}</th>" for c in columns)
     body = "\n".join(f"<p>{html.escape(line)}</p>" for line in summary_lines)
     figs = "\n".join(
-        f"<figure>{_img(f)}<figcaption>{html.escape(f.stem)}</figcaption></figure>" for f in figures
+        f"<figure>{img_tag(f)}<figcaption>{html.escape(f.stem)}</figcaption></figure>"
+        for f in figures
     )
     path.write_text(
         f"""<!doctype html><html><head><meta charset="utf-8"><title>{html.escape(title)}</title>

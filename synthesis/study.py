@@ -67,7 +67,10 @@ SWEEPABLE = {
     "q_scale": ("q_scale", 1.0, 1e-3, 1e3),
     "r_scale": ("r_scale", 1.0, 1e-3, 1e3),
     "tau_p_ms": ("tau_p", 1e-3, 1e-3, 0.2),
+    "horizon": ("mpc_horizon", 1.0, 1.0, 200.0),  # MPC candidates only
+    "alpha_bound_deg": ("mpc_alpha_bound", math.pi / 180.0, math.radians(1.0), math.radians(55.0)),
 }
+MPC_ONLY = ("mpc_horizon", "mpc_alpha_bound")  # Candidate settings of the MPC design alone
 P_BIAS_MAX = 6e5  # Pa absolute, bias pressure of the co-contraction mapping
 TUNABLE = ("log_q", "log_r", "jitter_amp", "tau_p")
 
@@ -81,7 +84,8 @@ class Candidate:
     inner loop, q_scale / r_scale multiplying the paper's LQR weights; q_log / r_log are
     set by tuning (log-diagonal weights, None for the paper's); design_tau_p, when set, is
     the inner-loop time constant of the pressure-aware design model (tuning changes the
-    loop's tau_p but keeps the model the gains were tuned on).
+    loop's tau_p but keeps the model the gains were tuned on). mpc_horizon [outer ticks]
+    and mpc_alpha_bound [rad] (the soft bound on |alpha|) apply to the ``mpc`` design.
     """
 
     name: str
@@ -98,6 +102,8 @@ class Candidate:
     q_log: tuple[float, ...] | None = None
     r_log: float | None = None
     design_tau_p: float | None = None
+    mpc_horizon: int = 25  # synthesis.mpc.DEFAULT_HORIZON: 0.5 s at 50 Hz
+    mpc_alpha_bound: float = math.radians(50.0)  # inside the +-55 deg end stops
     group: str = "candidate"
 
 
@@ -271,6 +277,8 @@ class Scenarios:
     train_draws: int
     heldout_draws: int
     uncertainty: dict[str, Draw]  # "group.key" -> its uniform draw
+    push: float = 0.0  # rad/s added to the arm rate at each disturbance
+    supply_drop: tuple[float, float] | None = None  # (time [s], source pressure [Pa abs])
 
 
 @dataclass(frozen=True)
@@ -365,6 +373,8 @@ CANDIDATE_KEYS = {
     "tau_p",
     "q_scale",
     "r_scale",
+    "horizon",
+    "alpha_bound",
 }
 
 
@@ -389,6 +399,9 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     if not isinstance(bypass, bool):
         raise ConfigError(f"{key}.bypass", f"{show(bypass)} is not true or false")
     p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=P_BIAS_MAX, default=p0 + BAR)
+    for setting in ("horizon", "alpha_bound"):
+        if setting in entry and design != "mpc":
+            raise ConfigError(f"{key}.{setting}", f"applies to design 'mpc' only, not {design!r}")
     return Candidate(
         name=name,
         design=design,
@@ -401,6 +414,16 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
         tau_p=get_quantity(entry, key, "tau_p", "s", lo=1e-3, hi=0.2, default=paper.TAU_P),
         q_scale=get_number(entry, key, "q_scale", lo=1e-3, hi=1e3, default=1.0),
         r_scale=get_number(entry, key, "r_scale", lo=1e-3, hi=1e3, default=1.0),
+        mpc_horizon=get_integer(entry, key, "horizon", lo=1, hi=200, default=25),
+        mpc_alpha_bound=get_quantity(
+            entry,
+            key,
+            "alpha_bound",
+            "rad",
+            lo=math.radians(1.0),
+            hi=math.radians(55.0),
+            default=math.radians(50.0),
+        ),
     )
 
 
@@ -425,6 +448,13 @@ def _sweep_candidates(
     axes = []
     for axis in (k for k in entry if k in SWEEPABLE):
         attr, factor, lo, hi = SWEEPABLE[axis]
+        if attr in MPC_ONLY and by_name[base].design != "mpc":
+            raise ConfigError(
+                f"{key}.{axis}",
+                f"applies to an 'mpc' base only; {base!r} is {by_name[base].design!r}",
+            )
+        if axis == "horizon" and any(not isinstance(v, int) for v in entry[axis]):
+            raise ConfigError(f"{key}.{axis}", f"{show(entry[axis])}: horizons are integers")
         hi = (P_BIAS_MAX - p0) if hi is None else hi
         values = entry[axis]
         if not isinstance(values, list) or not values:
@@ -447,7 +477,7 @@ def _sweep_candidates(
         changes, label = {}, []
         for (axis, _), v in zip(axes, combo, strict=True):
             attr, factor = SWEEPABLE[axis][:2]
-            changes[attr] = float(v) * factor
+            changes[attr] = int(v) if attr == "mpc_horizon" else float(v) * factor
             label.append(f"{axis}={v:g}")
         if "c_bypass" in changes:
             changes["bypass"] = True
@@ -548,6 +578,27 @@ def _air_budget(table: dict, baseline: str, names: set[str]) -> dict:
     return {}
 
 
+def _supply_drop(sc: dict, plant: PlantParams, duration: float) -> tuple[float, float] | None:
+    """``supply_drop = { at = { value, unit = "s" }, to = { value, unit = "bar_g" } }``: the
+    source pressure steps to ``to`` at ``at`` (a regulator sag), above ambient and below the
+    nominal source; None when absent."""
+    entry = sc.get("supply_drop")
+    if entry is None:
+        return None
+    key = "scenarios.supply_drop"
+    if not isinstance(entry, dict):
+        raise ConfigError(key, f"expected {{ at = {{...}}, to = {{...}} }}, got {show(entry)}")
+    extra = set(entry) - {"at", "to"}
+    if extra or not {"at", "to"} <= set(entry):
+        raise ConfigError(key, f"give exactly 'at' (s) and 'to' (bar_g), got {sorted(entry)}")
+    p0, p_src = plant.gas.p0, plant.supply.p_src
+    at = get_quantity(entry, key, "at", "s", lo=0.0, hi=duration)
+    to = get_quantity(entry, key, "to", "Pa", lo=p0, hi=p_src)
+    if not p0 < to:
+        raise ConfigError(f"{key}.to", "must lie above ambient (0 bar_g): no air would flow in")
+    return at, to
+
+
 def _tuning(data: dict, names: set[str]) -> Tuning:
     table = get_table(
         data,
@@ -613,6 +664,8 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
             "train_draws",
             "heldout_draws",
             "uncertainty",
+            "push",
+            "supply_drop",
         },
     )
     duration = get_quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
@@ -626,6 +679,8 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         ),
         disturbance_times=times,
         kick=get_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
+        push=get_quantity(sc, "scenarios", "push", "rad/s", lo=-10.0, hi=10.0, default=0.0),
+        supply_drop=_supply_drop(sc, plant, duration),
         train_seeds=get_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
         heldout_seeds=get_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
         train_draws=get_integer(sc, "scenarios", "train_draws", lo=0, hi=MAX_DRAWS, default=2),

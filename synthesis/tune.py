@@ -24,7 +24,7 @@ import numpy as np
 from runtime.physics.plant import ALPHA, BETA, M_SRC, initial_state
 from synthesis.candidates import outer_design, plant_for, pressure_loop, weights
 from synthesis.closed_loop import lqg_outer, simulate_closed_loop
-from synthesis.evaluate import RunSet, kicks_for, loop_config, stack
+from synthesis.evaluate import RunSet, disturbances, loop_config, source_pressure, stack
 from synthesis.metrics import MetricWindows
 from synthesis.study import Candidate, Study
 
@@ -99,7 +99,7 @@ def tuning_cost(
     plants = stack([plant_for(base, runs.plants[i]) for _, i in labels])
     keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
-    kicks = kicks_for(study, config)
+    scenario = disturbances(study, config)
     pressure0 = pressure_loop(base, study.plant)
     budget = study.selection.air_budget  # kg/s or None
     kicks_in = [t for t in study.scenarios.disturbance_times if t < tuning.horizon]
@@ -127,7 +127,10 @@ def tuning_cost(
 
         def one(plant, key):
             noise = jax.random.normal(key, (config.n_ticks, 5), dtype=jnp.float64)
-            x = simulate_closed_loop(plant, pressure, lqg_outer(law), s0, noise, kicks, config).x
+            x = simulate_closed_loop(
+                plant, pressure, lqg_outer(law), s0, noise, scenario.kicks, config,
+                pushes=scenario.pushes, supply=source_pressure(scenario.supply, plant),
+            ).x  # fmt: skip
             beta_term = jnp.mean(x[late:, BETA] ** 2) / BETA_REF**2
             alpha_term = jnp.var(x[late:, ALPHA]) / ALPHA_REF**2
             return beta_term + alpha_term + air_term(x[-1, M_SRC])

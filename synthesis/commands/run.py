@@ -26,7 +26,10 @@ def add_parser(sub) -> None:
         "OUT/controller after replaying it through the runtime. Exit 0 done, 2 bad input, "
         "3 no candidate met the study's requirements (the report says why), 5 partial: "
         "some tasks raised (named in OUT/summary.json's failed_tasks, with their inputs; "
-        "their candidates are left out; --resume reruns only them).",
+        "their candidates are left out; --resume reruns only them). An envelope study "
+        '([study] kind = "envelope", synthesis.envelope) sweeps a disturbance instead and '
+        "writes OUT/summary.json, OUT/envelope.png and OUT/report.html (exit 0 also when no "
+        "candidate survives a level: the summary says so).",
     )
     p.add_argument("study", type=Path, help="study TOML (default main job: studies/paper.toml)")
     p.add_argument(
@@ -72,7 +75,10 @@ def run(args) -> int:
     enable_compilation_cache(compilation_cache_dir())
 
     data = read_toml(args.study)
-    if data.get("study", {}).get("kind", "compare") == "figure":
+    kind = data.get("study", {}).get("kind", "compare")
+    if kind == "envelope":
+        return _run_envelope(args, data)
+    if kind == "figure":
         if args.params is not None:
             raise ConfigError("--params", "applies to comparison studies; figures: [figure] params")
         for flag, given in (("--cluster", args.cluster is not None), ("--resume", args.resume)):
@@ -99,6 +105,37 @@ def _run_figure(args, data) -> int:
     return 0
 
 
+def _with_params(args, data: dict) -> dict:
+    """``data`` with ``[study] params`` from ``--params`` (relative to the working directory)."""
+    if args.params is None:
+        return data
+    given = str(args.params)
+    ref = given if given == "reference" else str(args.params.resolve())
+    section = data.get("study", {})
+    return {**data, "study": {**(section if isinstance(section, dict) else {}), "params": ref}}
+
+
+def _run_envelope(args, data: dict) -> int:
+    from synthesis.envelope import load_envelope, run_envelope
+
+    study, spec = load_envelope(
+        _with_params(args, data), base_dir=args.study.parent, quick=args.quick
+    )
+    if args.seed is not None:
+        study = dataclasses.replace(study, seed=args.seed)
+    with output_stage(args) as stage:
+        summary = run_envelope(study, spec, stage)
+    if args.json:
+        print_json({**summary, "out": str(args.out)})
+    else:
+        for r in summary["candidates"]:
+            edge = r["envelope_deg_s"]
+            rates = " ".join(f"{x:4.2f}" for x in r["rates"])
+            print(f"{r['name']:45s} {'-' if edge is None else f'{edge:g}':>6s}  {rates}")
+        print(f"{summary['verdict']} -> {args.out}/report.html")
+    return 0
+
+
 def _run_comparison(args, data: dict) -> int:
     import contextlib
     import math
@@ -114,12 +151,9 @@ def _run_comparison(args, data: dict) -> int:
     spec = parse_spec(args.cluster) if args.cluster is not None else table.spec
     data = {k: v for k, v in data.items() if k != "cluster"}  # validated just above
 
-    if args.params is not None:  # as [study] params, but relative to the working directory
-        given = str(args.params)
-        ref = given if given == "reference" else str(args.params.resolve())
-        section = data.get("study", {})
-        data = {**data, "study": {**(section if isinstance(section, dict) else {}), "params": ref}}
-    study = study_from_mapping(data, base_dir=args.study.parent, quick=args.quick)
+    study = study_from_mapping(
+        _with_params(args, data), base_dir=args.study.parent, quick=args.quick
+    )
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
     with contextlib.ExitStack() as stack:

@@ -1,0 +1,300 @@
+"""Disturbance envelope (issue 13, item 3): the study in quick form, a level no candidate
+survives, bad envelope studies, the reachability bound against closed forms, and the
+scenario (kick, arm push, supply drop) seen alike by the jax loop and the runtime."""
+
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import runtime.loop
+from runtime.control.mpc import DaqpMpc, DaqpSettings
+from runtime.loop import RunOptions, SimPlant, noise_rows
+from runtime.physics.params import load_params
+from runtime.physics.plant import StepConfig
+from synthesis import mpc as synthesis_mpc
+from synthesis.candidates import U_MAX, du_max, mpc_params, outer_design, pressure_loop
+from synthesis.cli import main
+from synthesis.emit import EQUIVALENCE_TOL, emit
+from synthesis.linearize import STATE_SCALE
+from synthesis.reachability import BETA_RATE_STATE, impulse_bound
+from synthesis.study import Candidate
+
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+ENVELOPE = STUDIES / "envelope.toml"
+PLANT = load_params(STUDIES / "calibrated_plant.toml")
+
+
+def _study(tmp_path, *edits) -> Path:
+    """A copy of the envelope study (and its plant file) with text edits (old, new)."""
+    text = ENVELOPE.read_text()
+    for old, new in edits:
+        assert old in text, old
+        text = text.replace(old, new, 1)
+    shutil.copy(STUDIES / "calibrated_plant.toml", tmp_path)
+    path = tmp_path / "envelope.toml"
+    path.write_text(text)
+    return path
+
+
+def _quick(tmp_path, capsys, study: Path) -> dict:
+    out = tmp_path / "out"
+    assert main(["run", str(study), "--out", str(out), "--quick", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert {**json.loads((out / "summary.json").read_text()), "out": str(out)} == summary
+    html = (out / "report.html").read_text()
+    assert "data:image/png;base64," in html and (out / "envelope.png").stat().st_size > 0
+    return summary
+
+
+def _largest_passing_prefix(levels, balanced, runs, required):
+    """The envelope by hand: walk up the levels while the share of runs up is enough."""
+    best = None
+    for level, up in zip(levels, balanced, strict=True):
+        if up < required * runs:
+            return best
+        best = level
+    return best
+
+
+@pytest.mark.slow
+def test_envelope_study_quick(tmp_path, capsys):
+    """The quick envelope (2 held-out runs, 60 / 180 / 300 deg/s kicks): every candidate
+    recovers from 60, all fail at 300 (measured: both at 60, only the MPC in one of two
+    runs at 180); envelopes, the all-fail level and the verdict follow from the counts."""
+    summary = _quick(tmp_path, capsys, ENVELOPE)
+    assert summary["levels_deg_s"] == [60.0, 180.0, 300.0]
+    assert summary["held_out_runs"] == 2
+    rows = {r["name"]: r for r in summary["candidates"]}
+    assert set(rows) == {"aware-lqg", "mpc-aware"}  # --quick: no sweep points
+    for r in rows.values():
+        assert r["envelope_deg_s"] == _largest_passing_prefix(
+            summary["levels_deg_s"], r["balanced_runs"], 2, 0.95
+        )
+        assert r["rates"] == [b / 2 for b in r["balanced_runs"]]
+        assert r["balanced_runs"][0] == 2 and r["balanced_runs"][-1] == 0
+    first_all_fail = next(
+        lv
+        for i, lv in enumerate(summary["levels_deg_s"])
+        if all(r["balanced_runs"][i] < 2 for r in rows.values())
+    )
+    assert summary["all_fail_level_deg_s"] == first_all_fail
+    assert f"at {first_all_fail:g} deg/s every candidate fails" in summary["verdict"]
+    best = summary["candidates"][0]
+    assert summary["best"] == best["name"]
+    assert f"up to {best['envelope_deg_s']:g} deg/s" in summary["verdict"]
+    assert summary["target_deg_s"] == 180.0
+    assert summary["target_met"] == any(r["envelope_deg_s"] >= 180.0 for r in rows.values())
+    reach = summary["reachability"]
+    assert 0 < reach["bound_deg_s"] < reach["bound_without_arm_travel_deg_s"] < math.inf
+    (comparison,) = summary["comparison"]
+    mpc, lqg = rows["mpc-aware"], rows["aware-lqg"]
+    expected = [
+        lv
+        for lv, a, b in zip(summary["levels_deg_s"], mpc["rates"], lqg["rates"], strict=True)
+        if a != b
+    ]
+    assert [d["level_deg_s"] for d in comparison["levels"]] == expected
+
+
+@pytest.mark.slow
+def test_a_level_no_candidate_survives_still_reports(tmp_path, capsys):
+    """400 and 500 deg/s kicks: every candidate falls at both, the study still reports
+    (exit 0), with no envelope, no best candidate and the reasons."""
+    levels = "[60.0, 90.0, 120.0, 150.0, 180.0, 210.0, 240.0, 300.0]"
+    summary = _quick(tmp_path, capsys, _study(tmp_path, (levels, "[400.0, 500.0]")))
+    assert summary["levels_deg_s"] == [400.0, 500.0]
+    assert all(r["balanced_runs"] == [0, 0] for r in summary["candidates"])
+    assert all(r["envelope_deg_s"] is None for r in summary["candidates"])
+    assert all(
+        "0% of the held-out runs" in r["envelope_deg_s_reason"] for r in summary["candidates"]
+    )
+    assert summary["best"] is None and summary["best_reason"]
+    assert summary["all_fail_level_deg_s"] == 400.0
+    assert summary["target_met"] is False and summary["target_met_by"] == []
+    assert "no candidate keeps 95% of its runs up at 400 deg/s" in summary["verdict"]
+
+
+SUPPLY = 'supply_drop = { at = { value = 1.0, unit = "s" }, to = '
+
+
+@pytest.mark.parametrize(
+    ("edits", "key"),
+    [
+        ([('disturbance = "kick"', 'disturbance = "shove"')], "envelope.disturbance"),
+        ([("required = 0.95", "required = 1.5")], "envelope.required"),
+        ([("required = 0.95", "required = 0.0")], "envelope.required"),
+        ([("required = 0.95", "required = 0.95\nspeed = 1")], "envelope.speed"),
+        ([('baseline = "aware-lqg"', 'baseline = "ghost"')], "envelope.baseline"),
+        ([("[60.0, 90.0,", "[90.0, 60.0,")], "envelope.levels"),
+        ([(', unit = "deg/s" }\nrequired', ' }\nrequired')], "envelope.levels"),
+        ([("[envelope]", "[envelopes]")], "envelope"),
+        ([('kind = "envelope"', 'kind = "compare"')], "envelope"),
+        ([("[envelope]", '[selection]\nminimize = "recovery_s"\n\n[envelope]')], "selection"),
+        ([("[envelope]", "[tuning]\nenabled = true\n\n[envelope]")], "tuning.enabled"),
+        ([("beta0 =", 'kick = { value = 30.0, unit = "deg/s" }\nbeta0 =')], "scenarios.kick"),
+        ([("beta0 =", "push = 30.0\nbeta0 =")], "scenarios.push"),
+        ([("beta0 =", SUPPLY + '{ value = 5.0, unit = "bar_g" } }\nbeta0 =')],
+         "scenarios.supply_drop.to"),
+        ([("beta0 =", SUPPLY + '{ value = -0.5, unit = "bar_g" } }\nbeta0 =')],
+         "scenarios.supply_drop.to"),
+        ([("beta0 =", SUPPLY + "{ value = 1.5 } }\nbeta0 =")], "scenarios.supply_drop.to"),
+        ([("beta0 =", 'supply_drop = { at = { value = 1.0, unit = "s" } }\nbeta0 =')],
+         "scenarios.supply_drop"),
+        ([('design = "lqg-aware"', 'design = "lqg-aware"\nhorizon = 10')], "candidate[0].horizon"),
+        ([('design = "mpc"', 'design = "mpc"\nhorizon = 0')], "candidate[1].horizon"),
+        ([('design = "mpc"', 'design = "mpc"\nalpha_bound = { value = 80.0, unit = "deg" }')],
+         "candidate[1].alpha_bound"),
+        ([("horizon = [10, 25, 50]", "horizon = [10.5]")], "sweep[0].horizon"),
+        ([("q_scale = [0.3, 3.0, 10.0]", "alpha_bound_deg = [30.0]")], "sweep[1].alpha_bound_deg"),
+    ],
+)  # fmt: skip
+def test_bad_envelope_study_exits_2_naming_the_key(tmp_path, capsys, edits, key):
+    out = tmp_path / "out"
+    assert main(["run", str(_study(tmp_path, *edits)), "--out", str(out)]) == 2
+    assert key in capsys.readouterr().err
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["calibrated_plant.toml", "envelope.toml"]
+
+
+def test_candidate_defaults_are_the_main_study_mpc():
+    """A candidate's MPC defaults are those studies/paper.toml's mpc-aware always had."""
+    c = Candidate(name="m", design="mpc")
+    params = mpc_params(c, PLANT, outer_design(c).law)
+    assert params.horizon == synthesis_mpc.DEFAULT_HORIZON == 25
+    assert params.x1_max == pytest.approx(math.radians(50.0) / STATE_SCALE[0], rel=1e-15)
+
+
+# ----------------------------------------------------------------- reachability bound
+
+
+def _one_mode(mu: float, b: float) -> tuple[np.ndarray, np.ndarray]:
+    """A 4-state model in which only the pendulum rate moves: x3+ = mu x3 + b u."""
+    a = np.diag([0.5, 0.5, 0.5, mu])
+    return a, np.array([[0.0], [0.0], [0.0], [b]])
+
+
+@pytest.mark.parametrize(("mu", "b", "u_max"), [(1.1, 0.02, 3.0), (1.5, -0.3, 1.0)])
+def test_impulse_bound_without_slew_is_the_null_controllable_limit(mu, b, u_max):
+    """No slew, no arm motion: a kick is recoverable iff |z| <= |b| u_max / (mu - 1)."""
+    a, bb = _one_mode(mu, b)
+    bound = impulse_bound(
+        a, bb, state=BETA_RATE_STATE, u_max=u_max, du_max=math.inf, alpha_max=0.1, steps=30
+    )
+    assert bound == pytest.approx(STATE_SCALE[3] * abs(b) * u_max / (mu - 1.0), rel=1e-7)
+
+
+def test_impulse_bound_with_slew_is_the_ramped_sum():
+    """A slew limit du from u = 0: the best input ramps, u_k = min(u_max, (k + 1) du), and
+    what is left after N steps must lie in the null-controllable set:
+    z0 <= |b| sum_k mu^(-k-1) min(u_max, (k + 1) du) + mu^-N |b| u_max / (mu - 1)."""
+    mu, b, u_max, du, steps = 1.1, 0.02, 3.0, 0.4, 40
+    a, bb = _one_mode(mu, b)
+    ramp = sum(mu ** (-k - 1.0) * min(u_max, (k + 1) * du) for k in range(steps))
+    z0 = abs(b) * (ramp + mu**-steps * u_max / (mu - 1.0))
+    bound = impulse_bound(
+        a, bb, state=BETA_RATE_STATE, u_max=u_max, du_max=du, alpha_max=0.1, steps=steps
+    )
+    assert bound == pytest.approx(STATE_SCALE[3] * z0, rel=1e-7)
+
+
+def test_impulse_bound_on_the_design_model():
+    """On the pressure-aware design model (one unstable real mode): without an arm-travel
+    bound the LP equals the one-mode ramped sum on the left eigenvector; the arm's travel
+    lowers it, the more the tighter (measured 126 / 203 / 221 deg/s at 30 / 50 / 55 deg)."""
+    law = outer_design(Candidate(name="a", design="lqg-aware")).law
+    a, b = np.asarray(law.A_d), np.asarray(law.B_d)
+    du, steps = du_max(PLANT, law.dt), 200
+    mu, left = np.linalg.eig(a.T)
+    (i,) = np.flatnonzero(np.abs(mu) > 1.0)
+    w, m = left[:, i].real, mu[i].real
+    ramp = sum(m ** (-k - 1.0) * min(U_MAX, (k + 1) * du) for k in range(steps))
+    reach = abs(w @ b[:, 0]) * (ramp + m**-steps * U_MAX / (m - 1.0))
+    free = reach / abs(w[BETA_RATE_STATE] / STATE_SCALE[3])
+
+    def bound(alpha_max):
+        return impulse_bound(
+            a, b, state=BETA_RATE_STATE, u_max=U_MAX, du_max=du, alpha_max=alpha_max, steps=steps
+        )
+
+    assert bound(1e3) == pytest.approx(free, rel=1e-6)
+    tight, loose = bound(math.radians(30.0)), bound(math.radians(55.0))
+    assert tight < loose < free
+
+
+# ----------------------------------------------------- the scenario in both engines
+
+
+def test_sim_plant_sees_the_supply_drop_and_the_push():
+    """The runtime's simulated plant: its source sensor reads the scenario's supply from the
+    drop on, and a push changes the arm rate at the start of its tick."""
+    step = StepConfig(substeps=2, history=14)
+    n = 10
+    supply = np.full(n, PLANT.supply.p_src)
+    supply[5:] = PLANT.gas.p0 + 1.5e5
+    pushes = np.zeros(n)
+    pushes[3] = 1.0
+    sim = SimPlant(PLANT, step, np.zeros((n, 5)), beta0=0.0, pushes=pushes, supply=supply)
+    quiet = SimPlant(PLANT, step, np.zeros((n, 5)), beta0=0.0, supply=supply)
+    readings, rate = [], runtime.loop.ALPHA_RATE
+    for k in range(n):
+        readings.append(sim.sample(k).p_src)
+        sim.apply(k, np.zeros(4), None)
+        quiet.apply(k, np.zeros(4), None)
+        pushed = abs(sim.state.x[rate] - quiet.state.x[rate])
+        if k < 3:
+            assert pushed == 0.0
+        elif k == 3:  # the push (1 rad/s) less one tick of friction
+            assert pushed > 0.5
+    assert readings == [PLANT.supply.p_src] * 5 + [PLANT.gas.p0 + 1.5e5] * 5
+
+
+@pytest.mark.slow
+def test_runtime_mpc_matches_jax_on_a_scenario_where_bounds_bind(tmp_path, monkeypatch):
+    """The emitted MPC (soft |alpha| <= 30 deg, the valve slew limit) in the runtime's
+    lockstep loop reproduces the jax evaluation within EQUIVALENCE_TOL on a scenario with a
+    1.5 bar_g supply from 0.3 s, a 120 deg/s kick at 0.5 s and a 90 deg/s arm push at
+    1 s: the alpha bound is active in 23 of 100 plans and the rate limit in 3 (measured),
+    and the runtime falls back to the LQG on none."""
+    records = []
+
+    class Recording(DaqpMpc):
+        def solve(self, x0, u_prev):
+            out = super().solve(x0, u_prev)
+            p, plan = self.params, self.plan()
+            before = np.concatenate([[np.clip(u_prev, p.u_min, p.u_max)], plan.u[:-1]])
+            rate = np.abs(np.abs(plan.u - before) - p.du_max) < 1e-6
+            records.append((bool(rate.any()), bool(np.any(np.abs(plan.x1) > p.x1_max - 1e-6))))
+            return out
+
+    untimed = DaqpSettings(time_limit=10.0)  # a loaded machine must not decide the test
+    monkeypatch.setattr(
+        runtime.loop, "MpcSolver", lambda m, settings: Recording(m, settings=untimed)
+    )
+    cand = Candidate(name="mpc30", design="mpc", mpc_alpha_bound=math.radians(30.0))
+    law = outer_design(cand).law
+    options = RunOptions(duration=2.0, beta0=0.0)
+    n = 400
+    kicks, pushes = np.zeros(n), np.zeros(n)
+    kicks[100], pushes[200] = math.radians(120.0), math.radians(90.0)
+    supply = np.where(np.arange(n) >= 60, PLANT.gas.p0 + 1.5e5, PLANT.supply.p_src)
+    controller, replay = emit(
+        tmp_path / "controller", name=cand.name, law=law, pressure=pressure_loop(cand, PLANT),
+        plant=PLANT, step=StepConfig(substeps=5, history=14), compute_delay_ticks=1, seed=0,
+        options=options, metrics={}, mpc=mpc_params(cand, PLANT, law),
+        scenario={"kicks": kicks, "pushes": pushes, "supply": supply},
+    )  # fmt: skip
+    records = np.array(records[-100:])
+    assert replay.summary["mpc_solves"] == 100 and replay.summary["mpc_fallbacks"] == 0
+    assert replay.summary["balanced"]
+    assert records[:, 0].sum() >= 1 and records[:, 1].sum() >= 10
+    assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # emit gates it too
+    quiet = noise_rows(0, n)  # the drop matters: without it the runtime's pendulum differs
+    cols, _ = runtime.loop.run_simulated(
+        controller, PLANT, StepConfig(substeps=5, history=14), quiet,
+        options=options, kicks=kicks, pushes=pushes,
+    )  # fmt: skip
+    assert np.max(np.abs(cols["beta_true"] - replay.beta_numpy)) > 1e-3
