@@ -32,12 +32,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from rich.progress import Progress
 
 from runtime.errors import ConfigError
 from runtime.fileio import json_ready, write_json
-from synthesis.candidates import U_MAX, du_max, outer_design
+from synthesis.candidates import du_max, outer_design
 from synthesis.config import check_number, get_choice, get_quantity, get_quantity_list, show
 from synthesis.evaluate import evaluate_candidate, run_set
+from synthesis.mpc import input_bounds
 from synthesis.plots import pyplot
 from synthesis.reachability import ALPHA_RATE_STATE, BETA_RATE_STATE, impulse_bound
 from synthesis.report import img_tag
@@ -133,16 +135,21 @@ def _deg(value: float | None) -> float | None:
 
 
 def reach_fields(study: Study, spec: Envelope) -> dict:
-    """The linear-model bound on the baseline's design model, with and without arm travel."""
+    """The linear-model bound on the baseline's design model, with and without arm travel,
+    for the input range and valve slew of the source after the scenario's supply drop (the
+    nominal source without one)."""
     law = outer_design(next(c for c in study.candidates if c.name == spec.baseline)).law
-    state = DISTURBANCES[spec.disturbance][1]
-    slew = du_max(study.plant, law.dt)
+    plant = study.plant
+    if study.scenarios.supply_drop is not None:
+        plant = plant.replace(**{"supply.p_src": study.scenarios.supply_drop[1]})
+    u_max = input_bounds("eq15", p0=plant.gas.p0, p_src=plant.supply.p_src)[1]
+    slew = du_max(plant, law.dt)
     steps = int(round(REACH_SECONDS / law.dt))
-    travel = study.plant.arm.alpha_stop
-    common = {"state": state, "u_max": U_MAX, "steps": steps}
+    travel = plant.arm.alpha_stop
+    common = {"state": DISTURBANCES[spec.disturbance][1], "u_max": u_max, "steps": steps}
     return {
         "model": f"pressure-aware design model of {spec.baseline} ({law.A_d.shape[0]} states)",
-        "u_max": U_MAX,
+        "u_max": u_max,
         "du_max_per_tick": slew,
         "alpha_max_deg": math.degrees(travel),
         "horizon_s": REACH_SECONDS,
@@ -155,39 +162,16 @@ def reach_fields(study: Study, spec: Envelope) -> dict:
     }
 
 
-def run_envelope(study: Study, spec: Envelope, out: Path) -> dict:
+def run_envelope(study: Study, spec: Envelope, out: Path, *, show_progress: bool = True) -> dict:
     """Evaluate every candidate at every level; write ``summary.json``, ``envelope.png`` and
     ``report.html`` under ``out``; return the summary."""
     t0 = time.perf_counter()
     runs = run_set(study, "heldout")
-    field = DISTURBANCES[spec.disturbance][0]
     rows = []
-    for c in study.candidates:
-        balanced, peaks = [], []
-        for level in spec.levels:
-            scenarios = dataclasses.replace(study.scenarios, **{field: level})
-            m = evaluate_candidate(dataclasses.replace(study, scenarios=scenarios), c, runs).metrics
-            balanced.append(int(np.sum(m["balanced_rate"])))
-            peak = m["beta_peak_deg"][np.isfinite(m["beta_peak_deg"])]
-            peaks.append(float(np.max(peak)) if peak.size else None)
-        n = len(runs.labels)
-        rates = [b / n for b in balanced]
-        edge = envelope_of(spec.levels, rates, spec.required)
-        row = {
-            "name": c.name,
-            "design": c.design,
-            "group": c.group,
-            "balanced_runs": balanced,
-            "rates": rates,
-            "beta_peak_deg_max": peaks,
-            "envelope_deg_s": _deg(edge),
-        }
-        if edge is None:
-            row["envelope_deg_s_reason"] = (
-                f"{rates[0]:.0%} of the held-out runs stay up at the first level, "
-                f"{_deg(spec.levels[0]):g} deg/s"
-            )
-        rows.append(row)
+    with Progress(disable=not show_progress, transient=True) as progress:
+        task = progress.add_task("envelope", total=len(study.candidates) * len(spec.levels))
+        for c in study.candidates:
+            rows.append(_candidate_row(study, spec, c, runs, lambda: progress.advance(task)))
     summary = _summary(study, spec, rows, len(runs.labels))
     summary["timings"] = {"total_s": time.perf_counter() - t0}
     summary = json_ready(summary)
@@ -195,6 +179,42 @@ def run_envelope(study: Study, spec: Envelope, out: Path) -> dict:
     plot_envelope(summary, out / "envelope.png")
     _write_html(out / "report.html", study, summary, out / "envelope.png")
     return summary
+
+
+def _candidate_row(study: Study, spec: Envelope, c, runs, on_level) -> dict:
+    """One candidate at every level: runs up, shares, largest beta peak, the runs that fell
+    per plant (which draw sets the envelope), envelope; ``on_level()`` after each level."""
+    field = DISTURBANCES[spec.disturbance][0]
+    plant_of = np.array([i for _, i in runs.labels])
+    balanced, peaks, fell = [], [], []
+    for level in spec.levels:
+        scenarios = dataclasses.replace(study.scenarios, **{field: level})
+        m = evaluate_candidate(dataclasses.replace(study, scenarios=scenarios), c, runs).metrics
+        balanced.append(int(np.sum(m["balanced_rate"])))
+        down = plant_of[m["balanced_rate"] < 1.0]
+        fell.append([int(np.sum(down == i)) for i in range(len(runs.plants))])
+        peak = m["beta_peak_deg"][np.isfinite(m["beta_peak_deg"])]
+        peaks.append(float(np.max(peak)) if peak.size else None)
+        on_level()
+    n = len(runs.labels)
+    rates = [b / n for b in balanced]
+    edge = envelope_of(spec.levels, rates, spec.required)
+    row = {
+        "name": c.name,
+        "design": c.design,
+        "group": c.group,
+        "balanced_runs": balanced,
+        "rates": rates,
+        "beta_peak_deg_max": peaks,
+        "fell_by_plant": fell,  # per level, runs that fell per plant (0: nominal, then draws)
+        "envelope_deg_s": _deg(edge),
+    }
+    if edge is None:
+        row["envelope_deg_s_reason"] = (
+            f"{rates[0]:.0%} of the held-out runs stay up at the first level, "
+            f"{_deg(spec.levels[0]):g} deg/s"
+        )
+    return row
 
 
 def _summary(study: Study, spec: Envelope, rows: list[dict], n_runs: int) -> dict:

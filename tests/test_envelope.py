@@ -75,6 +75,7 @@ def test_envelope_study_quick(tmp_path, capsys):
             summary["levels_deg_s"], r["balanced_runs"], 2, 0.95
         )
         assert r["rates"] == [b / 2 for b in r["balanced_runs"]]
+        assert [2 - sum(f) for f in r["fell_by_plant"]] == r["balanced_runs"]  # nominal only
         assert r["balanced_runs"][0] == 2 and r["balanced_runs"][-1] == 0
     first_all_fail = next(
         lv
@@ -287,10 +288,10 @@ def test_runtime_mpc_matches_jax_on_a_scenario_where_bounds_bind(tmp_path, monke
         options=options, metrics={}, mpc=mpc_params(cand, PLANT, law),
         scenario={"kicks": kicks, "pushes": pushes, "supply": supply},
     )  # fmt: skip
-    records = np.array(records[-100:])
-    assert replay.summary["mpc_solves"] == 100 and replay.summary["mpc_fallbacks"] == 0
-    assert replay.summary["balanced"]
-    assert records[:, 0].sum() >= 1 and records[:, 1].sum() >= 10
+    plans = np.array(records)
+    assert plans.shape[0] == replay.summary["mpc_solves"] == 100
+    assert replay.summary["mpc_fallbacks"] == 0 and replay.summary["balanced"]
+    assert plans[:, 0].sum() >= 1 and plans[:, 1].sum() >= 10
     assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # emit gates it too
     quiet = noise_rows(0, n)  # the drop matters: without it the runtime's pendulum differs
     cols, _ = runtime.loop.run_simulated(

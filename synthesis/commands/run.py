@@ -124,7 +124,7 @@ def _run_envelope(args, data: dict) -> int:
     if args.seed is not None:
         study = dataclasses.replace(study, seed=args.seed)
     with output_stage(args) as stage:
-        summary = run_envelope(study, spec, stage)
+        summary = run_envelope(study, spec, stage, show_progress=not args.json)
     if args.json:
         print_json({**summary, "out": str(args.out)})
     else:
