@@ -161,6 +161,13 @@ def test_bad_envelope_study_exits_2_naming_the_key(tmp_path, capsys, edits, key)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["calibrated_plant.toml", "envelope.toml"]
 
 
+@pytest.mark.parametrize("flags", [["--cluster", "local:1"], ["--resume"]])
+def test_cluster_flags_on_an_envelope_study_are_refused(tmp_path, capsys, flags):
+    out = tmp_path / "out"
+    assert main(["run", str(ENVELOPE), "--out", str(out), *flags]) == 2
+    assert flags[0] in capsys.readouterr().err and not out.exists()
+
+
 def test_candidate_defaults_are_the_main_study_mpc():
     """A candidate's MPC defaults are those studies/paper.toml's mpc-aware always had."""
     c = Candidate(name="m", design="mpc")

@@ -77,15 +77,21 @@ def run(args) -> int:
     data = read_toml(args.study)
     kind = data.get("study", {}).get("kind", "compare")
     if kind == "envelope":
+        _in_process(args, "an envelope study")
         return _run_envelope(args, data)
     if kind == "figure":
         if args.params is not None:
             raise ConfigError("--params", "applies to comparison studies; figures: [figure] params")
-        for flag, given in (("--cluster", args.cluster is not None), ("--resume", args.resume)):
-            if given:
-                raise ConfigError(flag, "applies to comparison studies; a figure runs in-process")
+        _in_process(args, "a figure")
         return _run_figure(args, data)
     return _run_comparison(args, data)
+
+
+def _in_process(args, what: str) -> None:
+    """Refuse --cluster and --resume for a study kind that runs in-process only."""
+    for flag, given in (("--cluster", args.cluster is not None), ("--resume", args.resume)):
+        if given:
+            raise ConfigError(flag, f"applies to comparison studies; {what} runs in-process")
 
 
 def _run_figure(args, data) -> int:
