@@ -19,9 +19,10 @@ from synthesis import mpc as synthesis_mpc
 from synthesis.candidates import U_MAX, du_max, mpc_params, outer_design, pressure_loop
 from synthesis.cli import main
 from synthesis.emit import EQUIVALENCE_TOL, emit
+from synthesis.envelope import load_envelope
 from synthesis.linearize import STATE_SCALE
 from synthesis.reachability import BETA_RATE_STATE, impulse_bound
-from synthesis.study import Candidate
+from synthesis.study import Candidate, read_toml
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 ENVELOPE = STUDIES / "envelope.toml"
@@ -159,6 +160,12 @@ def test_bad_envelope_study_exits_2_naming_the_key(tmp_path, capsys, edits, key)
     assert key in capsys.readouterr().err
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["calibrated_plant.toml", "envelope.toml"]
+
+
+@pytest.mark.parametrize("path", sorted(STUDIES.glob("envelope*.toml")), ids=lambda p: p.stem)
+def test_every_envelope_study_validates(path):
+    study, spec = load_envelope(read_toml(path), base_dir=path.parent, quick=False)
+    assert study.candidates and spec.levels and spec.baseline in {c.name for c in study.candidates}
 
 
 @pytest.mark.parametrize("flags", [["--cluster", "local:1"], ["--resume"]])
