@@ -46,6 +46,7 @@ from synthesis.report import img_tag
 from synthesis.study import Study, study_from_mapping
 
 DISTURBANCES = {"kick": ("kick", BETA_RATE_STATE), "push": ("push", ALPHA_RATE_STATE)}
+PLURAL = {"kick": "kicks", "push": "pushes"}
 ENVELOPE_KEYS = {"disturbance", "levels", "required", "target", "baseline"}
 REACH_SECONDS = 4.0  # s over which the reachability LP keeps the arm inside its stops
 
@@ -252,9 +253,10 @@ def _summary(study: Study, spec: Envelope, rows: list[dict], n_runs: int) -> dic
             f"some candidate keeps {need:.0%} up at every level up to {levels[-1]:g} deg/s; "
             "extend the levels"
         )
+    times = ", ".join(f"{t:g}" for t in study.scenarios.disturbance_times)
     sentences = [
         f"{len(rows)} candidates, {n_runs} held-out runs per level, "
-        f"{spec.disturbance}s at {', '.join(f'{t:g}' for t in study.scenarios.disturbance_times)} s"
+        f"{PLURAL[spec.disturbance]} at {times} s"
     ]
     if out["best"] is None:
         sentences.append(f"no candidate keeps {need:.0%} of its runs up at {levels[0]:g} deg/s")
