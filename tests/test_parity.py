@@ -57,6 +57,14 @@ from synthesis.pytrees import register_pytrees
 register_pytrees()  # the parameter dataclasses are traced as pytrees below
 
 U = 2.0**-53
+
+
+def _floats(lo, hi):
+    """Floats in [lo, hi] without subnormals: XLA on CPU flushes them to zero (numpy keeps
+    them), a platform choice with no physical meaning at 1e-308."""
+    return st.floats(lo, hi, allow_subnormal=False)
+
+
 REF = reference_params()
 SETTINGS = settings(
     max_examples=60,
@@ -100,7 +108,7 @@ def assert_parity(a, b, scale, n):
 
 
 def _log(ref, decades):
-    return st.floats(-decades, decades).map(lambda e: ref * 10.0**e)
+    return _floats(-decades, decades).map(lambda e: ref * 10.0**e)
 
 
 def _plant_strategy():
@@ -132,21 +140,21 @@ def _plant_strategy():
         fields[key] = _log(r[key], 0.25)
     fields.update(
         {
-            "gas.kappa": st.floats(1.0, 1.4),
-            "valve.b": st.floats(0.05, 0.7),
-            "bypass.b": st.floats(0.05, 0.7),
-            "valve.r_lam": st.floats(0.2, 0.999),  # fraction of the way from b to 1
-            "valve.a0": st.floats(0.0, 0.3),
-            "supply.p_src": st.floats(0.3, 5.0),  # gauge, in units of the ambient
-            "bladder.V1": st.floats(-1e-4, 1e-4),
-            "bladder.V2": st.floats(-3e-5, 3e-5),
+            "gas.kappa": _floats(1.0, 1.4),
+            "valve.b": _floats(0.05, 0.7),
+            "bypass.b": _floats(0.05, 0.7),
+            "valve.r_lam": _floats(0.2, 0.999),  # fraction of the way from b to 1
+            "valve.a0": _floats(0.0, 0.3),
+            "supply.p_src": _floats(0.3, 5.0),  # gauge, in units of the ambient
+            "bladder.V1": _floats(-1e-4, 1e-4),
+            "bladder.V2": _floats(-3e-5, 3e-5),
             "bladder.V_min": _log(r["bladder.V_min"], 0.5),
             "bypass.enabled": st.sampled_from([0.0, 1.0]),
-            "arm.delta": st.floats(0.0, 2.0),
-            "arm.delay": st.floats(0.0, 0.05),
-            "arm.alpha_stop": st.floats(0.3, 1.5),
-            "arm.stop_zeta": st.floats(0.0, 2.0),
-            "friction.Fs": st.floats(1.0, 3.0),  # times Fc
+            "arm.delta": _floats(0.0, 2.0),
+            "arm.delay": _floats(0.0, 0.05),
+            "arm.alpha_stop": _floats(0.3, 1.5),
+            "arm.stop_zeta": _floats(0.0, 2.0),
+            "friction.Fs": _floats(1.0, 3.0),  # times Fc
             "pendulum.d2": _log(r["pendulum.d2"], 2.0),
         }
     )
@@ -169,20 +177,20 @@ def _states(plant):
     p0, src = plant.gas.p0, plant.supply.p_src
     g_max = plant.friction.Fs / plant.friction.sigma0  # bristle deflection scale
     return st.tuples(
-        st.floats(0.5 * p0, 1.1 * src),  # p_a
-        st.floats(0.5 * p0, 1.1 * src),  # p_b
-        st.floats(-1.5, 1.5),  # alpha, past the stops
-        st.floats(-20.0, 20.0),  # alpha'
-        st.floats(-math.pi, math.pi),  # beta
-        st.floats(-50.0, 50.0),  # beta'
-        st.floats(-2.0 * g_max, 2.0 * g_max),  # z
-        st.floats(-1e-3, 1e-3),  # m_a (carried, not read)
-        st.floats(-1e-3, 1e-3),  # m_b
-        st.floats(0.0, 1e-3),  # m_src
+        _floats(0.5 * p0, 1.1 * src),  # p_a
+        _floats(0.5 * p0, 1.1 * src),  # p_b
+        _floats(-1.5, 1.5),  # alpha, past the stops
+        _floats(-20.0, 20.0),  # alpha'
+        _floats(-math.pi, math.pi),  # beta
+        _floats(-50.0, 50.0),  # beta'
+        _floats(-2.0 * g_max, 2.0 * g_max),  # z
+        _floats(-1e-3, 1e-3),  # m_a (carried, not read)
+        _floats(-1e-3, 1e-3),  # m_b
+        _floats(0.0, 1e-3),  # m_src
     ).map(np.array)
 
 
-unit4 = st.tuples(*[st.floats(0.0, 1.0)] * 4).map(np.array)
+unit4 = st.tuples(*[_floats(0.0, 1.0)] * 4).map(np.array)
 
 
 # ------------------------------------------------------------------ plant
@@ -197,7 +205,7 @@ _rhs_scale = jax.jit(lambda *a: _tolerance(_rhs_jax, a))
 
 
 @SETTINGS
-@given(data=st.data(), plant=plants, fraction=unit4, dp=st.floats(-3e5, 3e5))
+@given(data=st.data(), plant=plants, fraction=unit4, dp=_floats(-3e5, 3e5))
 def test_plant_rhs_numpy_and_jax_agree(data, plant, fraction, dp):
     """dx/dt of the full plant (eq. (1)-(6), LuGre, end stops, bypass), N = 48."""
     x = data.draw(_states(plant))
@@ -237,7 +245,7 @@ def test_plant_substep_numpy_and_jax_agree(data, plant, pwm, duty, duty_prev, k)
     x_next - x (x is carried exactly, plus one rounding u |x_next| of the final sum)."""
     config = CONFIGS[pwm]
     x = data.draw(_states(plant))
-    history = np.array(data.draw(st.lists(st.floats(-3e5, 3e5), min_size=16, max_size=16)))
+    history = np.array(data.draw(st.lists(_floats(-3e5, 3e5), min_size=16, max_size=16)))
     s = plant_substep(plant, PlantState(x, history, duty_prev), duty, k, config, xp=np)
     args = (plant, jnp.asarray(x), jnp.asarray(history), jnp.asarray(duty_prev))
     args += (jnp.asarray(duty), jnp.asarray(float(k)))
@@ -262,8 +270,8 @@ _flow_scale = jax.jit(lambda *a: _tolerance(_flow_jax, a))
 @settings(max_examples=200, derandomize=True, deadline=None)
 @given(
     plant=plants,
-    p1=st.floats(1e4, 2e6),
-    ratio=st.one_of(st.floats(0.0, 1.2), st.floats(0.98, 1.02)),  # every regime, reversal
+    p1=_floats(1e4, 2e6),
+    ratio=st.one_of(_floats(0.0, 1.2), _floats(0.98, 1.02)),  # every regime, reversal
 )
 def test_iso6358_flow_numpy_jax_and_floats_agree(plant, p1, ratio):
     """Eq. (2) in the ISO 6358 form (choked, subsonic, laminar band, reversed), N = 24."""
@@ -299,17 +307,17 @@ def _pressure_strategy():
     return st.builds(
         build,
         plants,
-        st.floats(50.0, 1000.0),  # rate [Hz]
-        st.floats(0.02, 0.45),  # filter -3 dB frequency as a fraction of the rate
+        _floats(50.0, 1000.0),  # rate [Hz]
+        _floats(0.02, 0.45),  # filter -3 dB frequency as a fraction of the rate
         _log(0.02, 1.0),  # tau_p [s]
-        st.floats(1.0, 1.4),  # kappa
+        _floats(1.0, 1.4),  # kappa
         st.sampled_from([MAPPING_EQ15, MAPPING_BIAS]),
-        st.floats(0.0, 1.0),  # p_bias, fraction of the way to p_max
-        st.floats(0.2, 1.2),  # p_max, in units of the source's gauge pressure
+        _floats(0.0, 1.0),  # p_bias, fraction of the way to p_max
+        _floats(0.2, 1.2),  # p_max, in units of the source's gauge pressure
         st.sampled_from([0.0, 1.0]),
         _log(3e-9, 1.0),  # C_bypass
-        st.floats(0.0, 1e4),  # jitter amplitude [Pa]
-        st.floats(0.0, 120.0),  # jitter flips per second
+        _floats(0.0, 1e4),  # jitter amplitude [Pa]
+        _floats(0.0, 120.0),  # jitter flips per second
     )
 
 
@@ -323,18 +331,18 @@ _pressure_scale = jax.jit(lambda *a: _tolerance(_pressure_jax, a))
 
 
 @SETTINGS
-@given(data=st.data(), pr=_pressure_strategy(), u=st.floats(-3.0, 3.0))
+@given(data=st.data(), pr=_pressure_strategy(), u=_floats(-3.0, 3.0))
 def test_pressure_loop_numpy_jax_and_floats_agree(data, pr, u):
     """One 200 Hz tick (filter, jitter, eq. (15) or bias set points, eq. (10) + (14), duties by
     eq. (11)-(13)) from a random loop state; numpy, jitted jax and the runtime's floats; the
     new state and every output compared, N = 64."""
     p0 = pr.gas.p0
-    src = data.draw(st.floats(1.05 * p0, 2e6))  # measured source pressure (absolute)
-    pressures = st.floats(0.5 * p0, 1.1 * src)
+    src = data.draw(_floats(1.05 * p0, 2e6))  # measured source pressure (absolute)
+    pressures = _floats(0.5 * p0, 1.1 * src)
     p_in = (data.draw(pressures), data.draw(pressures))
     p_filt = (data.draw(pressures), data.draw(pressures))
-    alpha_prev, alpha = data.draw(st.floats(-1.0, 1.0)), data.draw(st.floats(-1.0, 1.0))
-    alpha_rate = data.draw(st.floats(-20.0, 20.0))
+    alpha_prev, alpha = data.draw(_floats(-1.0, 1.0)), data.draw(_floats(-1.0, 1.0))
+    alpha_rate = data.draw(_floats(-20.0, 20.0))
     tick = float(data.draw(st.integers(0, 100_000)))
     p_meas = (src, data.draw(pressures), data.draw(pressures))
     args = (pr, p_in, p_filt, alpha_prev, alpha_rate, tick, p_meas, alpha, u)
@@ -377,7 +385,7 @@ def lqg_cases(draw):
     n, p = draw(st.sampled_from([(4, 2), (5, 3)]))  # the paper's model and the pressure-aware
     m = 1
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
-    spread = draw(st.floats(0.0, 3.0))  # entries over up to three decades
+    spread = draw(_floats(0.0, 3.0))  # entries over up to three decades
 
     def mat(*shape):
         return rng.standard_normal(shape) * 10.0 ** rng.uniform(-spread, 0.0, shape)
