@@ -11,6 +11,7 @@ from runtime import scalarxp
 from runtime.control.lqg import LqgParams, validate_lqg_params
 from runtime.control.pressure import (
     default_pressure_params,
+    flow_duties,
     pressure_init,
     pressure_update,
     set_points,
@@ -115,3 +116,18 @@ def test_lqg_saturation_must_be_positive():
     validate_lqg_params(good)
     with pytest.raises(ConfigError, match="lqg.u_max"):
         validate_lqg_params(dataclasses.replace(good, u_max=np.array([0.0])))
+
+
+@pytest.mark.parametrize("xp", [np, scalarxp])
+def test_a_valve_through_which_nothing_can_flow_is_not_pulsed(xp):
+    """Eq. (11)-(13): the inlet of a bladder at supply pressure, and the exhaust of one at
+    ambient, get duty 0 however much flow is asked of them (a valve pulsed against no
+    pressure difference only heats up), while the other valve of the pair still works."""
+    pr = default_pressure_params(PLANT)
+    for mdot in (1e-3, 1.0):
+        inlet, exhaust = flow_duties(pr, mdot, SRC, SRC, xp=xp)
+        assert float(inlet) == 0.0 and float(exhaust) == 0.0
+        inlet, exhaust = flow_duties(pr, -mdot, P0, SRC, xp=xp)
+        assert float(inlet) == 0.0 and float(exhaust) == 0.0
+    inlet, exhaust = flow_duties(pr, 1.0, 1.5e5, SRC, xp=xp)
+    assert float(inlet) == 1.0 and float(exhaust) == 0.0

@@ -17,9 +17,11 @@ from runtime.physics.mechanics import end_stop_acceleration, lugre
 from runtime.physics.params import reference_params
 from runtime.physics.plant import (
     ALPHA,
+    ALPHA_RATE,
     BETA,
     M_A,
     M_B,
+    M_SRC,
     MIN_COVERED_DELAY,
     NX,
     P_A,
@@ -424,3 +426,53 @@ def test_delayed_dp_interpolates_the_history_and_clamps_at_its_ends():
         assert _history_value(history, np.array(back), xp=np) == pytest.approx(expect, rel=1e-12)
     for back in (4.0, 5.0, 9.5):
         assert _history_value(history, np.array(back), xp=np) == pytest.approx(160.0, rel=1e-8)
+
+
+@pytest.mark.parametrize("valve", range(4))
+def test_each_valve_feeds_its_own_bladder_and_the_source_counts_the_inlets(valve):
+    """Fig. 2: valve 1 fills A from the source, 2 vents A, 3 fills B, 4 vents B. With one
+    valve open, the arm at rest and the bypass closed, only its bladder's pressure moves, at
+    eq. (1)'s rate kappa R T mdot / V with mdot its ISO 6358 flow; the source's mass counter
+    runs only for the inlets, and the bladders' counters with the flow."""
+    params = dataclasses.replace(P, bypass=dataclasses.replace(P.bypass, enabled=0.0))
+    gas = params.gas
+    x = np.zeros(NX)
+    x[P_A], x[P_B] = 2.0e5, 2.6e5
+    fraction = np.zeros(4)
+    fraction[valve] = 0.5
+    rate = plant_rhs(params, x, fraction, 0.0, xp=np, dt=0.0)
+    own = P_A if valve < 2 else P_B
+    other = P_B if own == P_A else P_A
+    up, down = [
+        (params.supply.p_src, x[P_A]),
+        (x[P_A], gas.p0),
+        (params.supply.p_src, x[P_B]),
+        (x[P_B], gas.p0),
+    ][valve]
+    mdot = 0.5 * iso6358_flow(
+        up, down, params.valve.C, params.valve.b, params.valve.r_lam, gas, xp=np
+    )
+    mdot = mdot if valve in (0, 2) else -mdot
+    volume = bladder_volumes(0.0, params.bladder, xp=np)[0 if own == P_A else 1]
+    assert rate[own] == pytest.approx(gas.kappa * gas.R * gas.T * mdot / volume, rel=1e-12)
+    assert rate[other] == 0.0
+    assert rate[M_A if own == P_A else M_B] == pytest.approx(mdot, rel=1e-12)
+    assert rate[M_SRC] == (pytest.approx(mdot, rel=1e-12) if valve in (0, 2) else 0.0)
+
+
+def test_the_arm_row_includes_the_end_stop():
+    """Beyond its stop the arm feels eq. (5) plus the stop's spring-damper (the plant's arm
+    row), at rest within it eq. (5) alone."""
+    arm = P.arm
+    for alpha, stop in ((arm.alpha_stop + 0.02, True), (0.5 * arm.alpha_stop, False)):
+        x = np.zeros(NX)
+        x[P_A] = x[P_B] = P.gas.p0
+        x[ALPHA], x[ALPHA_RATE] = alpha, 0.3
+        rate = plant_rhs(P, x, np.zeros(4), 1.0e4, xp=np, dt=0.0)
+        friction, _ = lugre(0.3, 0.0, P.friction, xp=np, dt=0.0)
+        eq5 = (
+            arm.omega0**2 * (arm.k * (1.0e4 - friction) - alpha) - 2 * arm.delta * arm.omega0 * 0.3
+        )
+        extra = end_stop_acceleration(alpha, 0.3, arm, xp=np)
+        assert bool(extra != 0.0) is stop
+        assert rate[ALPHA_RATE] == pytest.approx(eq5 + extra, rel=1e-12)
