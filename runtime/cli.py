@@ -179,7 +179,7 @@ def run(args) -> int:
     telemetry, entered = None, False
     live = _status_line if (realtime and sys.stderr.isatty() and not args.json) else None
     try:
-        telemetry = _open_log(args.log, controller) if args.log else None
+        telemetry = open_log(args.log, controller, args.artifact) if args.log else None
         with realtime_priority() if realtime else contextlib.nullcontext(None) as spin:
             entered = True  # from here the loop runs the plant's shutdown on every way out
             _, summary = run_loop(
@@ -247,11 +247,18 @@ def _end_line(summary: dict) -> str:
     return line
 
 
-def _open_log(path: Path, controller):
+def open_log(path: Path, controller, artifact_dir: Path):
+    """The telemetry writer; its metadata name the controller and the SHA-256 of the
+    artifact's controller.json (``synthesize calibrate --log`` checks it)."""
+    from runtime.control.nmpc import sha256_file
     from runtime.telemetry import DEFAULT_TICK_FIELDS, TelemetryWriter
 
     fields = dict(DEFAULT_TICK_FIELDS, x_hat=f"number[{controller.law.A_d.shape[0]}]")
-    return TelemetryWriter(path, tick_fields=fields, metadata={"controller": controller.name})
+    metadata = {
+        "controller": controller.name,
+        "artifact_sha256": sha256_file(artifact_dir / "controller.json"),
+    }
+    return TelemetryWriter(path, tick_fields=fields, metadata=metadata)
 
 
 def _vent_and_close(plant) -> None:

@@ -106,7 +106,7 @@ def test_step_intervals_cover_the_truth_over_seeds(tmp_path):
 def simulated(tmp_path_factory):
     """``calibrate --simulate hidden --quick --json`` once: (out dir, JSON summary)."""
     out = tmp_path_factory.mktemp("cal") / "out"
-    code = main(["calibrate", "--simulate", str(HIDDEN), "--quick", "--json", "--out", str(out)])
+    code = main(["calibrate", "--simulate", str(HIDDEN), "--quick", "--no-loop", "--out", str(out)])
     assert code == 0
     return out
 

@@ -8,7 +8,10 @@
 - steps: the pressure loop of eq. (9)-(13) (``closed_loop.simulate_pressure_schedule``)
   tracking the Fig. 8 staircase 0, 0.1, ..., 1 bar gauge on both bladders, first with the
   bypass closed, then open, with the controller's models taken from the prior (the user's
-  controller), resolved PWM, sensor noise.
+  controller), resolved PWM, sensor noise;
+- log: the controller artifact balancing the plant in the runtime loop
+  (``runtime.loop.run_simulated``, the numpy plant with resolved PWM, sensor noise from the
+  seed), written as ``deploy --log`` writes it.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -111,3 +115,28 @@ def simulate_steps(
     joined = {k: np.concatenate([log[k] for log in logs]) for k in logs[0]}
     t = np.arange(joined["p_a"].size) / config.tick_rate
     return StepData(t=t, **joined)
+
+
+BALANCE_STEP = StepConfig.covering(5, pwm="resolved")  # the robot of the balancing log
+
+
+def simulate_balancing(
+    plant: PlantParams, artifact_dir: Path, path: Path, *, seconds: float, seed: int
+) -> dict:
+    """The artifact balancing ``plant`` for ``seconds`` (from beta = 5 deg), logged to the
+    MCAP ``path``; returns the run's summary (``runtime.loop.summarize``)."""
+    from runtime import artifact
+    from runtime.cli import open_log
+    from runtime.loop import RunOptions, noise_rows, run_simulated
+
+    controller = artifact.load(artifact_dir)
+    n = round(seconds * controller.inner_hz)
+    telemetry = open_log(path, controller, artifact_dir)
+    try:
+        _, summary = run_simulated(
+            controller, plant, BALANCE_STEP, noise_rows(seed, n), options=RunOptions(),
+            telemetry=telemetry,
+        )  # fmt: skip
+    finally:
+        telemetry.close()
+    return summary

@@ -1,6 +1,7 @@
-"""Calibrate from data files (``calibrate``), or run the open-loop experiments on a plant
-that plays the hidden robot, write their data and calibrate from those alone
-(``simulate_and_calibrate``). Everything is written under one output directory.
+"""Calibrate from data files (``calibrate``), or run the experiments on a plant that plays
+the hidden robot, write their data, calibrate from those alone and close the loop through
+the main study (``simulate_and_calibrate``, see ``endtoend``). Everything is written
+under one output directory.
 """
 
 from __future__ import annotations
@@ -11,9 +12,15 @@ from typing import Any
 
 from runtime.physics.params import PlantParams, load_params
 from synthesis import identify as ident
+from synthesis.calibrate import endtoend
 from synthesis.calibrate.arm import ArmSettings
 from synthesis.calibrate.estimate import Estimate
-from synthesis.calibrate.experiments import StepSettings, simulate_arm, simulate_steps
+from synthesis.calibrate.experiments import (
+    StepSettings,
+    simulate_arm,
+    simulate_balancing,
+    simulate_steps,
+)
 from synthesis.calibrate.plantfile import calibrated_mapping, from_si, write_plant
 from synthesis.calibrate.report import write_report
 from synthesis.calibrate.sources import Settings, run_sources
@@ -84,12 +91,29 @@ def _truth_mapping(truth: PlantParams, mapping: dict) -> dict:
     }
 
 
+BALANCE_S = {False: 10.0, True: 6.0}  # balancing log [s], full and --quick
+
+
 def simulate_and_calibrate(
-    hidden_path: Path, out: Path, *, seed: int = 0, quick: bool = False
-) -> Calibration:
-    """The hidden plant at ``hidden_path`` runs the three open-loop experiments (sensor
-    noise from ``seed``); their data go to ``out/data/`` and are calibrated from alone,
-    with the reference plant as prior."""
+    hidden_path: Path,
+    out: Path,
+    *,
+    seed: int = 0,
+    quick: bool = False,
+    loop: bool = True,
+    study: Path = endtoend.MAIN_STUDY,
+) -> tuple[Calibration, dict]:
+    """The hidden plant at ``hidden_path`` runs the open-loop experiments and balances
+    with the default artifact (``study`` run on its own plant, into ``out/default_study``)
+    (sensor noise from ``seed``); their data go to ``out/data/`` and are calibrated from
+    alone, with the reference plant as prior; the study is re-run on the calibrated file
+    (``out/study``) and its controller deployed against the hidden plant.
+
+    ``loop=False``: the open-loop experiments and their calibration only.
+
+    Returns the calibration and the loop's figures: predicted, deployed and default
+    artifact alpha p2p [deg] (None where a run fell), the balancing run's summary (empty
+    without the loop)."""
     hidden = load_params(hidden_path)
     prior = load_params(None)
     arm = QUICK_ARM if quick else ArmSettings()
@@ -100,10 +124,39 @@ def simulate_and_calibrate(
     ident.write_csv(paths["valve"], ident.simulate_valve_experiment(hidden, seed=seed).columns())
     ident.write_csv(paths["arm"], simulate_arm(hidden, arm, seed=seed + 1).columns())
     ident.write_csv(paths["steps"], simulate_steps(hidden, prior, steps, seed=seed + 2).columns())
-    return calibrate(
+    header = f"Data simulated on the hidden plant {hidden_path.name} (seed {seed})."
+    if not loop:
+        cal = calibrate(paths, out, settings=Settings(arm=arm), truth=hidden, header=header)
+        return cal, {}
+    default = endtoend.run_main_study(study, out / "default_study", params=None, quick=quick)
+    log_path = data / "balancing.mcap"
+    balancing = simulate_balancing(
+        hidden, default["artifact"], log_path, seconds=BALANCE_S[quick], seed=seed + 3
+    )
+    if balancing["end_reason"] == "completed" and balancing["balanced"]:
+        paths["log"] = log_path  # a log that ends in a trip or a fall is no balancing log
+    cal = calibrate(
         paths,
         out,
-        settings=Settings(arm=arm),
+        settings=Settings(arm=arm, artifact=default["artifact"]),
         truth=hidden,
-        header=f"Data simulated on the hidden plant {hidden_path.name} (seed {seed}).",
+        header=header,
     )
+    new = endtoend.run_main_study(study, out / "study", params=cal.plant_path, quick=quick)
+    deployed = endtoend.deploy_p2p(hidden, new["artifact"], new["study"], seed=seed + 4)
+    before = endtoend.deploy_p2p(hidden, default["artifact"], default["study"], seed=seed + 4)
+    loop = {
+        "predicted_alpha_p2p_deg": endtoend.predicted_p2p(new["summary"]),
+        "deployed_alpha_p2p_deg": deployed["alpha_p2p_deg"],
+        "default_artifact_alpha_p2p_deg": before["alpha_p2p_deg"],
+        "default_artifact_predicted_alpha_p2p_deg": endtoend.predicted_p2p(default["summary"]),
+        "chosen": new["summary"]["chosen"],
+        "default_chosen": default["summary"]["chosen"],
+        "balancing_log": {
+            "used": "log" in paths,
+            "seconds": BALANCE_S[quick],
+            "alpha_p2p_deg": balancing["alpha_p2p_deg"],
+            "end_reason": balancing["end_reason"],
+        },
+    }
+    return cal, loop

@@ -107,7 +107,33 @@ def plot_steps(result, path: Path) -> None:
     plt.close(fig)
 
 
-PLOTS = {"valve": plot_valve, "arm": plot_arm, "steps": plot_steps}
+def plot_log(result, path: Path) -> None:
+    """The shooting windows: measured and simulated alpha and p_A over the log, and the
+    log-alone identifiability (relative 95 % half-widths)."""
+    plt = pyplot()
+
+    log, sim, starts = result.log, result.simulated, result.starts
+    fig, (ax, ax_p) = plt.subplots(2, 1, figsize=(11, 6), sharex=True, constrained_layout=True)
+    ax.plot(log.t, np.degrees(log.alpha), "k.", ms=1.5, label="measured alpha")
+    ax_p.plot(log.t, (log.p_a - log.p_a.min()) / BAR, "k.", ms=1.5, label="measured p_A")
+    for w, k in enumerate(starts):
+        t = log.t[k : k + sim.shape[1]]
+        ax.plot(t, np.degrees(sim[w, :, 2]), "C0-", lw=1, label="closed loop" if w == 0 else None)
+        ax_p.plot(t, (sim[w, :, 0] - log.p_a.min()) / BAR, "C0-", lw=1)
+    widths = result.identifiability["log_alone_rel_halfwidth"]
+    text = ", ".join(f"{k.split('.')[-1]} {100 * v:.2g}%" for k, v in widths.items())
+    ax.set_title(
+        f"{result.path.name}: windows from the logged state; log-alone 95%: {text}", fontsize=8
+    )
+    ax.set_ylabel("alpha [deg]")
+    ax.legend(loc="upper right")
+    ax_p.set_ylabel("p_A [bar, from the lowest]")
+    ax_p.set_xlabel("time [s]")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+PLOTS = {"valve": plot_valve, "arm": plot_arm, "steps": plot_steps, "log": plot_log}
 
 
 def _cell(x: float) -> str:

@@ -2,8 +2,9 @@
 the estimates of the kinds before it (the pressure steps use the valve fit).
 
 A kind is a :class:`SourceKind`: its command-line flag, what it identifies and a
-``run(path, prior, earlier, settings)`` that returns a result with ``estimates``. A later
-stage (closed-loop balancing logs) is one more entry of SOURCE_KINDS, after these.
+``run(path, prior, earlier, settings)`` that returns a result with ``estimates``. The
+closed-loop balancing log comes last: it starts from, and is combined with, the open-loop
+estimates.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Any
 
 from runtime.physics.params import PlantParams
 from synthesis.calibrate.arm import ArmSettings, calibrate_arm
+from synthesis.calibrate.closedloop import calibrate_log
 from synthesis.calibrate.estimate import Estimate
 from synthesis.calibrate.steps import calibrate_steps
 from synthesis.calibrate.valve import calibrate_valve
@@ -22,9 +24,11 @@ from synthesis.calibrate.valve import calibrate_valve
 
 @dataclass(frozen=True)
 class Settings:
-    """Experiment settings the sources need: the arm multisine's."""
+    """What the sources need besides their files: the arm multisine's settings and the
+    controller artifact the balancing log ran (None: not given)."""
 
     arm: ArmSettings = ArmSettings()
+    artifact: Path | None = None
 
 
 @dataclass(frozen=True)
@@ -55,6 +59,12 @@ SOURCE_KINDS = (
         lambda path, prior, earlier, s: calibrate_steps(
             path, prior, {k: e for k, e in earlier.items() if k.startswith("valve.")}
         ),
+    ),
+    SourceKind(
+        "log",
+        "closed-loop balancing log (the MCAP of deploy --log, or CSV: t, p_src, p_a, p_b "
+        "[Pa abs], alpha, beta [rad], dc_1..dc_4), with --artifact",
+        lambda path, prior, earlier, s: calibrate_log(path, prior, earlier, s.artifact),
     ),
 )
 

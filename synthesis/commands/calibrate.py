@@ -29,13 +29,26 @@ Sources (any subset, each at most once):
                 the bypass open), supply.p_src, sensors.pressure_sigma. Columns: t,
                 p_src, p_a, p_b [Pa abs], alpha [rad], dc_1..dc_4 (valves source->A,
                 A->ambient, source->B, B->ambient), bypass (0/1); one row per PWM period.
+  --log FILE    closed-loop balancing log (the MCAP of deploy --log, or CSV: t, p_src,
+                p_a, p_b, alpha, beta, dc_1..dc_4), with --artifact DIR, the controller
+                it ran: the jax closed loop running that controller is fitted to it over
+                0.2 s windows from the logged state (multiple shooting, jax.grad): dead
+                band a0, a1, friction Fc, Fs, sigma0, V0, arm.delay and
+                sensors.mocap_latency, combined with the other sources' estimates;
+                refused (exit 2, file and field named) for gaps, stuck sensors, a
+                supervisor trip, a missing or mismatching artifact, too short a log.
 Every other entry keeps the prior's value (--prior, default the reference plant), and
 its source says so. Identified entries carry ci95 = [lo, hi] (95% interval).
 
---simulate PLANT.toml: PLANT.toml plays the hidden robot: the three experiments run on it
-with sensor noise (--seed), their data are written under --out DIR/data and calibrated
-from alone; --json adds each parameter's truth. --quick: shorter experiments (5 s
-multisine period, 6 periods averaged; 0.5 s pressure steps).
+--simulate PLANT.toml: PLANT.toml plays the hidden robot, the whole loop runs: the main
+study (studies/paper.toml) on its own plant gives the default artifact (DIR/default_study);
+on PLANT.toml the three experiments and a balancing log of that artifact run with sensor
+noise (--seed), through the numpy plant and the runtime loop (DIR/data); they are
+calibrated from alone; the study is re-run on DIR/plant.toml (DIR/study) and its
+controller deployed against PLANT.toml. --json adds each parameter's truth and
+predicted_alpha_p2p_deg, deployed_alpha_p2p_deg, default_artifact_alpha_p2p_deg.
+--quick: shorter experiments (5 s multisine period, 6 periods averaged; 0.5 s pressure
+steps; 6 s balancing log) and the study's --quick form.
 Exit 0 done, 2 bad input (the file and the field named; nothing written)."""
 
 
@@ -51,8 +64,16 @@ def add_parser(sub) -> None:
     for kind in SOURCE_KINDS:
         p.add_argument(f"--{kind.name}", type=Path, default=None, metavar="FILE", help=kind.help)
     p.add_argument("--prior", type=Path, default=None, help="prior plant TOML (reference)")
+    p.add_argument(
+        "--artifact", type=Path, default=None, metavar="DIR", help="--log: the controller it ran"
+    )
     p.add_argument("--simulate", type=Path, default=None, metavar="PLANT.toml")
     p.add_argument("--quick", action="store_true", help="--simulate: shorter experiments")
+    p.add_argument(
+        "--no-loop",
+        action="store_true",
+        help="--simulate: the open-loop experiments only (no balancing log, no studies)",
+    )
     p.add_argument("--seed", type=seed, default=None, help="--simulate: noise seed (0)")
     hertz = number(0.0, 100.0, "Hz", open_lo=True)
     p.add_argument(
@@ -100,12 +121,23 @@ def _summary(cal, truth, elapsed: float) -> dict:
     prior_kept = [
         f"{g}.{k}" for g, t in cal.mapping.items() for k in t if f"{g}.{k}" not in cal.estimates
     ]
-    return {
+    summary = {
         "parameters": params,
         "prior_kept": prior_kept,
         "sources": {k: r.path.name for k, r in cal.results.items()},
         "run_s": elapsed,
     }
+    if "log" in cal.results:  # the closed-loop fit's identifiability (log alone)
+        info = cal.results["log"].identifiability
+        summary["closed_loop"] = {
+            "windows": int(cal.results["log"].starts.size),
+            "residual_variance_ratio": info["s2"],
+            "fisher_relative_eigenvalues": info["relative_eigenvalues"],
+            "log_alone_rel_halfwidth_95": info["log_alone_rel_halfwidth"],
+            "pinned_by_log": info["pinned"],
+            "limit_cycle": cal.results["log"].validation,
+        }
+    return summary
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,28 +149,32 @@ def run(args: argparse.Namespace) -> int:
     paths = {k.name: getattr(args, k.name) for k in SOURCE_KINDS if getattr(args, k.name)}
     began = time.perf_counter()
     if args.simulate is not None:
-        if paths or args.prior is not None:
+        if paths or args.prior is not None or args.artifact is not None:
             given = next(iter(paths), "prior")
             raise ConfigError(f"--{given}", "--simulate writes its own data: give no sources")
         truth = load_params(args.simulate)
         with output_stage(args) as stage:
-            cal = simulate_and_calibrate(
-                args.simulate, stage, seed=args.seed or 0, quick=args.quick
+            cal, loop = simulate_and_calibrate(
+                args.simulate, stage, seed=args.seed or 0, quick=args.quick, loop=not args.no_loop
             )
     else:
         if not paths:
             names = ", ".join(f"--{k.name}" for k in SOURCE_KINDS)
             raise ConfigError("sources", f"none given: give one or more of {names}, or --simulate")
-        for flag in ("seed", "quick"):
+        for flag in ("seed", "quick", "no_loop"):
             if getattr(args, flag) not in (None, False):
                 raise ConfigError(
-                    f"--{flag}", "only applies with --simulate (fits are deterministic)"
+                    f"--{flag.replace('_', '-')}",
+                    "only applies with --simulate (fits are deterministic)",
                 )
-        truth = None
+        if args.artifact is not None and "log" not in paths:
+            raise ConfigError("--artifact", "only applies with --log (the controller it ran)")
+        truth, loop = None, {}
         arm = ArmSettings(args.period, args.average, args.discard, args.fmin, args.fmax)
+        settings = Settings(arm=arm, artifact=args.artifact)
         with output_stage(args) as stage:
-            cal = calibrate(paths, stage, prior_path=args.prior, settings=Settings(arm=arm))
-    summary = _summary(cal, truth, time.perf_counter() - began) | {"out": str(args.out)}
+            cal = calibrate(paths, stage, prior_path=args.prior, settings=settings)
+    summary = _summary(cal, truth, time.perf_counter() - began) | loop | {"out": str(args.out)}
     if args.json:
         print_json(summary)
     else:
@@ -146,4 +182,7 @@ def run(args: argparse.Namespace) -> int:
             ci = "" if p["ci_low"] is None else f"  [{p['ci_low']:.6g}, {p['ci_high']:.6g}]"
             print(f"{key:24s} {p['value']:.6g}{ci} (SI)")
         print(f"{len(summary['prior_kept'])} entries kept at the prior -> {args.out}/plant.toml")
+        for key in ("predicted", "deployed", "default_artifact"):
+            if f"{key}_alpha_p2p_deg" in summary:
+                print(f"{key} alpha p2p: {summary[f'{key}_alpha_p2p_deg']} deg")
     return 0

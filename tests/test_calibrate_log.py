@@ -1,0 +1,160 @@
+"""``synthesize calibrate --log``: the closed-loop balancing log as a calibration source
+(issue 12, deliverable 2), its refusals, and the whole ``--simulate`` loop (deliverable 4).
+
+The log is the default artifact balancing the hidden plant tests/data/hidden_plant.toml
+in the runtime loop, written as ``deploy --log`` writes it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from runtime.physics.params import load_params
+from runtime.telemetry import TelemetryWriter, read_log
+from synthesis import identify as ident
+from synthesis.calibrate.balancing import read_balancing_log
+from synthesis.calibrate.experiments import simulate_balancing
+from synthesis.cli import main
+
+DATA = Path(__file__).parent / "data"
+HIDDEN = DATA / "hidden_plant.toml"
+ARTIFACT = DATA / "lqg-aware-artifact"
+
+
+@pytest.fixture(scope="module")
+def balancing(tmp_path_factory):
+    """A 2.5 s balancing log of the stored artifact on the hidden plant (MCAP)."""
+    path = tmp_path_factory.mktemp("log") / "balancing.mcap"
+    summary = simulate_balancing(load_params(HIDDEN), ARTIFACT, path, seconds=2.5, seed=0)
+    assert summary["end_reason"] == "completed" and summary["balanced"]
+    return path
+
+
+def _refused(argv, out: Path, capsys, *expected: str) -> None:
+    code = main([*argv, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    for text in expected:
+        assert text in err, err
+    assert not out.exists()
+
+
+def _csv(balancing, tmp_path, edit, name="bad_log.csv") -> Path:
+    log = read_balancing_log(balancing, ARTIFACT, load_params(None))
+    path = tmp_path / name
+    ident.write_csv(path, edit(log.columns()))
+    return path
+
+
+def _rewrite(balancing, tmp_path, edit, metadata=None) -> Path:
+    """The MCAP log rewritten tick by tick with ``edit(k, record) -> record``."""
+    log = read_log(balancing)
+    path = tmp_path / "edited.mcap"
+    fields = {k: v for k, v in log.fields.items()}
+    writer = TelemetryWriter(path, tick_fields=fields, metadata=metadata or log.metadata)
+    n = log.ticks["t"].size
+    for k in range(n):
+        record = {f: log.ticks[f][k] for f in fields}
+        record = {f: (v.tolist() if isinstance(v, np.ndarray) else v) for f, v in record.items()}
+        writer.log_tick(**edit(k, record))
+    writer.close()
+    return path
+
+
+def test_log_replays_the_artifact_and_carries_its_digest(balancing):
+    from runtime.control.nmpc import sha256_file
+
+    log = read_balancing_log(balancing, ARTIFACT, load_params(None))
+    assert read_log(balancing).metadata["artifact_sha256"] == sha256_file(
+        ARTIFACT / "controller.json"
+    )
+    assert len(log.ctrl) == log.t.size == 500
+    assert log.ctrl[4].pressure.tick == 4.0  # the state before tick 4, as replayed
+
+
+def test_bad_logs_are_refused_naming_file_and_field(balancing, tmp_path, capsys):
+    out = tmp_path / "never"
+    log = ["calibrate", "--log"]
+    _refused([*log, str(balancing)], out, capsys, "--artifact", "needs the controller")
+    _refused([*log, str(balancing), "--artifact", str(tmp_path)], out, capsys, "artifact missing")
+    _refused(["calibrate", "--artifact", str(ARTIFACT), "--valve", "x.csv"], out, capsys, "--log")
+
+    def gap(c):
+        keep = np.ones(c["t"].size, bool)
+        keep[300:305] = False
+        return {k: v[keep] for k, v in c.items()}
+
+    def stuck(c):
+        c["alpha"][200:215] = c["alpha"][200]
+        return c
+
+    def degrees(c):
+        return c | {"alpha": np.degrees(c["alpha"]) * 20.0}
+
+    def short(c):
+        return {k: v[:300] for k, v in c.items()}
+
+    def other_duties(c):
+        c["dc_1"][250:] = np.clip(c["dc_1"][250:] + 0.01, 0.0, 1.0)
+        return c
+
+    cases = (
+        (gap, "bad_log.csv:t", "gap"),
+        (stuck, "bad_log.csv:alpha", "stuck"),
+        (degrees, "bad_log.csv:alpha", "units"),
+        (short, "bad_log.csv:t", "too short"),
+        (other_duties, "bad_log.csv:dc_1", "not recorded with this controller"),
+    )
+    for edit, *expected in cases:
+        path = _csv(balancing, tmp_path, edit)
+        _refused([*log, str(path), "--artifact", str(ARTIFACT)], out, capsys, *expected)
+
+    def trip(k, r):
+        return r | ({"mode": "tripped", "reason": "overpressure"} if k >= 350 else {})
+
+    path = _rewrite(balancing, tmp_path, trip)
+    _refused(
+        [*log, str(path), "--artifact", str(ARTIFACT)], out, capsys,
+        "edited.mcap:mode", "tripped", "overpressure",
+    )  # fmt: skip
+
+    def lost(k, r):
+        return r | {"fresh": k != 320}
+
+    path = _rewrite(balancing, tmp_path, lost)
+    _refused([*log, str(path), "--artifact", str(ARTIFACT)], out, capsys, "edited.mcap:fresh")
+    other = tmp_path / "other-artifact"
+    shutil.copytree(ARTIFACT, other)
+    doc = json.loads((other / "controller.json").read_text())
+    doc["pressure_loop"]["jitter_amp"] = 4100.0
+    (other / "controller.json").write_text(json.dumps(doc, indent=2))
+    _refused(
+        [*log, str(balancing), "--artifact", str(other)], out, capsys,
+        "balancing.mcap:metadata.artifact_sha256",
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+def test_simulate_closes_the_loop(tmp_path, capsys):
+    """``--simulate --quick``: the closed-loop fit runs, its identifiability is reported,
+    and the loop's three alpha p2p figures are in the JSON."""
+    out = tmp_path / "loop"
+    code = main(["calibrate", "--simulate", str(HIDDEN), "--quick", "--json", "--out", str(out)])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0
+    cl = summary["closed_loop"]
+    assert summary["balancing_log"]["used"] and cl["windows"] >= 10
+    assert set(cl["log_alone_rel_halfwidth_95"]) >= {"valve.a0", "friction.Fs", "T"}
+    p = summary["parameters"]
+    for key in ("friction.Fs", "sensors.mocap_latency", "arm.delay"):
+        assert p[key]["source"].startswith("identified from balancing.mcap"), p[key]
+    h = load_params(HIDDEN).as_dict()
+    assert abs(p["arm.delay"]["value"] - h["arm.delay"]) < 1e-3
+    for key in ("predicted", "deployed", "default_artifact"):
+        assert f"{key}_alpha_p2p_deg" in summary
+    assert (out / "log_fit.png").stat().st_size > 10_000
