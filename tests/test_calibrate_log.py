@@ -158,3 +158,16 @@ def test_simulate_closes_the_loop(tmp_path, capsys):
     for key in ("predicted", "deployed", "default_artifact"):
         assert f"{key}_alpha_p2p_deg" in summary
     assert (out / "log_fit.png").stat().st_size > 10_000
+
+
+def test_limit_cycle_figures_of_a_known_sine():
+    """A 3.8 Hz, 2 deg p2p sine in alpha and a 0.1 bar amplitude sine in Delta p."""
+    from synthesis.calibrate.closedloop import limit_cycle
+
+    t = np.arange(2000) / 200.0
+    alpha = np.radians(1.0) * np.sin(2 * np.pi * 3.8 * t)
+    dp = 1e4 * np.sin(2 * np.pi * 3.8 * t + 1.0)
+    lc = limit_cycle(t, alpha, dp)
+    assert lc["alpha_p2p_deg"] == pytest.approx(2.0, rel=1e-3)
+    assert lc["frequency_hz"] == pytest.approx(3.8, abs=0.1)  # the 0.1 Hz line spacing
+    assert lc["dp_rms_bar"] == pytest.approx(0.1 / np.sqrt(2), rel=1e-2)

@@ -11,8 +11,9 @@ a few ticks and its loss is piecewise constant in the parameters (measured: rms 
 5 sigma after fitting the windows' starts at the true parameters). Multiple shooting: the
 log is cut into consecutive windows of WINDOW ticks (after SKIP_S of start-up), each
 started from the logged state: measured pressures and angles, the Delta-p history from the
-logged pressures, plus five per-window nuisance parameters (angle offsets and rates of
-the arm and pendulum, the LuGre bristle state), so that the chaotic limit cycle never runs
+logged pressures, plus seven per-window nuisance parameters (angle offsets and rates of
+the arm and pendulum, the LuGre bristle state, the pressures' offsets from their noisy
+first readings), so that the chaotic limit cycle never runs
 long enough to ruin the gradient. Residuals: the simulated measurements (p_A, p_B, alpha
 and beta through the capture latency) minus the logged ones, each over its sensor's noise
 sigma. Whether the fitted plant with the artifact in the loop reproduces the limit cycle
@@ -61,11 +62,11 @@ MAX_WINDOWS = 40  # windows used (evenly spread over the log)
 SUBSTEPS = 5  # RK4 steps per tick in the fit
 FIT_STEP = StepConfig.covering(SUBSTEPS, pwm="resolved")  # the dead band as switching delay
 UNPINNED = 0.5  # relative 95 % half-width from the log alone above which it is not pinned
-N_NUISANCE = 5  # per window: d_alpha, alpha_rate, d_beta, beta_rate, z
-NUISANCE_SCALE = np.array([1e-3, 0.1, 1e-3, 0.1, 1e-4])  # rad, rad/s, rad, rad/s, rad
+N_NUISANCE = 7  # per window: d_alpha, alpha_rate, d_beta, beta_rate, z, d_p_A, d_p_B
+NUISANCE_SCALE = np.array([1e-3, 0.1, 1e-3, 0.1, 1e-4, 100.0, 100.0])  # rad, rad/s, rad, Pa
 METHOD = (
-    "multiple-shooting fit of the jax closed loop running the logged controller "
-    "(jax.grad, L-BFGS-B; Laplace 95% interval, earlier sources as priors)"
+    "multiple-shooting fit of the jax plant to the closed-loop log, driven by the logged "
+    "controller's duties (jax.grad, L-BFGS-B; Laplace 95% interval, earlier sources as priors)"
 )
 
 
@@ -154,7 +155,7 @@ def _window_inputs(log: BalancingLog, starts: np.ndarray, config: StepConfig) ->
 
 def _rollout(plant, config: StepConfig, w, nuisance):
     """One window's simulated measurements (WINDOW, 4) from its inputs ``w`` and its
-    nuisance (5,) (in NUISANCE_SCALE units): the plant driven by the logged duties (the
+    nuisance (N_NUISANCE,) (in NUISANCE_SCALE units): the plant driven by the logged duties (the
     controller's, as the replay confirmed), measured as the sensors measure it."""
     import jax
     import jax.numpy as jnp
@@ -167,7 +168,8 @@ def _rollout(plant, config: StepConfig, w, nuisance):
     nu = nuisance * NUISANCE_SCALE
     alpha, beta = w["angles"][0] + nu[0], w["angles"][1] + nu[2]
     zero = jnp.zeros(())
-    x0 = jnp.stack([w["p0"][0], w["p0"][1], alpha, nu[1], beta, nu[3], nu[4], zero, zero, zero])
+    p_a, p_b = w["p0"][0] + nu[5], w["p0"][1] + nu[6]
+    x0 = jnp.stack([p_a, p_b, alpha, nu[1], beta, nu[3], nu[4], zero, zero, zero])
     back = jnp.zeros(10).at[2].set(nu[1]).at[4].set(nu[3]) / config.tick_rate
     state0 = PlantState(x0, w["history"], w["duty_prev"])
 
@@ -185,7 +187,7 @@ def _rollout(plant, config: StepConfig, w, nuisance):
 def _compiled():
     """(simulate, loss and gradient), jitted once per process.
 
-    simulate(theta, nuisance (W, 5), plant, inputs) -> (W, WINDOW, 4);
+    simulate(theta, nuisance (W, N_NUISANCE), plant, inputs) -> (W, WINDOW, 4);
     value_and_grad(params, plant, inputs, weights, prior) of the loss
     0.5 sum r^2 + 0.5 sum ((theta - mean) / sd)^2 over params = (theta, nuisance)."""
     import jax
@@ -316,7 +318,7 @@ def calibrate_log(
 
 
 def _jacobian(residual, theta, nu):
-    """Central differences: (n_res, P) for THETA and (W, WINDOW*4, 5) for each window's
+    """Central differences: (n_res, P) for THETA and (W, WINDOW*4, N_NUISANCE) for each window's
     own nuisances (a nuisance moves only its own window: one difference per coordinate)."""
     cols = []
     for i in range(theta.size):

@@ -118,7 +118,13 @@ def plot_log(result, path: Path) -> None:
     ax_p.plot(log.t, (log.p_a - log.p_a.min()) / BAR, "k.", ms=1.5, label="measured p_A")
     for w, k in enumerate(starts):
         t = log.t[k : k + sim.shape[1]]
-        ax.plot(t, np.degrees(sim[w, :, 2]), "C0-", lw=1, label="closed loop" if w == 0 else None)
+        ax.plot(
+            t,
+            np.degrees(sim[w, :, 2]),
+            "C0-",
+            lw=1,
+            label="model, logged duties" if w == 0 else None,
+        )
         ax_p.plot(t, (sim[w, :, 0] - log.p_a.min()) / BAR, "C0-", lw=1)
     widths = result.identifiability["log_alone_rel_halfwidth"]
     text = ", ".join(f"{k.split('.')[-1]} {100 * v:.2g}%" for k, v in widths.items())
