@@ -141,22 +141,28 @@ def test_bad_logs_are_refused_naming_file_and_field(balancing, tmp_path, capsys)
 
 @pytest.mark.slow
 def test_simulate_closes_the_loop(tmp_path, capsys):
-    """``--simulate --quick``: the closed-loop fit runs, its identifiability is reported,
-    and the loop's three alpha p2p figures are in the JSON."""
+    """``--simulate --quick``: the closed-loop fit runs, what the log pins comes from it
+    and what it does not is said with its number, and the loop's three alpha p2p figures
+    are in the JSON with the prediction held to 1.5x by the deployment (issue 12 target)."""
     out = tmp_path / "loop"
     code = main(["calibrate", "--simulate", str(HIDDEN), "--quick", "--json", "--out", str(out)])
     summary = json.loads(capsys.readouterr().out)
     assert code == 0
     cl = summary["closed_loop"]
     assert summary["balancing_log"]["used"] and cl["windows"] >= 10
-    assert set(cl["log_alone_rel_halfwidth_95"]) >= {"valve.a0", "friction.Fs", "T"}
+    widths, pinned = cl["log_alone_rel_halfwidth_95"], cl["pinned_by_log"]
+    assert set(widths) == set(pinned) >= {"valve.a0", "friction.Fs", "T"}
     p = summary["parameters"]
-    for key in ("friction.Fs", "sensors.mocap_latency", "arm.delay"):
-        assert p[key]["source"].startswith("identified from balancing.mcap"), p[key]
+    for key, yes in pinned.items():
+        key = "arm.delay" if key == "T" else key
+        assert yes == p[key]["source"].startswith("identified from balancing.mcap"), key
+        assert yes == (widths.get(key, widths["T"]) <= 0.5)
+    assert pinned["sensors.mocap_latency"]  # the log separates latency from delay
     h = load_params(HIDDEN).as_dict()
     assert abs(p["arm.delay"]["value"] - h["arm.delay"]) < 1e-3
-    for key in ("predicted", "deployed", "default_artifact"):
-        assert f"{key}_alpha_p2p_deg" in summary
+    predicted, deployed = summary["predicted_alpha_p2p_deg"], summary["deployed_alpha_p2p_deg"]
+    assert summary["default_artifact_alpha_p2p_deg"] is not None
+    assert deployed is not None and deployed <= 1.5 * predicted and predicted <= 1.5 * deployed
     assert (out / "log_fit.png").stat().st_size > 10_000
 
 
