@@ -177,3 +177,25 @@ def test_limit_cycle_figures_of_a_known_sine():
     assert lc["alpha_p2p_deg"] == pytest.approx(2.0, rel=1e-3)
     assert lc["frequency_hz"] == pytest.approx(3.8, abs=0.1)  # the 0.1 Hz line spacing
     assert lc["dp_rms_bar"] == pytest.approx(0.1 / np.sqrt(2), rel=1e-2)
+
+
+def test_marginal_information_matches_the_full_inverse():
+    """The Schur complement over each window's nuisances equals the THETA block of the
+    full (J^T J)^-1 (the oracle: one dense inverse), and s^2 is RSS / (n - p)."""
+    from synthesis.calibrate import closedloop as cl
+
+    rng = np.random.default_rng(1)
+    w, m, p, q = 6, cl.WINDOW * 4, len(cl.THETA), cl.N_NUISANCE
+    jac_t = rng.standard_normal((w * m, p))
+    jac_n = rng.standard_normal((w, m, q))
+    r = rng.standard_normal(w * m)
+    full = np.zeros((w * m, p + w * q))
+    full[:, :p] = jac_t
+    for j in range(w):
+        full[j * m : (j + 1) * m, p + j * q : p + (j + 1) * q] = jac_n[j]
+    theta = np.ones(p)
+    info = cl._information(r, jac_t, jac_n, np.full(p, 1e12), theta)
+    s2 = float(r @ r) / (w * m - p - w * q)
+    assert info["s2"] == pytest.approx(s2, rel=1e-12)
+    oracle = s2 * np.linalg.inv(full.T @ full)[:p, :p]
+    np.testing.assert_allclose(info["cov"], oracle, rtol=1e-6)

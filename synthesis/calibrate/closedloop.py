@@ -278,7 +278,8 @@ def calibrate_log(
     base = dataclasses.replace(base, provenance=())
     mean, sd = _priors(prior, earlier)
     theta0 = mean.copy()
-    nu0 = _initial_nuisance(log, starts, theta0[7] * THETA[7].scale)
+    i_lat = NAMES.index("sensors.mocap_latency")
+    nu0 = _initial_nuisance(log, starts, theta0[i_lat] * THETA[i_lat].scale)
     inputs = _window_inputs(log, starts, FIT_STEP)
     s = base.sensors
     weights = jnp.asarray(1.0 / np.array([s.pressure_sigma] * 2 + [s.mocap_sigma] * 2))
@@ -308,8 +309,8 @@ def calibrate_log(
 
     r, sim = residual(theta, nu)
     jac_t, jac_n = _jacobian(residual, theta, nu)
-    info = _information(r, jac_t, jac_n, sd)
-    estimates = _estimates(path, theta, info, earlier, prior)
+    info = _information(r, jac_t, jac_n, sd, theta)
+    estimates = _estimates(path, theta, info)
     values = {p.name: float(theta[i] * p.scale) for i, p in enumerate(THETA)}
     measured = np.asarray(inputs["measured"])
     fitted = base.replace(**{e.key: e.value for e in estimates})
@@ -337,10 +338,11 @@ def _jacobian(residual, theta, nu):
     return jac_t, jac_n
 
 
-def _information(r, jac_t, jac_n, prior_sd) -> dict:
-    """Fisher matrices on THETA with the nuisances marginalised (Schur complement), of the
-    log alone and with the priors; s^2 = RSS / (n - p); the posterior covariance; the
-    log-alone eigenvalues (relative units) and relative 95 % half-widths."""
+def _information(r, jac_t, jac_n, prior_sd, theta) -> dict:
+    """The log's Fisher matrix on THETA with the nuisances marginalised (Schur complement),
+    s^2 = RSS / (n - p); the posterior covariance (with the priors, theta units); from the
+    log alone, in relative units (theta (P,) the estimate): the Fisher eigenvalues, each
+    parameter's relative 95 % half-width and whether it is pinned (<= UNPINNED)."""
     w = jac_n.shape[0]
     n_t = jac_t.shape[1]
     jt = jac_t.reshape(w, WINDOW * 4, n_t)
@@ -353,24 +355,22 @@ def _information(r, jac_t, jac_n, prior_sd) -> dict:
     dof = n - n_t - w * N_NUISANCE
     s2 = float(np.sum(r**2)) / dof
     f_post = f_log / s2 + np.diag(1.0 / prior_sd**2)
-    cov = np.linalg.inv(f_post)
-    return {"f_log": f_log, "s2": s2, "dof": dof, "cov": cov}
-
-
-def _estimates(path, theta, info, earlier, prior) -> tuple[Estimate, ...]:
-    """Estimates by plant key (SI) with Laplace intervals; the log-alone identifiability
-    decides what it reports as pinned by the log."""
-    cov, s2, f_log = info["cov"], info["s2"], info["f_log"]
-    z = t_quantile(info["dof"])
     scale = np.abs(theta) + 1e-12
-    rel = f_log / s2 / np.outer(1.0 / scale, 1.0 / scale)  # Fisher in relative units
-    with np.errstate(divide="ignore", invalid="ignore"):
-        log_cov = np.linalg.pinv(rel)
-    log_half = z * np.sqrt(np.maximum(np.diag(log_cov), 0.0))
-    eig = np.linalg.eigvalsh(rel)
-    info["relative_eigenvalues"] = eig.tolist()
-    info["log_alone_rel_halfwidth"] = dict(zip(NAMES, log_half.tolist(), strict=True))
-    info["pinned"] = {n: bool(h <= UNPINNED) for n, h in zip(NAMES, log_half, strict=True)}
+    rel = f_log / s2 * np.outer(scale, scale)  # the log's Fisher in relative units
+    half = t_quantile(dof) * np.sqrt(np.maximum(np.diag(np.linalg.pinv(rel)), 0.0))
+    return {
+        "s2": s2,
+        "dof": dof,
+        "cov": np.linalg.inv(f_post),
+        "relative_eigenvalues": np.linalg.eigvalsh(rel).tolist(),
+        "log_alone_rel_halfwidth": dict(zip(NAMES, half.tolist(), strict=True)),
+        "pinned": {n: bool(h <= UNPINNED) for n, h in zip(NAMES, half, strict=True)},
+    }
+
+
+def _estimates(path: Path, theta: np.ndarray, info: dict) -> tuple[Estimate, ...]:
+    """Estimates by plant key (SI) with Laplace intervals, for what the log pins."""
+    cov = info["cov"]
     values = {p.name: theta[i] * p.scale for i, p in enumerate(THETA)}
     sds = {p.name: math.sqrt(cov[i, i]) * p.scale for i, p in enumerate(THETA)}
     source = f"identified from {path.name} by {METHOD}"
