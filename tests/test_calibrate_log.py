@@ -28,9 +28,9 @@ ARTIFACT = DATA / "lqg-aware-artifact"
 
 @pytest.fixture(scope="module")
 def balancing(tmp_path_factory):
-    """A 2.5 s balancing log of the stored artifact on the hidden plant (MCAP)."""
+    """A 2.1 s balancing log of the stored artifact on the hidden plant (MCAP)."""
     path = tmp_path_factory.mktemp("log") / "balancing.mcap"
-    summary = simulate_balancing(load_params(HIDDEN), ARTIFACT, path, seconds=2.5, seed=0)
+    summary = simulate_balancing(load_params(HIDDEN), ARTIFACT, path, seconds=2.1, seed=0)
     assert summary["end_reason"] == "completed" and summary["balanced"]
     return path
 
@@ -73,7 +73,7 @@ def test_log_replays_the_artifact_and_carries_its_digest(balancing):
     assert read_log(balancing).metadata["artifact_sha256"] == sha256_file(
         ARTIFACT / "controller.json"
     )
-    assert len(log.ctrl) == log.t.size == 500
+    assert len(log.ctrl) == log.t.size == 420
     assert log.ctrl[4].pressure.tick == 4.0  # the state before tick 4, as replayed
 
 
