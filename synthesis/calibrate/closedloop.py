@@ -30,8 +30,9 @@ set by C/V0, the dead band and tau_p (the artifact's), and is fitted through the
 Earlier sources' estimates enter as Gaussian priors (their 95 % intervals), so the result
 is their posterior with the log; T gets the arm source's interval. The loss is minimised
 by L-BFGS-B on ``jax.value_and_grad``; the interval is the Laplace (Gauss-Newton)
-covariance s^2 (J^T J)^-1 with J by central differences (the windows are independent, so
-each nuisance column is one difference for all windows), nuisances marginalised.
+covariance s^2 (J^T J)^-1 with J in forward mode (``jax.jvp``; the windows are
+independent, so each nuisance column is one tangent for all windows), nuisances
+marginalised.
 Identifiability: the Fisher matrix of the log alone on THETA (nuisances marginalised by
 the Schur complement), in relative units; its eigenvalues and each parameter's relative
 95 % half-width from the log alone. A parameter the log does not pin down (half-width
@@ -185,9 +186,11 @@ def _rollout(plant, config: StepConfig, w, nuisance):
 
 @functools.cache
 def _compiled():
-    """(simulate, loss and gradient), jitted once per process.
+    """(simulate, loss and gradient, tangent), jitted once per process.
 
     simulate(theta, nuisance (W, N_NUISANCE), plant, inputs) -> (W, WINDOW, 4);
+    tangent(theta, nuisance, d_theta, d_nuisance, plant, inputs): its directional
+    derivative (forward mode), (W, WINDOW, 4);
     value_and_grad(params, plant, inputs, weights, prior) of the loss
     0.5 sum r^2 + 0.5 sum ((theta - mean) / sd)^2 over params = (theta, nuisance)."""
     import jax
@@ -208,7 +211,13 @@ def _compiled():
         mean, sd = prior
         return 0.5 * jnp.sum(r**2) + 0.5 * jnp.sum(((theta - mean) / sd) ** 2)
 
-    return jax.jit(simulate), jax.jit(jax.value_and_grad(loss))
+    def tangent(theta, nuisance, d_theta, d_nuisance, plant, inputs):
+        def f(th, nu):
+            return simulate(th, nu, plant, inputs)
+
+        return jax.jvp(f, (theta, nuisance), (d_theta, d_nuisance))[1]
+
+    return jax.jit(simulate), jax.jit(jax.value_and_grad(loss)), jax.jit(tangent)
 
 
 def _priors(prior: PlantParams, earlier: dict[str, Estimate]) -> tuple[np.ndarray, np.ndarray]:
@@ -283,7 +292,7 @@ def calibrate_log(
     inputs = _window_inputs(log, starts, FIT_STEP)
     s = base.sensors
     weights = jnp.asarray(1.0 / np.array([s.pressure_sigma] * 2 + [s.mocap_sigma] * 2))
-    simulate, value_and_grad = _compiled()
+    simulate, value_and_grad, jvp = _compiled()
     prior_j = (jnp.asarray(mean), jnp.asarray(sd))
     n_t = len(THETA)
     bounds = [(p.lo, p.hi) for p in THETA] + [(None, None)] * nu0.size
@@ -308,7 +317,13 @@ def calibrate_log(
         return (sim - np.asarray(inputs["measured"])) * np.asarray(weights), sim
 
     r, sim = residual(theta, nu)
-    jac_t, jac_n = _jacobian(residual, theta, nu)
+
+    def tangent(th, n, t_th, t_n):
+        return jvp(
+            jnp.asarray(th), jnp.asarray(n), jnp.asarray(t_th), jnp.asarray(t_n), base, inputs
+        )
+
+    jac_t, jac_n = _jacobian(tangent, theta, nu, np.asarray(weights))
     info = _information(r, jac_t, jac_n, sd, theta)
     estimates = _estimates(path, theta, info)
     values = {p.name: float(theta[i] * p.scale) for i, p in enumerate(THETA)}
@@ -318,22 +333,24 @@ def calibrate_log(
     return ClosedLoopCalibration(path, log, starts, sim, measured, values, info, estimates, check)
 
 
-def _jacobian(residual, theta, nu):
-    """Central differences: (n_res, P) for THETA and (W, WINDOW*4, N_NUISANCE) for each window's
-    own nuisances (a nuisance moves only its own window: one difference per coordinate)."""
+def _jacobian(tangent, theta, nu, weights):
+    """Forward-mode derivatives (``jax.jvp`` through the windows, the derivative of the
+    branch the fit's gradient follows: a central difference across a valve that opens at
+    the dead band's edge would see the jump): (n_res, P) for THETA and (W, WINDOW*4,
+    N_NUISANCE) for each window's own nuisances (a nuisance moves only its own window, so
+    one tangent per coordinate serves every window)."""
+    w = nu.shape[0]
     cols = []
     for i in range(theta.size):
-        h = 1e-5 * max(abs(theta[i]), 1e-2)
-        e = np.zeros(theta.size)
-        e[i] = h
-        cols.append((residual(theta + e, nu)[0] - residual(theta - e, nu)[0]).ravel() / (2 * h))
+        t_theta = np.zeros(theta.size)
+        t_theta[i] = 1.0
+        cols.append((np.asarray(tangent(theta, nu, t_theta, np.zeros_like(nu))) * weights).ravel())
     jac_t = np.stack(cols, axis=-1)
-    w = nu.shape[0]
     jac_n = np.zeros((w, WINDOW * 4, N_NUISANCE))
     for c in range(N_NUISANCE):
-        e = np.zeros_like(nu)
-        e[:, c] = 1e-4
-        d = (residual(theta, nu + e)[0] - residual(theta, nu - e)[0]) / 2e-4
+        t_nu = np.zeros_like(nu)
+        t_nu[:, c] = 1.0
+        d = np.asarray(tangent(theta, nu, np.zeros(theta.size), t_nu)) * weights
         jac_n[:, :, c] = d.reshape(w, -1)
     return jac_t, jac_n
 
