@@ -291,7 +291,8 @@ def calibrate_log(
     nu0 = _initial_nuisance(log, starts, theta0[i_lat] * THETA[i_lat].scale)
     inputs = _window_inputs(log, starts, FIT_STEP)
     s = base.sensors
-    weights = jnp.asarray(1.0 / np.array([s.pressure_sigma] * 2 + [s.mocap_sigma] * 2))
+    sigmas = np.array([s.pressure_sigma] * 2 + [s.mocap_sigma] * 2)
+    weights = jnp.asarray(1.0 / sigmas).reshape(1, 1, 4)  # (W, WINDOW, 4) residuals
     simulate, value_and_grad, jvp = _compiled()
     prior_j = (jnp.asarray(mean), jnp.asarray(sd))
     n_t = len(THETA)
