@@ -140,6 +140,7 @@ def test_bad_logs_are_refused_naming_file_and_field(balancing, tmp_path, capsys)
 
 
 @pytest.mark.slow
+@pytest.mark.loop
 def test_simulate_closes_the_loop(tmp_path, capsys):
     """``--simulate --quick``: the closed-loop fit runs, what the log pins comes from it
     and what it does not is said with its number, and the loop's three alpha p2p figures
