@@ -90,7 +90,13 @@ def test_interrupted_study_keeps_the_previous_output(sig, code, tmp_path):
     ]
     assert {p.name: p.read_bytes() for p in out.iterdir()} == before
     assert MANIFEST in before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["O", "seed.mcap"]
+    # no stage left; the tasks finished before the signal are kept beside --out for
+    # `--resume` (README, "Studies on a cluster"), whole files only
+    beside = sorted(p.name for p in tmp_path.iterdir())
+    assert beside in (["O", "seed.mcap"], [".O.tasks", "O", "seed.mcap"]), beside
+    if ".O.tasks" in beside:
+        kept = [p.name for p in (tmp_path / ".O.tasks").iterdir()]
+        assert "study.json" in kept and all(n == "study.json" or n.endswith(".npz") for n in kept)
 
 
 @pytest.mark.slow
