@@ -25,7 +25,7 @@ from runtime.tables import read_parquet
 from synthesis import cluster, tasks
 from synthesis.cli import main
 from synthesis.evaluate import run_set
-from synthesis.jaxsetup import CACHE_ENV, enable_compilation_cache
+from synthesis.jaxsetup import CACHE_ENV, compilation_cache_dir, enable_compilation_cache
 from synthesis.study import load_study
 from synthesis.taskcache import TaskCache, side_directory
 
@@ -96,9 +96,12 @@ def tiny(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def jax_cache(tmp_path_factory):
-    """A persistent compilation cache for this module (workers read it via the env)."""
+    """A persistent compilation cache shared with the workers (through the env): the
+    session's (tests/conftest.py), or one for this module when the caller turned it off."""
+    if compilation_cache_dir() is not None:
+        yield compilation_cache_dir()
+        return
     directory = str(tmp_path_factory.mktemp("jaxcache"))
-    previous = os.environ.get(CACHE_ENV)
     os.environ[CACHE_ENV] = directory
     enable_compilation_cache(directory)
     yield directory
@@ -106,10 +109,7 @@ def jax_cache(tmp_path_factory):
     from jax._src import compilation_cache
 
     compilation_cache.reset_cache()
-    if previous is None:
-        os.environ.pop(CACHE_ENV)
-    else:
-        os.environ[CACHE_ENV] = previous
+    os.environ[CACHE_ENV] = "off"
 
 
 @pytest.fixture(scope="module")
