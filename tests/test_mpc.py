@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -179,6 +180,7 @@ def test_pressure_loop_augmentation():
         ({"horizon": 0}, "mpc.horizon", "0"),
         ({"horizon": 2.5}, "mpc.horizon", "2.5"),
         ({"u_min": 3.0, "u_max": -3.0}, "mpc.u_min", "3.0"),
+        ({"u_min": 2.0, "u_max": 2.0}, "mpc.u_min", "empty input range"),
         ({"du_max": 0.0}, "mpc.du_max", "0.0"),
         ({"du_max": float("nan")}, "mpc.du_max", "nan"),
         ({"alpha_max": 0.0}, "alpha_max", "0.0"),
@@ -473,3 +475,16 @@ def test_bench_scenario_uses_the_eq15_range():
     params = bench.bench_params()
     assert (params.u_min, params.u_max) == pytest.approx((-3.0, 3.0))  # eq. (15), Sec. V
     assert params.horizon == 25  # 0.5 s at 50 Hz
+
+
+def test_the_slack_unit_of_a_linear_only_slack_matches_its_slope(params):
+    """With no quadratic slack weight (w2 = 0) the slack's unit makes its cost slope, 2 h
+    over w1, match the input's curvature h (runtime.control.mpc.osqp_data); with w2 > 0
+    its curvature: sqrt(h / w2)."""
+    from runtime.control.mpc import hessian_scale, osqp_data
+
+    for w2 in (0.0, 40.0):
+        design = _design(params.A_d, params.B_d, slack_quadratic=w2)
+        h = hessian_scale(design)
+        expect = math.sqrt(h / w2) if w2 > 0 else 2 * h / design.slack_linear
+        assert osqp_data(design).slack_unit == pytest.approx(expect, rel=1e-15)

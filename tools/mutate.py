@@ -325,6 +325,8 @@ def _swap_in(module_name: str, mutated: str) -> None:
                 prev = vars(old).get(attr)
                 if isinstance(value, types.FunctionType) and isinstance(prev, types.FunctionType):
                     _swap_code(prev, value)
+                elif isinstance(value, classmethod | staticmethod) and type(prev) is type(value):
+                    _swap_code(prev.__func__, value.__func__)
                 elif isinstance(value, property) and isinstance(prev, property):
                     _swap_code(prev.fget, value.fget)
         elif not isinstance(new, types.ModuleType) and not key.startswith("__"):
