@@ -476,3 +476,21 @@ def test_the_arm_row_includes_the_end_stop():
         extra = end_stop_acceleration(alpha, 0.3, arm, xp=np)
         assert bool(extra != 0.0) is stop
         assert rate[ALPHA_RATE] == pytest.approx(eq5 + extra, rel=1e-12)
+
+
+def test_the_bypass_bleeds_each_bladder_to_ambient():
+    """Sec. III (bypass): with every valve closed, each bladder vents through its own
+    throttle at eq. (1)'s rate, the ISO 6358 flow of the bypass to ambient; the source
+    gives nothing."""
+    params = dataclasses.replace(P, bypass=dataclasses.replace(P.bypass, enabled=1.0))
+    gas, bp = params.gas, params.bypass
+    x = np.zeros(NX)
+    x[P_A], x[P_B] = 2.0e5, 2.6e5
+    rate = plant_rhs(params, x, np.zeros(4), 0.0, xp=np, dt=0.0)
+    v_a, v_b, _, _ = bladder_volumes(0.0, params.bladder, xp=np)
+    for index, counter, volume in ((P_A, M_A, v_a), (P_B, M_B, v_b)):
+        bleed = iso6358_flow(x[index], gas.p0, bp.C, bp.b, params.valve.r_lam, gas, xp=np)
+        assert bleed > 0.0
+        assert rate[counter] == pytest.approx(-bleed, rel=1e-12)
+        assert rate[index] == pytest.approx(-gas.kappa * gas.R * gas.T * bleed / volume, rel=1e-12)
+    assert rate[M_SRC] == 0.0

@@ -89,6 +89,7 @@ SELECTION = {
         _PLANT + "delayed_dp_interpolates_the_history_and_clamps_at_its_ends",
         _PLANT + "each_valve_feeds_its_own_bladder_and_the_source_counts_the_inlets",
         _PLANT + "the_arm_row_includes_the_end_stop",
+        _PLANT + "the_bypass_bleeds_each_bladder_to_ambient",
         _PLANT + "step_config_covers_the_delay_it_is_built_for",
         _PLANT + "step_config_refuses_what_it_cannot_integrate",
         EQ10,
