@@ -111,7 +111,7 @@ def code_accelerations(pd, alpha, alpha_rate, beta, beta_rate, dp):
     x = np.zeros(NX)
     x[:2] = P.gas.p0
     x[2], x[ALPHA_RATE], x[BETA], x[BETA_RATE], x[Z] = alpha, alpha_rate, beta, beta_rate, 0.0
-    rhs = plant_rhs(params, x, np.zeros(4), dp, xp=np, pneumatics=False)
+    rhs = plant_rhs(params, x, np.zeros(4), dp, xp=np, dt=0.0, pneumatics=False)
     return rhs[ALPHA_RATE], rhs[BETA_RATE]
 
 

@@ -123,7 +123,7 @@ def restriction_flows(params: PlantParams, p_a, p_b, *, xp: Any):
 
 
 def plant_rhs(
-    params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, pneumatics=True, dt: float = 0.0
+    params: PlantParams, x, open_fraction, dp_delayed, *, xp: Any, dt: float, pneumatics=True
 ):
     """dx/dt of the full plant.
 
@@ -132,7 +132,8 @@ def plant_rhs(
         dp_delayed: (...) pressure difference acting on the arm now, i.e. p_a - p_b taken
             one transport delay ago [Pa].
         pneumatics: False freezes the pressures (ideal actuator: Delta p imposed).
-        dt: integrator step [s] bounding the LuGre relaxation rate (see ``lugre``); 0 = exact.
+        dt: integrator step [s] bounding the LuGre relaxation rate (see ``lugre``); 0: the
+            continuous rate (for an adaptive integrator such as solve_ivp).
     """
     alpha, alpha_rate = x[..., ALPHA], x[..., ALPHA_RATE]
     beta, beta_rate = x[..., BETA], x[..., BETA_RATE]

@@ -126,7 +126,7 @@ def _time_scipy(params, config, duties) -> float:
             def f(_t, xs, duty=duty):
                 mdot_f0 = np.abs(restriction_flows(params, xs[0], xs[1], xp=np)[:4])
                 frac = averaged_open_fraction(duty, mdot_f0, params.valve, xp=np)
-                return plant_rhs(params, xs, frac, xs[0] - xs[1], xp=np)
+                return plant_rhs(params, xs, frac, xs[0] - xs[1], xp=np, dt=0.0)
 
             x = solve_ivp(f, (0.0, 1.0 / 200.0), x, method="RK45", rtol=1e-6, atol=1e-9).y[:, -1]
     return time.perf_counter() - t0
