@@ -26,6 +26,7 @@ from runtime.physics.plant import (
     NX,
     P_A,
     P_B,
+    PlantState,
     StepConfig,
     advance_tick_unrolled,
     end_tick,
@@ -494,3 +495,34 @@ def test_the_bypass_bleeds_each_bladder_to_ambient():
         assert rate[counter] == pytest.approx(-bleed, rel=1e-12)
         assert rate[index] == pytest.approx(-gas.kappa * gas.R * gas.T * bleed / volume, rel=1e-12)
     assert rate[M_SRC] == 0.0
+
+
+def test_a_fractional_delay_shifts_a_ramp_by_exactly_that_delay():
+    """Eq. (5)'s transport delay of 1.4 sub-steps: on a Delta p ramp (history and imposed
+    ramp of one line) the arm driven through a delay d moves exactly as the arm with no
+    delay driven by the ramp shifted by d (the buffer's linear interpolation is exact on a
+    line), so the delay is not rounded to whole sub-steps. (A delay shorter than one
+    sub-step is applied only where the delayed time lies before the sub-step's start: the
+    RK4 stages after it read the current Delta p; see the README, "Integration step".)"""
+    from runtime.physics.plant import plant_substep
+
+    config = StepConfig(substeps=4, history=8)
+    dt, d, slope = config.dt, 1.4 * config.dt, 4.0e6  # Pa/s
+
+    def ramp(t):  # Delta p [Pa] at time t [s] from the sub-step's start
+        return 1.0e4 + slope * t
+
+    x = np.zeros(NX)
+    x[P_A] = x[P_B] = P.gas.p0
+    x[ALPHA_RATE] = 0.2
+    runs = []
+    for delay, shift in ((d, 0.0), (0.0, d)):
+        params = dataclasses.replace(P, arm=dataclasses.replace(P.arm, delay=delay))
+        history = np.array([ramp(-k * dt - shift) for k in range(config.history)])
+        state = PlantState(x, history, np.zeros(4))
+        ramp_now = (np.array(ramp(-shift)), np.array(ramp(dt - shift)))
+        runs.append(
+            plant_substep(params, state, np.zeros(4), 0, config, xp=np, imposed_dp=ramp_now)
+        )
+    assert np.allclose(runs[0].x, runs[1].x, rtol=1e-13, atol=0)
+    assert runs[0].x[ALPHA_RATE] != pytest.approx(x[ALPHA_RATE], rel=1e-3)  # the arm moved

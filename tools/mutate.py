@@ -90,6 +90,7 @@ SELECTION = {
         _PLANT + "each_valve_feeds_its_own_bladder_and_the_source_counts_the_inlets",
         _PLANT + "the_arm_row_includes_the_end_stop",
         _PLANT + "the_bypass_bleeds_each_bladder_to_ambient",
+        _PLANT + "a_fractional_delay_shifts_a_ramp_by_exactly_that_delay",
         _PLANT + "step_config_covers_the_delay_it_is_built_for",
         _PLANT + "step_config_refuses_what_it_cannot_integrate",
         EQ10,
