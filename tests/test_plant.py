@@ -393,6 +393,10 @@ def test_each_restriction_is_iso6358_between_its_own_two_pressures(bypass):
             bypass * iso6358_flow(p, amb, bp.C, bp.b, v.r_lam, gas, xp=np) for p in (p_a, p_b)
         ]
         assert np.allclose(flows, expect, rtol=1e-14, atol=0), (p_a, p_b)
+    batch = restriction_flows(params, np.array([3.0e5, 1.2e5]), np.array([1.6e5, 4.5e5]), xp=np)
+    assert batch.shape == (2, 6)  # a batch of states: one row of six flows each
+    for row, (p_a, p_b) in zip(batch, ((3.0e5, 1.6e5), (1.2e5, 4.5e5)), strict=True):
+        assert np.array_equal(row, restriction_flows(params, np.array(p_a), np.array(p_b), xp=np))
 
 
 @pytest.mark.parametrize("substeps", [1, 2, 20])
