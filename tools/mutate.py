@@ -422,13 +422,13 @@ def _results_path(out: Path, module: str) -> Path:
     return out / "results" / (module.replace("/", "_") + ".jsonl")
 
 
-def _current_results(path: Path, source: str) -> dict[int, dict]:
-    """Current mutant id -> its latest result.
+def _current_results(path: Path, generated: list[dict]) -> dict[int, dict]:
+    """Mutant id -> its latest result, for the mutants ``generated`` (from :func:`mutants`).
 
     A result counts while the top-level statement holding its mutant is unchanged (its
     ``key``); edits elsewhere in the module do not void it.
     """
-    by_key = {tuple(m["key"]): m for m in mutants(source)}
+    by_key = {tuple(m["key"]): m for m in generated}
     latest = {}
     for line in path.read_text(encoding="utf-8").splitlines():
         r = json.loads(line)
@@ -470,7 +470,7 @@ def cmd_run(args) -> int:
     out = Path(args.out)
     _prepare_out(out)
     results = _results_path(out, module)
-    current = _current_results(results, source) if results.exists() else {}
+    current = _current_results(results, todo) if results.exists() else {}
     if args.survivors:  # after a new test: run again what survived and is not argued equivalent
         argued = equivalent(module)
         todo = [
@@ -518,10 +518,11 @@ def summarize(out: Path) -> dict:
         if not path.exists():
             continue
         source = (REPO / module).read_text(encoding="utf-8")
-        latest = _current_results(path, source)
-        generated = len(mutants(source))
+        found = mutants(source)
+        latest = _current_results(path, found)
+        generated = len(found)
         argued = equivalent(module)
-        lines = {m["id"]: (m["func"], m["before"], m["after"]) for m in mutants(source)}
+        lines = {m["id"]: (m["func"], m["before"], m["after"]) for m in found}
         survivors = [r for r in latest.values() if r["verdict"] == "survived"]
         eq = [r for r in survivors if lines[r["id"]] in argued]
         live = [
