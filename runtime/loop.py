@@ -119,6 +119,7 @@ class SimPlant:
         self.kicks = np.zeros(noise.shape[0]) if kicks is None else kicks
         self.pushes = np.zeros(noise.shape[0]) if pushes is None else pushes
         self.supply = supply
+        self._by_supply: dict[float, PlantParams] = {}  # a drop has two values: build each once
         self.state = initial_state(plant, step, xp=np, beta=beta0)
         self.x_prev = self.state.x
         self.latency = min(max(plant.sensors.mocap_latency * step.tick_rate, 0.0), 1.0)
@@ -126,7 +127,10 @@ class SimPlant:
     def _plant_at(self, k: int) -> PlantParams:
         if self.supply is None:
             return self.plant
-        return self.plant.replace(**{"supply.p_src": float(self.supply[k])})
+        p_src = float(self.supply[k])
+        if p_src not in self._by_supply:  # replace() validates the whole file: not per tick
+            self._by_supply[p_src] = self.plant.replace(**{"supply.p_src": p_src})
+        return self._by_supply[p_src]
 
     def prepare(self) -> sv.SensorValues:
         """The first sample, before arming (the plant does not move)."""
