@@ -7,18 +7,21 @@ simulated plant's own step excluded) p99 on outer-loop ticks (LQG, MPC or NMPC, 
 artifact's kind; p50 too for the NMPC) and on inner-only ticks. Targets: lateness p99 <= 50
 us, compute p99 <= 200 us on LQG ticks and <= 1 ms on MPC ticks; an NMPC (issue 14) at most
 1 % fallbacks (overruns of its 2 ms limit or failed ticks). Give one artifact per kind to
-get each.
+get each. A run that ends in a safe state (a supervisor trip, e.g. on overruns) is named in
+``runs`` with its end and tick count, and the command exits 4, as ``deploy`` does: its
+figures cover only the ticks before the trip.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from runtime.cliutil import add_json_flag, print_json, run_main, seed
+from runtime.cliutil import EXIT_SAFE_STOP, add_json_flag, print_json, run_main, seed
 from runtime.errors import ConfigError
 
 
@@ -37,7 +40,7 @@ def _bench_one(path: Path, *, duration: float, seed: int) -> dict:
     sim = SimPlant(plant, step, noise_rows(seed, n), beta0=math.radians(5.0))
     with realtime_priority() as spin:
         _, s = run(controller, sim, n_ticks=n, realtime=True, p0=plant.gas.p0, spin=spin)
-    return {"kind": controller.kind, **s}
+    return {"kind": controller.kind, "artifact": str(path), "ticks_planned": n, **s}
 
 
 def _run(args) -> int:
@@ -50,6 +53,11 @@ def _run(args) -> int:
     nmpc = by_kind.get("nmpc", {})
     lateness = np.concatenate([[r["lateness_p99_us"]] for r in runs])
     summary = {
+        "runs": [
+            {k: r[k] for k in ("artifact", "kind", "end_reason", "ticks", "ticks_planned")}
+            for r in runs
+        ],
+        "completed": all(r["end_reason"] == "completed" for r in runs),
         "ticks": sum(r["ticks"] for r in runs),
         "late_ticks_over_0_5ms": sum(r["late_ticks"] for r in runs),
         "lateness_p50_us": max(r["lateness_p50_us"] for r in runs),
@@ -70,12 +78,21 @@ def _run(args) -> int:
         print_json(summary)
     else:
         for key, value in summary.items():
-            print(f"{key:32s} {value}")
+            if key != "runs":
+                print(f"{key:32s} {value}")
         print(
             "targets: lateness p99 <= 50 us; compute p99 <= 200 us (LQG), <= 1 ms (MPC ticks); "
             "NMPC fallbacks <= 1 %"
         )
-    return 0
+    stopped = [r for r in runs if r["end_reason"] != "completed"]
+    for r in stopped:
+        print(
+            f"deploy bench: {r['artifact']} ended in a safe state at tick {r['ticks']} of "
+            f"{r['ticks_planned']} ({r['end_reason']}: {r['end_detail']}); its figures cover "
+            "only those ticks",
+            file=sys.stderr,
+        )
+    return EXIT_SAFE_STOP if stopped else 0
 
 
 def main(argv: list[str] | None = None) -> int:

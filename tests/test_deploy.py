@@ -337,11 +337,37 @@ def test_real_time_with_one_busy_process_per_core(controller_dir):
 
 
 def test_deploy_bench_json(controller_dir, capsys):
-    assert deploy_main(["bench", str(controller_dir), "--duration", "0.5", "--json"]) == 0
+    """The summary's keys; the exit code says whether every run completed (a real-time run
+    on a loaded machine may trip on overruns: then 4, and the run says where it stopped)."""
+    code = deploy_main(["bench", str(controller_dir), "--duration", "0.5", "--json"])
     summary = json.loads(capsys.readouterr().out)
-    assert summary["ticks"] == 100
+    (run,) = summary["runs"]
+    assert run["ticks_planned"] == 100 and run["kind"] == "lqg"
+    assert summary["ticks"] == run["ticks"] <= 100
+    assert summary["completed"] == (run["end_reason"] == "completed") == (run["ticks"] == 100)
+    assert code == (0 if summary["completed"] else 4)
     for key in ("lateness_p99_us", "compute_p99_us_lqg", "compute_p99_us_mpc"):
         assert key in summary
+
+
+def test_deploy_bench_run_ending_in_a_safe_state_exits_4(controller_dir, capsys, monkeypatch):
+    """A benchmark run that the supervisor stopped is not a finished benchmark: exit 4, the
+    artifact and where it stopped named on stderr (a real run whose end is then reported
+    as an overrun trip, which a quiet machine does not reliably produce)."""
+    import runtime.bench
+
+    real = runtime.bench._bench_one
+
+    def tripping(path, *, duration, seed):
+        summary = real(path, duration=duration, seed=seed)
+        return {**summary, "end_reason": "overruns", "end_detail": "3 of the last 20 ticks"}
+
+    monkeypatch.setattr(runtime.bench, "_bench_one", tripping)
+    assert deploy_main(["bench", str(controller_dir), "--duration", "0.1", "--json"]) == 4
+    captured = capsys.readouterr()
+    assert json.loads(captured.out)["completed"] is False
+    assert f"{controller_dir} ended in a safe state" in captured.err
+    assert "overruns: 3 of the last 20 ticks" in captured.err
 
 
 # --- the host's checks of the device, on an in-process device (deterministic) -----------------
