@@ -295,11 +295,12 @@ def _summary(study: Study, spec: Envelope, rows: list[dict], n_runs: int) -> dic
 
 
 def _comparison(spec: Envelope, rows: list[dict], levels: list[float]) -> list[dict]:
-    """Every MPC candidate against the baseline: envelope gain and the levels it differs."""
+    """Every MPC candidate (linear or nonlinear) against the baseline: envelope gain and the
+    levels it differs."""
     base = next(r for r in rows if r["name"] == spec.baseline)
     out = []
     for r in rows:
-        if r["design"] != "mpc" or r is base:
+        if r["design"] not in ("mpc", "nmpc") or r is base:
             continue
         diffs = [
             {"level_deg_s": lv, "mpc_rate": a, "baseline_rate": b, "difference": a - b}

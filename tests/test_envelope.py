@@ -63,14 +63,16 @@ def _largest_passing_prefix(levels, balanced, runs, required):
 
 @pytest.mark.slow
 def test_envelope_study_quick(tmp_path, capsys):
-    """The quick envelope (2 held-out runs, 60 / 180 / 300 deg/s kicks): every candidate
-    recovers from 60, all fail at 300 (measured: both at 60, only the MPC in one of two
-    runs at 180); envelopes, the all-fail level and the verdict follow from the counts."""
+    """The quick envelope (2 held-out runs, 60 / 180 / 300 deg/s kicks) ranks the LQG, the
+    linear MPC and the NMPC (issue 14's test list) on the same runs: every candidate
+    recovers from 60, all fail at 300; envelopes, the all-fail level, the verdict and each
+    MPC's comparison with the LQG follow from the counts."""
     summary = _quick(tmp_path, capsys, ENVELOPE)
     assert summary["levels_deg_s"] == [60.0, 180.0, 300.0]
     assert summary["held_out_runs"] == 2
     rows = {r["name"]: r for r in summary["candidates"]}
-    assert set(rows) == {"aware-lqg", "mpc-aware"}  # --quick: no sweep points
+    assert set(rows) == {"aware-lqg", "mpc-aware", "nmpc-aware"}  # --quick: no sweep points
+    assert rows["nmpc-aware"]["design"] == "nmpc"
     for r in rows.values():
         assert r["envelope_deg_s"] == _largest_passing_prefix(
             summary["levels_deg_s"], r["balanced_runs"], 2, 0.95
@@ -92,14 +94,18 @@ def test_envelope_study_quick(tmp_path, capsys):
     assert summary["target_met"] == any(r["envelope_deg_s"] >= 180.0 for r in rows.values())
     reach = summary["reachability"]
     assert 0 < reach["bound_deg_s"] < reach["bound_without_arm_travel_deg_s"] < math.inf
-    (comparison,) = summary["comparison"]
-    mpc, lqg = rows["mpc-aware"], rows["aware-lqg"]
-    expected = [
-        lv
-        for lv, a, b in zip(summary["levels_deg_s"], mpc["rates"], lqg["rates"], strict=True)
-        if a != b
+    lqg = rows["aware-lqg"]
+    assert [c["mpc"] for c in summary["comparison"]] == [
+        r["name"] for r in summary["candidates"] if r["name"] in ("mpc-aware", "nmpc-aware")
     ]
-    assert [d["level_deg_s"] for d in comparison["levels"]] == expected
+    for comparison in summary["comparison"]:
+        mpc = rows[comparison["mpc"]]
+        expected = [
+            lv
+            for lv, a, b in zip(summary["levels_deg_s"], mpc["rates"], lqg["rates"], strict=True)
+            if a != b
+        ]
+        assert [d["level_deg_s"] for d in comparison["levels"]] == expected
 
 
 @pytest.mark.slow
