@@ -74,3 +74,37 @@ def test_unknown_group_is_refused():
     data["valves"] = {}
     with pytest.raises(ConfigError, match="unknown group"):
         params_from_mapping(data)
+
+
+SHIPPED = ("studies/calibrated_plant.toml", "tests/data/hidden_plant.toml")
+
+
+def test_the_bladder_leak_is_optional_and_zero_by_default():
+    """A file without ``bladder.C_leak`` (every plant before it) loads with no leak, says
+    so in its provenance, and keeps its digest: the reference plant's still equals the one
+    the stored artifact was made for (tests/data, written before the field existed)."""
+    import json
+    from pathlib import Path
+
+    from runtime.physics.params import load_params, params_from_si
+
+    root = Path(__file__).resolve().parents[1]
+    for plant in (reference_params(), *(load_params(root / f) for f in SHIPPED)):
+        assert plant.bladder.C_leak == 0.0
+        assert dict(plant.provenance)["bladder.C_leak"].startswith("default 0")
+    meta = json.loads((root / "tests/data/lqg-aware-artifact/controller.json").read_text())
+    assert "bladder.C_leak" not in meta["meta"]["plant"]
+    assert reference_params().digest() == meta["meta"]["plant_digest"]
+    assert params_from_si(meta["meta"]["plant"], "meta.plant").bladder.C_leak == 0.0
+    leaky = reference_params().replace(**{"bladder.C_leak": 3e-10})
+    assert leaky.digest() != reference_params().digest()
+    assert params_from_si(leaky.as_dict(), "meta.plant").digest() == leaky.digest()
+
+
+def test_a_given_leak_is_read_in_its_unit_and_checked():
+    m = reference_mapping()
+    m["bladder"]["C_leak"] = {"value": 0.03, "unit": "l/(s*bar)", "source": "test"}
+    assert params_from_mapping(m).bladder.C_leak == pytest.approx(3e-10)
+    m["bladder"]["C_leak"] = {"value": -0.01, "unit": "l/(s*bar)"}
+    with pytest.raises(ConfigError, match="bladder.C_leak"):
+        params_from_mapping(m)

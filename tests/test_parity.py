@@ -150,6 +150,7 @@ def _plant_strategy():
             "bladder.V2": _floats(-3e-5, 3e-5),
             "bladder.V_min": _log(r["bladder.V_min"], 0.5),
             "bypass.enabled": st.sampled_from([0.0, 1.0]),
+            "bladder.C_leak": st.one_of(st.just(0.0), _log(3e-10, 1.0)),  # none or a leak
             "arm.delta": _floats(0.0, 2.0),
             "arm.delay": _floats(0.0, 0.05),
             "arm.alpha_stop": _floats(0.3, 1.5),
@@ -207,7 +208,7 @@ _rhs_scale = jax.jit(lambda *a: _tolerance(_rhs_jax, a))
 @SETTINGS
 @given(data=st.data(), plant=plants, fraction=unit4, dp=_floats(-3e5, 3e5))
 def test_plant_rhs_numpy_and_jax_agree(data, plant, fraction, dp):
-    """dx/dt of the full plant (eq. (1)-(6), LuGre, end stops, bypass), N = 48."""
+    """dx/dt of the full plant (eq. (1)-(6), LuGre, end stops, bypass, leak), N = 48."""
     x = data.draw(_states(plant))
     ours = plant_rhs(plant, x, fraction, dp, xp=np, dt=1.0 / 4000.0)
     theirs = _rhs_jax(plant, jnp.asarray(x), jnp.asarray(fraction), dp)

@@ -530,3 +530,32 @@ def test_a_fractional_delay_shifts_a_ramp_by_exactly_that_delay():
         )
     assert np.allclose(runs[0].x, runs[1].x, rtol=1e-13, atol=0)
     assert runs[0].x[ALPHA_RATE] != pytest.approx(x[ALPHA_RATE], rel=1e-3)  # the arm moved
+
+
+def test_a_plant_without_leak_has_the_flows_it_had_before_the_leak():
+    """``bladder.C_leak = 0`` (the default) gives bit for bit the restriction flows of the
+    expression before the leak existed (valves at C, throttles at enabled * C_bypass), and a
+    leak adds an always-open ISO 6358 path to ambient with the throttle's ratio (bypass.b)."""
+    from runtime.physics.plant import restriction_flows
+    from runtime.physics.valve import iso6358_flow
+
+    rng = np.random.default_rng(3)
+    p_a, p_b = (rng.uniform(1.05e5, 4.2e5, 200) for _ in range(2))  # above ambient
+    for enabled in (0.0, 1.0):
+        plant = P.replace(**{"bypass.enabled": enabled})
+        v, bp, gas = plant.valve, plant.bypass, plant.gas
+        src, amb = plant.supply.p_src + 0 * p_a, gas.p0 + 0 * p_a
+        up = np.stack([src, p_a, src, p_b, p_a, p_b], axis=-1)
+        down = np.stack([p_a, amb, p_b, amb, amb, amb], axis=-1)
+        cols = np.array([0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+        before = iso6358_flow(
+            up, down, v.C * (1 - cols) + enabled * bp.C * cols, v.b * (1 - cols) + bp.b * cols,
+            v.r_lam, gas, xp=np,
+        )  # fmt: skip
+        assert np.array_equal(restriction_flows(plant, p_a, p_b, xp=np), before)
+    leaky = P.replace(**{"bladder.C_leak": 3e-10})
+    flows = restriction_flows(leaky, p_a, p_b, xp=np)
+    for col, p in ((4, p_a), (5, p_b)):
+        leak = iso6358_flow(p, leaky.gas.p0, 3e-10, leaky.bypass.b, leaky.valve.r_lam, P.gas, xp=np)
+        np.testing.assert_allclose(flows[:, col], leak, rtol=1e-15, atol=0)
+        assert np.all(leak > 0)

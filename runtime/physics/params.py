@@ -7,6 +7,10 @@ Files give each value as ``key = { value = 3.0, unit = "bar_g", source = "paper 
 the loader converts to SI, checks the interval and keeps the source text as provenance.
 An entry may add ``ci95 = [lo, hi]`` (its 95 % interval, in the entry's unit, lo <= value
 <= hi): kept in SI in the provenance under ``"<group>.<key>.ci95"`` (:func:`ci95_of`).
+A field with a default (``bladder.C_leak``) may be left out of a file or of flat SI values:
+it then takes its default, which is the behaviour before the field existed, and while it
+holds its default it does not enter :meth:`PlantParams.digest` (digests of earlier plants
+and artifacts stay valid).
 Across fields: the laminar band above every critical ratio, stiction >= Coulomb friction,
 the source above ambient. :func:`params_from_si` applies the same checks to flat SI values
 (an artifact's ``meta.plant``).
@@ -31,11 +35,26 @@ from runtime.fileio import parse_toml, read_toml
 from runtime.units import to_si
 
 
-def _p(unit: str, lo: float = -math.inf, hi: float = math.inf, *, open_lo=False, open_hi=False):
-    """A parameter field: SI ``unit`` and admissible interval (closed unless told open)."""
-    return field(
-        metadata={"unit": unit, "lo": lo, "hi": hi, "open_lo": open_lo, "open_hi": open_hi}
-    )
+def _p(
+    unit: str,
+    lo: float = -math.inf,
+    hi: float = math.inf,
+    *,
+    open_lo=False,
+    open_hi=False,
+    default: float | None = None,
+):
+    """A parameter field: SI ``unit`` and admissible interval (closed unless told open);
+    with a ``default``, an optional one (see the module docstring)."""
+    meta = {"unit": unit, "lo": lo, "hi": hi, "open_lo": open_lo, "open_hi": open_hi}
+    if default is None:
+        return field(metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _optional(f: dataclasses.Field) -> bool:
+    """Whether a parameter field may be left out (it has a default)."""
+    return f.default is not dataclasses.MISSING
 
 
 @dataclass(frozen=True)
@@ -69,7 +88,12 @@ class SupplyParams:
 
 @dataclass(frozen=True)
 class BladderParams:
-    """V_A(alpha) = V0 + V1*alpha + V2*alpha**2 and V_B(alpha) = V_A(-alpha)."""
+    """V_A(alpha) = V0 + V1*alpha + V2*alpha**2 and V_B(alpha) = V_A(-alpha).
+
+    ``C_leak``: sonic conductance of a leak from each bladder to ambient (seams, fittings,
+    a closed exhaust seat), always open, with the bypass throttle's critical ratio
+    ``bypass.b``; the controller does not know it. Optional, default 0 (no leak).
+    """
 
     V0: float = _p("m3", 0, 0.01, open_lo=True)
     V1: float = _p("m3/rad", -0.01, 0.01)
@@ -77,6 +101,7 @@ class BladderParams:
     V_min: float = _p(
         "m3", 0, 0.01, open_lo=True
     )  # floor of V(alpha) (dead volume of tube + bladder)
+    C_leak: float = _p("m3/(s*Pa)", 0, 1e-6, default=0.0)
 
 
 @dataclass(frozen=True)
@@ -183,8 +208,16 @@ class PlantParams:
         }
 
     def digest(self) -> str:
-        """SHA-256 of the SI values (hex), to tie artifacts to the plant they were made for."""
-        text = json.dumps({k: float(v) for k, v in self.as_dict().items()}, sort_keys=True)
+        """SHA-256 of the SI values (hex), to tie artifacts to the plant they were made for;
+        an optional field at its default is left out (the digest it had before the field)."""
+        at_default = {
+            f"{g}.{f.name}"
+            for g, cls in _GROUPS.items()
+            for f in dataclasses.fields(cls)
+            if _optional(f) and getattr(getattr(self, g), f.name) == f.default
+        }
+        values = {k: float(v) for k, v in self.as_dict().items() if k not in at_default}
+        text = json.dumps(values, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -328,6 +361,10 @@ def params_from_mapping(data: dict[str, Any]) -> PlantParams:
         values = {}
         for f in dataclasses.fields(cls):
             key = f"{gname}.{f.name}"
+            if f.name not in table and _optional(f):
+                values[f.name] = f.default
+                provenance.append((key, f"default {f.default:g} {f.metadata['unit']} (not given)"))
+                continue
             if f.name not in table:
                 raise ConfigError(key, f"missing key (unit {f.metadata['unit']})")
             values[f.name], source, ci = _parse_entry(key, table[f.name], f.metadata)
@@ -360,7 +397,8 @@ def check_consistency(plant: PlantParams, prefix: str = "") -> None:
 
 def params_from_si(values: Any, prefix: str) -> PlantParams:
     """Build and validate :class:`PlantParams` from flat SI values ``{"group.key": x}``
-    (the output of :meth:`PlantParams.as_dict`), every key present exactly once.
+    (the output of :meth:`PlantParams.as_dict`), every key present exactly once (an
+    optional one may be missing: it takes its default).
 
     Raises:
         ConfigError: naming ``<prefix>.<group>.<key>`` (or ``prefix``) for a missing or
@@ -368,7 +406,10 @@ def params_from_si(values: Any, prefix: str) -> PlantParams:
     """
     if not isinstance(values, dict):
         raise ConfigError(prefix, f"expected an object of SI plant values, got {_short(values)}")
-    expected = [f"{g}.{f.name}" for g, cls in _GROUPS.items() for f in dataclasses.fields(cls)]
+    every = [(g, f) for g, cls in _GROUPS.items() for f in dataclasses.fields(cls)]
+    expected = [f"{g}.{f.name}" for g, f in every]
+    optional = {f"{g}.{f.name}": f.default for g, f in every if _optional(f)}
+    values = {**optional, **values}
     missing, unknown = set(expected) - set(values), set(values) - set(expected)
     if missing or unknown:
         first = sorted(unknown or missing)[0]
