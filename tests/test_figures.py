@@ -151,6 +151,8 @@ def test_calibration_paper_lqg_falls_at_20ms_and_a_best_set_exists(tmp_path):
             "aware_dead_band = [[0.04],",
             "figure.aware_dead_band",
         ),
+        ("fig89_fit", '"valve.C" = { unit = "l/(s*bar)"', '"valve.C" = { unit = "psi"', "valve.C"),
+        ("fig89_fit", "min_error_bar = 0.01", "min_error_bar = -0.01", "figure.min_error_bar"),
         (
             "calibration",
             "paper_compute_delay_ticks = [0, 1]",

@@ -258,7 +258,7 @@ def _paper_cases(settings: dict) -> list[dict]:
     return cases
 
 
-def _runs_for(plant, pressure_changes: dict, settings: dict, seeds: range) -> list[Run]:
+def jitter_pair_runs(plant, pressure_changes: dict, settings: dict, seeds: range) -> list[Run]:
     """Without and with jitter, each over ``seeds``: 2 * len(seeds) runs."""
     return [
         Run(
@@ -273,7 +273,7 @@ def _runs_for(plant, pressure_changes: dict, settings: dict, seeds: range) -> li
     ]
 
 
-def _pair_stats(metrics: dict, n: int, seeds: int) -> dict[str, np.ndarray]:
+def pair_stats(metrics: dict, n: int, seeds: int) -> dict[str, np.ndarray]:
     """(n,) balanced rates and mean alpha p2p [deg] without (0) and with (j) jitter."""
     shaped = {k: v.reshape(n, 2, seeds) for k, v in metrics.items()}
     p2p, bal = shaped["alpha_p2p_deg"], shaped["balanced_rate"]
@@ -300,11 +300,11 @@ def run_paper(settings: dict, seed: int) -> tuple[list[dict], dict]:
             plant = load_plant(c["plant"]).replace(
                 **{"sensors.mocap_latency": c["latency"], "arm.delay": c["arm_delay"]}
             )
-            runs += _runs_for(plant, {"tau_p": c["tau_p"]}, settings, seeds)
+            runs += jitter_pair_runs(plant, {"tau_p": c["tau_p"]}, settings, seeds)
         config = loop_config(settings["duration"], settings["substeps"], settings["pwm"], cd)
         metrics, t = run_batch(runs, law, config, beta0=settings["beta0"], chunk=settings["chunk"])
         timing[f"compute_delay_{cd}"] = timing_summary(t, len(runs), settings["chunk"])
-        stats = _pair_stats(metrics, len(group), settings["seeds"])
+        stats = pair_stats(metrics, len(group), settings["seeds"])
         for i, c in enumerate(group):
             total = c["arm_delay"] + c["latency"] + TICK * cd
             rows.append(
@@ -353,10 +353,10 @@ def _aware_stats(sets, settings, seeds: range, law) -> tuple[dict, dict]:
     AWARE_AXES values)."""
     chunk = settings["chunk"]
     base = load_plant(settings["aware_base"])
-    runs = [r for v in sets for r in _runs_for(aware_plant(base, *v), {}, settings, seeds)]
+    runs = [r for v in sets for r in jitter_pair_runs(aware_plant(base, *v), {}, settings, seeds)]
     config = loop_config(settings["duration"], settings["substeps"], settings["pwm"])
     metrics, times = run_batch(runs, law, config, beta0=settings["beta0"], chunk=chunk)
-    stats = _pair_stats(metrics, len(sets), len(seeds))
+    stats = pair_stats(metrics, len(sets), len(seeds))
     balanced = (stats["balanced_0"] == 1.0) & (stats["balanced_j"] == 1.0)
     stats["score"] = score(stats["p2p_0"], stats["p2p_j"], balanced, settings["target"])
     return stats, timing_summary(times, len(runs), chunk)

@@ -128,12 +128,21 @@ def simulate_steps(
     """
     plants = [bypass_plant(plant, c) for c in c_values]
     comp = c_values if compensation is None else compensation
+    return simulate_plant_steps(plants, comp, gauge_des, step=step, seed=seed)
+
+
+def simulate_plant_steps(plants, compensation, gauge_des, *, step: StepConfig, seed: int):
+    """p_A (B, n) [Pa abs] and air drawn (B,) [kg] of each plant of ``plants`` (B, with
+    the same gas; its bypass throttle as set), each controller compensating by eq. (14)
+    with its C_bypass of ``compensation`` (B,) [m^3/(s Pa)], both bladders tracking
+    ``gauge_des`` (n,) [Pa gauge]; one vmapped call, the same noise for every plant."""
     pressures = stack(
-        [default_pressure_params(p, c_bypass=c) for p, c in zip(plants, comp, strict=True)]
+        [default_pressure_params(p, c_bypass=c) for p, c in zip(plants, compensation, strict=True)]
     )
-    target = jnp.asarray(np.repeat((gauge_des + plant.gas.p0)[:, None], 2, axis=1))
+    p0 = plants[0].gas.p0
+    target = jnp.asarray(np.repeat((gauge_des + p0)[:, None], 2, axis=1))
     noise = jax.random.normal(jax.random.PRNGKey(seed), (gauge_des.size, 5), dtype=jnp.float64)
-    s0 = initial_state(plant, step, xp=jnp)
+    s0 = initial_state(plants[0], step, xp=jnp)
     p_a, air = _batch(stack(plants), pressures, s0, target, noise, step)
     return np.asarray(p_a), np.asarray(air)
 
