@@ -5,13 +5,14 @@
 * Fig. 9, paper Sec. V-B: the limit cycle of alpha is "8 deg in peak-to-peak amplitude
   without the jitter signal" and "less than 2 deg with the jitter signal" (0.04 bar,
   60 Hz): every run balances, |ln(p2p / 8 deg)| <= 0.25 and the mean with jitter < 2 deg,
-  on noise seeds 200-207, which the fit never used (grid 0-3, refinement 100-111).
+  on noise seeds 200-207, which the fit never used (grid 0-7, refinement 100-111); with
+  the study's --quick run length (8 s, limit cycle over 4-8 s; the fit ran 12 s).
 * Fig. 8, paper Sec. IV-A ("we cannot correct for small deviations from the pressure set
   point") and Sec. V-A ("the bypass approach improves tracking performance for lower
   pressures, the improvement decreases for higher pressures"): without bypass a steady
   error of at least 10 mbar at 0.1-0.3 bar (a reading: the paper prints no magnitude), and
   with the 0.1 l/(s bar) bypass compensated by eq. (14) a relative improvement at 0.1-0.3
-  bar that is positive and larger than at 0.7-1.0 bar.
+  bar that is positive and larger than at 0.7-1.0 bar (--quick: 0.6 s per step).
 * The residual that needs the leak: the same set with ``bladder.C_leak = 0`` (the model
   family of ``studies/calibration.toml``) misses both Fig. 8 targets.
 """
@@ -33,8 +34,8 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_one_parameter_set_shows_fig8_and_fig9():
     figure = tomllib.loads((ROOT / "studies/fig89_fit.toml").read_text())["figure"]
-    settings = fig89_fit.validate(figure)  # the fit's own protocol and targets
-    settings |= {"chunk": 16, "bypass": [0.1 * LITRE_PER_SECOND_BAR], "tuned_at": []}
+    settings = fig89_fit.quick(fig89_fit.validate(figure))  # the fit's protocol, --quick
+    settings |= {"bypass": [0.1 * LITRE_PER_SECOND_BAR], "tuned_at": []}
     plant = dataclasses.replace(load_plant("studies/fig89_plant.toml"), provenance=())
     assert plant.bladder.C_leak == pytest.approx(0.03 * LITRE_PER_SECOND_BAR)
 
@@ -43,9 +44,9 @@ def test_one_parameter_set_shows_fig8_and_fig9():
     assert abs(np.log(fig9["p2p_0"][0] / 8.0)) <= 0.25, fig9["p2p_0"]
     assert fig9["p2p_j"][0] < 2.0, fig9["p2p_j"]
 
-    no_leak = plant.replace(**{"bladder.C_leak": 0.0})
-    fig8 = fig89_fit.fig8_stats([plant, no_leak], settings, seed=0)
+    fig8 = fig89_fit.fig8_stats([plant], settings, seed=0)
     assert fig8["error_off_low_bar"][0] >= 0.010
     assert 0.0 < fig8["improvement_high"][0] < fig8["improvement_low"][0]
-    assert fig8["error_off_low_bar"][1] < 0.010
-    assert fig8["improvement_low"][1] < fig8["improvement_high"][1]
+    no_leak = fig89_fit.fig8_stats([plant.replace(**{"bladder.C_leak": 0.0})], settings, seed=0)
+    assert no_leak["error_off_low_bar"][0] < 0.010
+    assert no_leak["improvement_low"][0] < no_leak["improvement_high"][0]
