@@ -145,7 +145,7 @@ def emit(
     }
     meta = {
         "plant_digest": plant.digest(),
-        "plant": {k: float(v) for k, v in plant.as_dict().items()},  # SI, for deploy's sim plant
+        "plant": plant.stored_dict(),  # SI, for deploy's sim plant
         "source_commit": _source_commit(),
         "evaluation": {
             "seed": seed,

@@ -50,7 +50,7 @@ def _save(out, kind: str):
         compute_delay_ticks=1,
         meta={
             "plant_digest": PLANT.digest(),
-            "plant": {k: float(v) for k, v in PLANT.as_dict().items()},
+            "plant": PLANT.stored_dict(),
             "source_commit": "0" * 40,
             "evaluation": {"seed": 0, "duration_s": 3.0, "substeps": 5, "pwm": "resolved"},
             "metrics": {"note": "test"},

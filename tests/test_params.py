@@ -80,23 +80,27 @@ SHIPPED = ("studies/calibrated_plant.toml", "tests/data/hidden_plant.toml")
 
 
 def test_the_bladder_leak_is_optional_and_zero_by_default():
-    """A file without ``bladder.C_leak`` (every plant before it) loads with no leak, says
-    so in its provenance, and keeps its digest: the reference plant's still equals the one
-    the stored artifact was made for (tests/data, written before the field existed)."""
+    """A file without ``bladder.C_leak`` (every plant file before it) loads with no leak
+    and says so in its provenance; the reference plant (C_leak = 0 given) keeps its digest:
+    it still equals the one the stored artifact was made for (tests/data, written before
+    the field existed), whose ``meta.plant`` has the keys an artifact stores now."""
     import json
     from pathlib import Path
 
     from runtime.physics.params import load_params, params_from_si
 
     root = Path(__file__).resolve().parents[1]
-    for plant in (reference_params(), *(load_params(root / f) for f in SHIPPED)):
+    assert reference_params().bladder.C_leak == 0.0
+    for plant in (load_params(root / f) for f in SHIPPED):
         assert plant.bladder.C_leak == 0.0
         assert dict(plant.provenance)["bladder.C_leak"].startswith("default 0")
     meta = json.loads((root / "tests/data/lqg-aware-artifact/controller.json").read_text())
     assert "bladder.C_leak" not in meta["meta"]["plant"]
     assert reference_params().digest() == meta["meta"]["plant_digest"]
     assert params_from_si(meta["meta"]["plant"], "meta.plant").bladder.C_leak == 0.0
+    assert reference_params().stored_dict().keys() == meta["meta"]["plant"].keys()
     leaky = reference_params().replace(**{"bladder.C_leak": 3e-10})
+    assert leaky.stored_dict()["bladder.C_leak"] == 3e-10
     assert leaky.digest() != reference_params().digest()
     assert params_from_si(leaky.as_dict(), "meta.plant").digest() == leaky.digest()
 

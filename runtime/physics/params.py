@@ -9,8 +9,9 @@ An entry may add ``ci95 = [lo, hi]`` (its 95 % interval, in the entry's unit, lo
 <= hi): kept in SI in the provenance under ``"<group>.<key>.ci95"`` (:func:`ci95_of`).
 A field with a default (``bladder.C_leak``) may be left out of a file or of flat SI values:
 it then takes its default, which is the behaviour before the field existed, and while it
-holds its default it does not enter :meth:`PlantParams.digest` (digests of earlier plants
-and artifacts stay valid).
+holds its default it enters neither :meth:`PlantParams.stored_dict` (an artifact's
+``meta.plant``) nor :meth:`PlantParams.digest`, so earlier artifacts and digests stay valid
+and new ones of such plants are unchanged.
 Across fields: the laminar band above every critical ratio, stiction >= Coulomb friction,
 the source above ambient. :func:`params_from_si` applies the same checks to flat SI values
 (an artifact's ``meta.plant``).
@@ -207,17 +208,21 @@ class PlantParams:
             for f in dataclasses.fields(cls)
         }
 
-    def digest(self) -> str:
-        """SHA-256 of the SI values (hex), to tie artifacts to the plant they were made for;
-        an optional field at its default is left out (the digest it had before the field)."""
+    def stored_dict(self) -> dict[str, float]:
+        """:meth:`as_dict` as floats without the optional fields at their default: what an
+        artifact stores (``meta.plant``), the same as before those fields existed."""
         at_default = {
             f"{g}.{f.name}"
             for g, cls in _GROUPS.items()
             for f in dataclasses.fields(cls)
             if _optional(f) and getattr(getattr(self, g), f.name) == f.default
         }
-        values = {k: float(v) for k, v in self.as_dict().items() if k not in at_default}
-        text = json.dumps(values, sort_keys=True)
+        return {k: float(v) for k, v in self.as_dict().items() if k not in at_default}
+
+    def digest(self) -> str:
+        """SHA-256 of :meth:`stored_dict` (hex), to tie artifacts to the plant they were
+        made for (an optional field at its default leaves the digest it had before)."""
+        text = json.dumps(self.stored_dict(), sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()
 
 

@@ -93,13 +93,13 @@ KEYS = {
 # ----------------------------------------------------------------------------- settings
 
 
-def _plant_field(key: str, base):
-    """(dataclass, field) of the dotted plant key ``key`` (ConfigError naming it)."""
+def _plant_field(key: str, base, where: str = "figure.axis"):
+    """(dataclass, field) of the dotted plant key ``key`` (ConfigError naming ``where``)."""
     group, _, name = key.partition(".")
     cls = type(getattr(base, group, None))
     names = {f.name: f for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else {}
     if group == "provenance" or name not in names:
-        raise ConfigError(f"figure.axis.{key}", "unknown plant parameter (give group.key)")
+        raise ConfigError(f"{where}.{key}", "unknown plant parameter (give group.key)")
     return cls, names[name]
 
 
@@ -176,7 +176,7 @@ def validate(settings: dict) -> dict:
         raise ConfigError("figure.settle_s", "must be shorter than hold_s")
     if not isinstance(out["compare_key"], str):
         raise ConfigError("figure.compare_key", "give a dotted plant key such as bladder.C_leak")
-    _plant_field(out["compare_key"], base)
+    _plant_field(out["compare_key"], base, "figure.compare_key")
     return out
 
 
