@@ -13,7 +13,7 @@
   error of at least 10 mbar at 0.1-0.3 bar (a reading: the paper prints no magnitude), and
   with the 0.1 l/(s bar) bypass compensated by eq. (14) a relative improvement at 0.1-0.3
   bar that is positive and larger than at 0.7-1.0 bar (--quick: 0.6 s per step).
-* The residual that needs the leak: the same set with ``bladder.C_leak = 0`` (the model
+* The residual that needs the leak: the same set with ``bypass.C_leak = 0`` (the model
   family of ``studies/calibration.toml``) misses both Fig. 8 targets.
 """
 
@@ -37,7 +37,7 @@ def test_one_parameter_set_shows_fig8_and_fig9():
     settings = fig89_fit.quick(fig89_fit.validate(figure))  # the fit's protocol, --quick
     settings |= {"bypass": [0.1 * LITRE_PER_SECOND_BAR], "tuned_at": []}
     plant = dataclasses.replace(load_plant("studies/fig89_plant.toml"), provenance=())
-    assert plant.bladder.C_leak == pytest.approx(0.03 * LITRE_PER_SECOND_BAR)
+    assert plant.bypass.C_leak == pytest.approx(0.03 * LITRE_PER_SECOND_BAR)
 
     fig9, _ = fig89_fit.fig9_stats([plant], settings, range(200, 208))
     assert fig9["balanced_0"][0] == fig9["balanced_j"][0] == 1.0
@@ -47,6 +47,6 @@ def test_one_parameter_set_shows_fig8_and_fig9():
     fig8 = fig89_fit.fig8_stats([plant], settings, seed=0)
     assert fig8["error_off_low_bar"][0] >= 0.010
     assert 0.0 < fig8["improvement_high"][0] < fig8["improvement_low"][0]
-    no_leak = fig89_fit.fig8_stats([plant.replace(**{"bladder.C_leak": 0.0})], settings, seed=0)
+    no_leak = fig89_fit.fig8_stats([plant.replace(**{"bypass.C_leak": 0.0})], settings, seed=0)
     assert no_leak["error_off_low_bar"][0] < 0.010
     assert no_leak["improvement_low"][0] < no_leak["improvement_high"][0]

@@ -80,7 +80,7 @@ SHIPPED = ("studies/calibrated_plant.toml", "tests/data/hidden_plant.toml")
 
 
 def test_the_bladder_leak_is_optional_and_zero_by_default():
-    """A file without ``bladder.C_leak`` (every plant file before it) loads with no leak
+    """A file without ``bypass.C_leak`` (every plant file before it) loads with no leak
     and says so in its provenance; the reference plant (C_leak = 0 given) keeps its digest:
     it still equals the one the stored artifact was made for (tests/data, written before
     the field existed), whose ``meta.plant`` has the keys an artifact stores now."""
@@ -90,25 +90,25 @@ def test_the_bladder_leak_is_optional_and_zero_by_default():
     from runtime.physics.params import load_params, params_from_si
 
     root = Path(__file__).resolve().parents[1]
-    assert reference_params().bladder.C_leak == 0.0
+    assert reference_params().bypass.C_leak == 0.0
     for plant in (load_params(root / f) for f in SHIPPED):
-        assert plant.bladder.C_leak == 0.0
-        assert dict(plant.provenance)["bladder.C_leak"].startswith("default 0")
+        assert plant.bypass.C_leak == 0.0
+        assert dict(plant.provenance)["bypass.C_leak"].startswith("default 0")
     meta = json.loads((root / "tests/data/lqg-aware-artifact/controller.json").read_text())
-    assert "bladder.C_leak" not in meta["meta"]["plant"]
+    assert "bypass.C_leak" not in meta["meta"]["plant"]
     assert reference_params().digest() == meta["meta"]["plant_digest"]
-    assert params_from_si(meta["meta"]["plant"], "meta.plant").bladder.C_leak == 0.0
+    assert params_from_si(meta["meta"]["plant"], "meta.plant").bypass.C_leak == 0.0
     assert reference_params().stored_dict().keys() == meta["meta"]["plant"].keys()
-    leaky = reference_params().replace(**{"bladder.C_leak": 3e-10})
-    assert leaky.stored_dict()["bladder.C_leak"] == 3e-10
+    leaky = reference_params().replace(**{"bypass.C_leak": 3e-10})
+    assert leaky.stored_dict()["bypass.C_leak"] == 3e-10
     assert leaky.digest() != reference_params().digest()
     assert params_from_si(leaky.as_dict(), "meta.plant").digest() == leaky.digest()
 
 
 def test_a_given_leak_is_read_in_its_unit_and_checked():
     m = reference_mapping()
-    m["bladder"]["C_leak"] = {"value": 0.03, "unit": "l/(s*bar)", "source": "test"}
-    assert params_from_mapping(m).bladder.C_leak == pytest.approx(3e-10)
-    m["bladder"]["C_leak"] = {"value": -0.01, "unit": "l/(s*bar)"}
-    with pytest.raises(ConfigError, match="bladder.C_leak"):
+    m["bypass"]["C_leak"] = {"value": 0.03, "unit": "l/(s*bar)", "source": "test"}
+    assert params_from_mapping(m).bypass.C_leak == pytest.approx(3e-10)
+    m["bypass"]["C_leak"] = {"value": -0.01, "unit": "l/(s*bar)"}
+    with pytest.raises(ConfigError, match="bypass.C_leak"):
         params_from_mapping(m)

@@ -150,7 +150,7 @@ def _plant_strategy():
             "bladder.V2": _floats(-3e-5, 3e-5),
             "bladder.V_min": _log(r["bladder.V_min"], 0.5),
             "bypass.enabled": st.sampled_from([0.0, 1.0]),
-            "bladder.C_leak": st.one_of(st.just(0.0), _log(3e-10, 1.0)),  # none or a leak
+            "bypass.C_leak": st.one_of(st.just(0.0), _log(3e-10, 1.0)),  # none or a leak
             "arm.delta": _floats(0.0, 2.0),
             "arm.delay": _floats(0.0, 0.05),
             "arm.alpha_stop": _floats(0.3, 1.5),

@@ -533,7 +533,7 @@ def test_a_fractional_delay_shifts_a_ramp_by_exactly_that_delay():
 
 
 def test_a_plant_without_leak_has_the_flows_it_had_before_the_leak():
-    """``bladder.C_leak = 0`` (the default) gives bit for bit the restriction flows of the
+    """``bypass.C_leak = 0`` (the default) gives bit for bit the restriction flows of the
     expression before the leak existed (valves at C, throttles at enabled * C_bypass), and a
     leak adds an always-open ISO 6358 path to ambient with the throttle's ratio (bypass.b)."""
     from runtime.physics.plant import restriction_flows
@@ -553,7 +553,7 @@ def test_a_plant_without_leak_has_the_flows_it_had_before_the_leak():
             v.r_lam, gas, xp=np,
         )  # fmt: skip
         assert np.array_equal(restriction_flows(plant, p_a, p_b, xp=np), before)
-    leaky = P.replace(**{"bladder.C_leak": 3e-10})
+    leaky = P.replace(**{"bypass.C_leak": 3e-10})
     flows = restriction_flows(leaky, p_a, p_b, xp=np)
     for col, p in ((4, p_a), (5, p_b)):
         leak = iso6358_flow(p, leaky.gas.p0, 3e-10, leaky.bypass.b, leaky.valve.r_lam, P.gas, xp=np)

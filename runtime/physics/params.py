@@ -7,7 +7,7 @@ Files give each value as ``key = { value = 3.0, unit = "bar_g", source = "paper 
 the loader converts to SI, checks the interval and keeps the source text as provenance.
 An entry may add ``ci95 = [lo, hi]`` (its 95 % interval, in the entry's unit, lo <= value
 <= hi): kept in SI in the provenance under ``"<group>.<key>.ci95"`` (:func:`ci95_of`).
-A field with a default (``bladder.C_leak``) may be left out of a file or of flat SI values:
+A field with a default (``bypass.C_leak``) may be left out of a file or of flat SI values:
 it then takes its default, which is the behaviour before the field existed, and while it
 holds its default it enters neither :meth:`PlantParams.stored_dict` (an artifact's
 ``meta.plant``) nor :meth:`PlantParams.digest`, so earlier artifacts and digests stay valid
@@ -89,12 +89,7 @@ class SupplyParams:
 
 @dataclass(frozen=True)
 class BladderParams:
-    """V_A(alpha) = V0 + V1*alpha + V2*alpha**2 and V_B(alpha) = V_A(-alpha).
-
-    ``C_leak``: sonic conductance of a leak from each bladder to ambient (seams, fittings,
-    a closed exhaust seat), always open, with the bypass throttle's critical ratio
-    ``bypass.b``; the controller does not know it. Optional, default 0 (no leak).
-    """
+    """V_A(alpha) = V0 + V1*alpha + V2*alpha**2 and V_B(alpha) = V_A(-alpha)."""
 
     V0: float = _p("m3", 0, 0.01, open_lo=True)
     V1: float = _p("m3/rad", -0.01, 0.01)
@@ -102,16 +97,21 @@ class BladderParams:
     V_min: float = _p(
         "m3", 0, 0.01, open_lo=True
     )  # floor of V(alpha) (dead volume of tube + bladder)
-    C_leak: float = _p("m3/(s*Pa)", 0, 1e-6, default=0.0)
 
 
 @dataclass(frozen=True)
 class BypassParams:
-    """Bypass throttle from each bladder to ambient, eq. (14); ``enabled`` is 0 or 1."""
+    """Bypass throttle from each bladder to ambient, eq. (14); ``enabled`` is 0 or 1.
+
+    ``C_leak``: sonic conductance of a leak from each bladder to ambient in parallel
+    (seams, fittings, a closed exhaust seat), always open, with the throttle's critical
+    ratio ``b``; the controller does not know it (plant only). Optional, default 0.
+    """
 
     enabled: float = _p("1", 0, 1)
     C: float = _p("m3/(s*Pa)", 0, 1e-6)
     b: float = _p("1", 0, 1, open_lo=True, open_hi=True)
+    C_leak: float = _p("m3/(s*Pa)", 0, 1e-6, default=0.0)
 
 
 @dataclass(frozen=True)

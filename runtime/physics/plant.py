@@ -110,7 +110,7 @@ def restriction_flows(params: PlantParams, p_a, p_b, *, xp: Any):
 
     Columns: valves 1-4 (source->A, A->ambient, source->B, B->ambient), then the bypass
     throttles of A and B to ambient (zero when the bypass is disabled) together with the
-    bladder leaks (``bladder.C_leak``, in parallel, same critical ratio); each is positive
+    bladder leaks (``bypass.C_leak``, in parallel, same critical ratio); each is positive
     along its path and reverses with the pressures. One vectorised ISO 6358 evaluation.
     """
     v, bp, gas = params.valve, params.bypass, params.gas
@@ -118,7 +118,7 @@ def restriction_flows(params: PlantParams, p_a, p_b, *, xp: Any):
     amb = gas.p0 + 0.0 * p_a
     upstream = xp.stack([src, p_a, src, p_b, p_a, p_b], axis=-1)
     downstream = xp.stack([p_a, amb, p_b, amb, amb, amb], axis=-1)
-    to_ambient = bp.enabled * bp.C + params.bladder.C_leak  # exactly bp.enabled * bp.C at 0
+    to_ambient = bp.enabled * bp.C + bp.C_leak  # exactly bp.enabled * bp.C at C_leak = 0
     conductance = v.C * _VALVE_COLUMNS + to_ambient * _BYPASS_COLUMNS
     ratio = v.b * _VALVE_COLUMNS + bp.b * _BYPASS_COLUMNS
     return iso6358_flow(upstream, downstream, conductance, ratio, v.r_lam, gas, xp=xp)

@@ -149,7 +149,7 @@ def validate(settings: dict) -> dict:
         "seeds": get_integer(t, "figure", "seeds", lo=1, hi=64, default=2),
         "refine_seeds": get_integer(t, "figure", "refine_seeds", lo=1, hi=64, default=8),
         "refine_top": get_integer(t, "figure", "refine_top", lo=1, hi=64, default=4),
-        "compare_key": t.get("compare_key", "bladder.C_leak"),
+        "compare_key": t.get("compare_key", "bypass.C_leak"),
         "duration": get_number(t, "figure", "duration_s", lo=2.0, hi=60.0, default=12.0),
         "beta0": np.radians(get_number(t, "figure", "beta0_deg", lo=-20.0, hi=20.0, default=5.0)),
         "substeps": get_integer(t, "figure", "substeps", lo=1, hi=100, default=10),
@@ -175,7 +175,7 @@ def validate(settings: dict) -> dict:
     if out["settle_s"] >= out["hold_s"]:
         raise ConfigError("figure.settle_s", "must be shorter than hold_s")
     if not isinstance(out["compare_key"], str):
-        raise ConfigError("figure.compare_key", "give a dotted plant key such as bladder.C_leak")
+        raise ConfigError("figure.compare_key", "give a dotted plant key such as bypass.C_leak")
     _plant_field(out["compare_key"], base, "figure.compare_key")
     return out
 
@@ -406,7 +406,7 @@ def plot(columns: dict, summary: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(7.5, 5.5), constrained_layout=True)
     s = np.where(np.isfinite(columns["fig9_score"]), columns["fig9_score"], np.nan)
     e = columns["error_off_low_bar"] * 1e3
-    leak = columns.get("bladder.C_leak", np.zeros_like(s)) / LITRE_PER_SECOND_BAR
+    leak = columns.get("bypass.C_leak", np.zeros_like(s)) / LITRE_PER_SECOND_BAR
     for k, c in enumerate(sorted(set(leak))):
         pick = leak == c
         ok = pick & columns["fig8_bypass_ok"]
