@@ -50,3 +50,22 @@ def test_one_parameter_set_shows_fig8_and_fig9():
     no_leak = fig89_fit.fig8_stats([plant.replace(**{"bypass.C_leak": 0.0})], settings, seed=0)
     assert no_leak["error_off_low_bar"][0] < 0.010
     assert no_leak["improvement_low"][0] < no_leak["improvement_high"][0]
+
+
+def test_the_grid_crosses_axes_zips_within_them_and_the_front_keeps_the_undominated():
+    figure = {
+        "axis": [
+            {"valve.a0": {"unit": "1", "values": [0.01, 0.02]},
+             "valve.a1": {"unit": "s/kg", "values": [2.0, 5.0]}},
+            {"bypass.C_leak": {"unit": "l/(s*bar)", "values": [0.0, 0.01, 0.03]}},
+        ]
+    }  # fmt: skip
+    sets = fig89_fit.plant_sets(fig89_fit.validate(figure))
+    assert len(sets) == 6 and {(s["valve.a0"], s["valve.a1"]) for s in sets} == {
+        (0.01, 2.0),
+        (0.02, 5.0),
+    }
+    assert sets[5]["bypass.C_leak"] == pytest.approx(0.03 * LITRE_PER_SECOND_BAR)
+    cost = np.array([0.1, 0.2, 0.3, np.nan, 0.05, 0.2])
+    gain = np.array([5.0, 4.0, 9.0, 99.0, 1.0, 6.0])  # NaN cost (a fall) never on the front
+    assert fig89_fit.pareto(cost, gain).tolist() == [4, 0, 5, 2]
