@@ -326,6 +326,11 @@ def calibrate_log(
 
     jac_t, jac_n = _jacobian(tangent, theta, nu, np.asarray(weights))
     info = _information(r, jac_t, jac_n, sd, theta)
+    info["optimizer"] = {  # L-BFGS-B stopped by its iteration limit is reported, not hidden
+        "iterations": int(sol.nit),
+        "converged": bool(sol.success),
+        "message": str(sol.message),
+    }
     estimates = _estimates(path, theta, info)
     values = {p.name: float(theta[i] * p.scale) for i, p in enumerate(THETA)}
     measured = np.asarray(inputs["measured"])

@@ -135,6 +135,7 @@ def _summary(cal, truth, elapsed: float) -> dict:
             "fisher_relative_eigenvalues": info["relative_eigenvalues"],
             "log_alone_rel_halfwidth_95": info["log_alone_rel_halfwidth"],
             "pinned_by_log": info["pinned"],
+            "optimizer": info["optimizer"],
             "limit_cycle": cal.results["log"].validation,
         }
     return summary
