@@ -30,7 +30,7 @@ import numpy as np
 from runtime import scalarxp
 from runtime import supervisor as sv
 from runtime.artifact import Controller
-from runtime.control.lqg import lqg_init
+from runtime.control.lqg import lqg_init, reference_point, reference_unit
 from runtime.control.mpc import DaqpSettings, MpcSolver
 from runtime.control.schedule import (
     inner_tick,
@@ -39,6 +39,7 @@ from runtime.control.schedule import (
     outer_tick,
     schedule_init,
 )
+from runtime.errors import ConfigError
 from runtime.io.protocol import CONTENT_REJECTS, CommandFlags, DeviceStatus  # not per tick
 from runtime.paper import INNER_RATE_HZ
 from runtime.physics.params import PlantParams
@@ -452,6 +453,7 @@ def run(
     on_tick=None,
     spin: float = SPIN_S,
     end_on_trip: bool = True,
+    reference: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Run ``controller`` against ``plant`` (SimPlant or UdpPlant) for ``n_ticks`` ticks.
 
@@ -467,7 +469,23 @@ def run(
     ``telemetry`` is an optional ``runtime.telemetry.TelemetryWriter`` (ticks, and events:
     mode changes, the trip, link rejections, the end); ``on_tick(k, record)`` a callback;
     ``spin`` the busy-wait window before each deadline (see :func:`realtime_priority`).
+    ``reference``: None (regulate to alpha = 0) or (n_ticks,) arm reference alpha_ref [rad]
+    per tick, read at each outer tick (an LQG or linear-MPC artifact; the NMPC has none).
+
+    Raises:
+        ConfigError: a reference for an NMPC artifact or of the wrong shape, before arming.
     """
+    if reference is not None:
+        reference = np.asarray(reference, dtype=float)
+        if reference.shape != (n_ticks,) or not np.all(np.isfinite(reference)):
+            raise ConfigError(
+                "reference", f"expected {n_ticks} finite angles [rad], got shape {reference.shape}"
+            )
+        if controller.nmpc is not None:
+            raise ConfigError(
+                "reference", "the NMPC artifact does not track an arm reference (no reference "
+                "in its cost); run an LQG or linear-MPC artifact",
+            )  # fmt: skip
     cfg = supervisor_config(controller, p0)
     end = {"reason": END_INTERRUPTED, "detail": "the run was interrupted", "tick": None}
     shutdown: dict = {}
@@ -475,7 +493,7 @@ def run(
     try:
         cols, summary = _run_ticks(
             controller, plant, cfg, n_ticks, realtime, telemetry, on_tick, spin, end_on_trip, end,
-            state,
+            state, reference,
         )  # fmt: skip
     finally:
         shutdown = plant.shutdown() if hasattr(plant, "shutdown") else {}
@@ -503,8 +521,9 @@ def _drain_events(plant, telemetry, tick) -> None:
 
 
 def _run_ticks(
-    controller, plant, cfg, n_ticks, realtime, telemetry, on_tick, spin, end_on_trip, end, state
-):
+    controller, plant, cfg, n_ticks, realtime, telemetry, on_tick, spin, end_on_trip, end, state,
+    reference,
+):  # fmt: skip
     law, every, delay = controller.law, controller.outer_every, controller.compute_delay_ticks
     sup = sv.init(cfg)
     first = plant.prepare()
@@ -526,6 +545,7 @@ def _run_ticks(
     if telemetry is not None:
         telemetry.log_event("arm", "armed", tick=0, mode=sup.mode.value)
     law_update, law_params, solver, solve_info = _outer_law(controller, realtime=realtime)
+    unit = None if reference is None else reference_unit(law)
     ctrl = schedule_init(
         controller.pressure,
         lqg_init(law, xp=np),
@@ -602,7 +622,8 @@ def _run_ticks(
                 max_outer_miss_streak = max(max_outer_miss_streak, overrun_streak)
             else:
                 overrun_streak = 0
-            ctrl, ok = outer_tick(law_update, law_params, ctrl, s.alpha, s.beta, xp=np)
+            ref = None if unit is None else reference_point(unit, reference[k])
+            ctrl, ok = outer_tick(law_update, law_params, ctrl, s.alpha, s.beta, xp=np, ref=ref)
             ctrl = ctrl._replace(u_next=float(ctrl.u_next))  # the pressure loop runs on floats
             if not ok:
                 mpc_fallbacks += 1
@@ -753,8 +774,8 @@ def _outer_law(controller: Controller, *, realtime: bool):
         solver = MpcSolver(controller.mpc, settings=settings)
     info: dict = {}
 
-    def solve(x_hat, u_prev):
-        u, ok, latest = solver.solve(x_hat, float(u_prev))
+    def solve(x_hat, u_prev, *ref):
+        u, ok, latest = solver.solve(x_hat, float(u_prev), *(float(r) for r in ref))
         info.update(latest)
         return u, ok
 
@@ -823,12 +844,14 @@ def run_simulated(
     kicks: np.ndarray | None = None,
     pushes: np.ndarray | None = None,
     supply: np.ndarray | None = None,
+    reference: np.ndarray | None = None,
     telemetry=None,
     on_tick=None,
 ) -> tuple[dict[str, np.ndarray], dict]:
     """Run against the in-process numpy plant (see :class:`SimPlant`, also for the
     scenario's ``kicks``, ``pushes`` and ``supply``) for the whole noise sequence: a trip
-    does not end it (synthesis compares every tick with its own engine)."""
+    does not end it (synthesis compares every tick with its own engine). ``reference``:
+    the arm set point per tick (:func:`run`)."""
     sim = SimPlant(
         plant, step, noise, beta0=options.beta0, kicks=kicks, pushes=pushes, supply=supply
     )
@@ -841,4 +864,5 @@ def run_simulated(
         telemetry=telemetry,
         on_tick=on_tick,
         end_on_trip=False,
+        reference=reference,
     )

@@ -19,7 +19,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from runtime.control.lqg import lqg_init
+from runtime.control.lqg import lqg_init, reference_point, reference_unit
 from runtime.control.pressure import PressureLoopParams, pressure_init, pressure_track
 from runtime.control.schedule import inner_tick, lqg_law, mpc_law, outer_tick, schedule_init
 from runtime.physics.params import PlantParams
@@ -68,15 +68,19 @@ class LoopConfig:
 class OuterController:
     """An outer law as data: ``update(params, state, y, *, xp) -> (state, u, ok)`` of
     :mod:`runtime.control.schedule`, with its parameters and initial state (pytree leaves;
-    ``update`` is static, module level, so jit caches one compilation per law shape)."""
+    ``update`` is static, module level, so jit caches one compilation per law shape).
+    ``ref_unit``: the operating point per radian of arm reference
+    (``runtime.control.lqg.reference_unit``) of a law that tracks one (its ``update`` takes
+    ``ref``), None for one that does not."""
 
     params: Any
     state: Any
     update: Any
+    ref_unit: Any = None
 
 
 jax.tree_util.register_dataclass(
-    OuterController, data_fields=["params", "state"], meta_fields=["update"]
+    OuterController, data_fields=["params", "state", "ref_unit"], meta_fields=["update"]
 )
 
 
@@ -140,6 +144,7 @@ def simulate_closed_loop(
     *,
     pushes=None,
     supply=None,
+    reference=None,
 ) -> Trace:
     """Roll the closed loop out for ``config.n_outer`` outer ticks (wrap in jit/vmap).
 
@@ -150,8 +155,15 @@ def simulate_closed_loop(
         pushes: None or (n_ticks,) impulsive changes of the arm rate [rad/s], likewise.
         supply: None (the plant's own source) or (n_ticks,) source pressure [Pa absolute]
             during each tick (a regulator sag); the pressure sensors see it too.
+        reference: None (regulate to the upright trim) or (n_ticks,) arm reference
+            alpha_ref [rad]; each outer tick regulates to the operating point of the value
+            at its own tick (``outer.ref_unit``: a law that tracks one).
     """
     require_float64()
+    tracked = reference is not None
+    if tracked and outer.ref_unit is None:
+        raise ValueError("this outer law does not track an arm reference (no ref_unit)")
+    reference = jnp.zeros(config.n_ticks) if reference is None else reference
     tick = make_tick(config.step)
     latency = plant.sensors.mocap_latency * config.step.tick_rate
     pushes = jnp.zeros(config.n_ticks) if pushes is None else pushes
@@ -195,9 +207,12 @@ def simulate_closed_loop(
         return _LoopCarry(ps_next, ps.x, ctrl, status, failed, c.k + 1), record
 
     def one_period(c: _LoopCarry, inputs):
-        nz, kicks_j, pushes_j, supply_j = inputs
+        nz, kicks_j, pushes_j, supply_j, reference_j = inputs
         mocap, _ = measure(c.plant.x, c.x_prev, nz[0], supply_j[0])
-        ctrl, _ = outer_tick(outer.update, outer.params, c.ctrl, mocap[0], mocap[1], xp=jnp)
+        ref = reference_point(outer.ref_unit, reference_j[0]) if tracked else None
+        ctrl, _ = outer_tick(
+            outer.update, outer.params, c.ctrl, mocap[0], mocap[1], xp=jnp, ref=ref
+        )
         return jax.lax.scan(
             one_tick, c._replace(ctrl=ctrl), (nz, kicks_j, pushes_j, supply_j, phases)
         )
@@ -208,6 +223,7 @@ def simulate_closed_loop(
         kicks.reshape(shape),
         pushes.reshape(shape),
         supply.reshape(shape),
+        reference.reshape(shape),
     )
     carry, records = jax.lax.scan(one_period, carry0, xs)
     flat = [r.reshape((config.n_ticks,) + r.shape[2:]) for r in records]
@@ -253,26 +269,32 @@ def simulate_pressure_schedule(
     )
 
 
-def _mpc_with_jax_qp(params, state, y, *, xp):
+def _mpc_with_jax_qp(params, state, y, *, xp, **extra):
     """:func:`runtime.control.schedule.mpc_law` with the jax interior point as its solver:
-    a solve that does not converge falls back to the LQG's input, as at run time."""
+    a solve that does not converge falls back to the LQG's input, as at run time
+    (``extra``: the reference ``ref``, when tracking one)."""
     law, qp = params
 
-    def solve(x_hat, u_prev):
-        result = jax_solve(qp, x_hat, u_prev)
+    def solve(x_hat, u_prev, ref=0.0):
+        result = jax_solve(qp, x_hat, u_prev, ref)
         return result.u0, result.converged
 
-    return mpc_law((law, solve), state, y, xp=xp)
+    return mpc_law((law, solve), state, y, xp=xp, **extra)
+
+
+def _unit(law):
+    """``reference_unit`` of a law (jax arrays: a traced law's too)."""
+    return reference_unit(law, xp=jnp)
 
 
 def mpc_outer(law, qp) -> OuterController:
     """The MPC (``synthesis.mpc.jax_qp``) on the LQG's current estimate, as an outer law."""
-    return OuterController((law, qp), lqg_init(law, xp=jnp), _mpc_with_jax_qp)
+    return OuterController((law, qp), lqg_init(law, xp=jnp), _mpc_with_jax_qp, _unit(law))
 
 
 def lqg_outer(law) -> OuterController:
     """The LQG law (runtime.control.lqg) as an outer controller on (alpha, beta, Delta p)."""
-    return OuterController(law, lqg_init(law, xp=jnp), lqg_law)
+    return OuterController(law, lqg_init(law, xp=jnp), lqg_law, _unit(law))
 
 
 def standard_noise(key, config: LoopConfig):

@@ -58,13 +58,15 @@ def replay(
     kicks: np.ndarray | None = None,
     pushes: np.ndarray | None = None,
     supply: np.ndarray | None = None,
+    reference: np.ndarray | None = None,
 ) -> Replay:
     """Run ``controller`` on the jax closed loop and in the runtime's lockstep loop (an
     NMPC's jax face calls the artifact's own library: ``synthesis.nmpc_loop``).
 
-    Both engines see the same scenario: ``kicks``, ``pushes`` [rad/s] and ``supply`` [Pa
-    absolute], each None or (n_ticks,) (``synthesis.closed_loop.simulate_closed_loop``)."""
-    scenario = {"kicks": kicks, "pushes": pushes, "supply": supply}
+    Both engines see the same scenario: ``kicks``, ``pushes`` [rad/s], ``supply`` [Pa
+    absolute] and the arm set point ``reference`` [rad], each None or (n_ticks,)
+    (``synthesis.closed_loop.simulate_closed_loop``)."""
+    scenario = {"kicks": kicks, "pushes": pushes, "supply": supply, "reference": reference}
     n_outer = int(round(options.duration * controller.outer_hz))
     config = LoopConfig(
         step=step,
@@ -79,7 +81,7 @@ def replay(
     sim = jax.jit(
         lambda o: simulate_closed_loop(
             plant, controller.pressure, o, s0, jnp.asarray(noise), impulses, config,
-            pushes=traced["pushes"], supply=traced["supply"],
+            pushes=traced["pushes"], supply=traced["supply"], reference=traced["reference"],
         )
     )  # fmt: skip
     if controller.nmpc is not None:
@@ -126,8 +128,8 @@ def emit(
     With ``nmpc`` (runtime.control.nmpc.NmpcParams) and ``nmpc_code`` (C source, library
     bytes: synthesis.nmpc.generate) the artifact is kind "nmpc": both engines run its
     library (jax through ``jax.pure_callback``), so its replay is gated like an LQG one.
-    ``scenario``: the replay's ``kicks``, ``pushes`` and ``supply`` (:func:`replay`; none
-    by default).
+    ``scenario``: the replay's ``kicks``, ``pushes``, ``supply`` and ``reference``
+    (:func:`replay`; none by default).
 
     ``out`` is a new directory inside the caller's stage (runtime.outdir.staged_output),
     which discards it if this raises.

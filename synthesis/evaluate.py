@@ -110,22 +110,33 @@ def _impulses(study: Study, config: LoopConfig, size: float):
 class Disturbances(NamedTuple):
     """A study's scenario as per-tick sequences (n_ticks,) for ``simulate_closed_loop``:
     pendulum kicks and arm pushes [rad/s]; supply: None (no drop) or the source pressure
-    [Pa absolute] after the drop, NaN before it (:func:`source_pressure`)."""
+    [Pa absolute] after the drop, NaN before it (:func:`source_pressure`); reference: None
+    (no set point) or the arm reference alpha_ref [rad] during each tick."""
 
     kicks: Any
     pushes: Any
     supply: Any
+    reference: Any = None
 
 
 def disturbances(study: Study, config: LoopConfig) -> Disturbances:
-    """The kicks, arm pushes and supply-pressure drop of ``study.scenarios``."""
+    """The kicks, arm pushes, supply-pressure drop and set point of ``study.scenarios``."""
     sc = study.scenarios
-    supply = None
+    supply = reference = None
+    t = np.arange(config.n_ticks) / config.step.tick_rate
     if sc.supply_drop is not None:
         at, p_src = sc.supply_drop
-        t = jnp.arange(config.n_ticks) / config.step.tick_rate
-        supply = jnp.where(t >= at, p_src, jnp.nan)
-    return Disturbances(kicks_for(study, config), _impulses(study, config, sc.push), supply)
+        supply = jnp.where(jnp.asarray(t) >= at, p_src, jnp.nan)
+    if sc.setpoint is not None:
+        reference = jnp.asarray(sc.setpoint.at(t))
+    kicks, pushes = kicks_for(study, config), _impulses(study, config, sc.push)
+    return Disturbances(kicks, pushes, supply, reference)
+
+
+def set_point_moves(study: Study, rate: float) -> tuple[tuple[int, float], ...]:
+    """(tick, new alpha_ref [rad]) of each move of the study's set point (metrics windows)."""
+    sc = study.scenarios.setpoint
+    return () if sc is None else tuple((int(round(t * rate)), a) for t, a in sc.moves())
 
 
 def source_pressure(supply, plant: PlantParams):
@@ -143,6 +154,7 @@ def _batch_traces(plants, pressure, outer, s0, keys, scenario: Disturbances, con
         tr = simulate_closed_loop(
             plant, pressure, outer, s0, noise, scenario.kicks, config,
             pushes=scenario.pushes, supply=source_pressure(scenario.supply, plant),
+            reference=scenario.reference,
         )  # fmt: skip
         return tr.x, tr.duty, tr.p_des, tr.u, tr.status
 
@@ -181,13 +193,13 @@ def evaluate_candidate(
     batch = stack([plants[i] for _, i in labels])
     keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
-    x, duty, p_des, u, status = _batch_traces(
-        batch, pressure, outer, s0, keys, disturbances(study, config), config
-    )
+    scenario = disturbances(study, config)
+    x, duty, p_des, u, status = _batch_traces(batch, pressure, outer, s0, keys, scenario, config)
     windows = MetricWindows(
         rate=config.step.tick_rate,
         n_ticks=config.n_ticks,
         disturbance_ticks=tuple(int(round(t * 200)) for t in study.scenarios.disturbance_times),
+        moves=set_point_moves(study, config.step.tick_rate),
     )
     metrics = _batch_metrics(
         x,
@@ -210,4 +222,6 @@ def evaluate_candidate(
         "p_b_des": p0_des[:, 1],
         "u": np.asarray(u[0]),
     }
+    if scenario.reference is not None:
+        trace["alpha_ref"] = np.asarray(scenario.reference)
     return Evaluation({k: np.asarray(v) for k, v in metrics.items()}, trace)

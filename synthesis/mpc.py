@@ -30,11 +30,13 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 
+from runtime.control.lqg import steady_state
 from runtime.control.mpc import (
     MpcParams,
     check_limits,
     constraint_rows,
     hessian_scale,
+    reference_gain,
     validate_mpc_params,
 )
 from runtime.control.pressure import MAPPINGS
@@ -255,38 +257,51 @@ def _lqr(a_d, b_d, q, r) -> tuple[np.ndarray, np.ndarray]:
 class CvxpyMpc:
     """The MPC written plainly on states and inputs as a parameterised cvxpy Problem.
 
-    Parameters ``x0`` (n,) and ``u_prev`` (scalar) make it DPP: re-solving with new values
-    reuses the canonicalisation. An oracle for the runtime's condensed OSQP problem.
+    Parameters ``x0`` (n,), ``u_prev`` and ``ref`` (scalars) make it DPP: re-solving with
+    new values reuses the canonicalisation. An oracle for the runtime's condensed problem.
+    The reference r = alpha_ref / pi enters as written: the cost weighs the deviations from
+    r (x_ss, u_ss), the model's steady state at x_1 = 1, and the bounds are on u and x_1.
     """
 
     def __init__(self, params: MpcParams):
         n, n_h = params.A_d.shape[0], params.horizon
         self.x0 = cp.Parameter(n, name="x0")
         self.u_prev = cp.Parameter(name="u_prev")
+        self.ref = cp.Parameter(name="ref")
+        ss = steady_state(params.A_d, params.B_d, xp=np)
+        x_r, u_r = self.ref * ss.x, self.ref * ss.u[0]
         self.x = cp.Variable((n, n_h + 1), name="x")
         self.u = cp.Variable(n_h, name="u")
         self.s = cp.Variable(n_h, name="s")
         x, u, s = self.x, self.u, self.s
+        dx, du = cp.Variable((n, n_h + 1)), cp.Variable(n_h)  # deviations from the reference
         r = params.R[0, 0]
-        cost = cp.quad_form(x[:, n_h], params.P) + params.slack_linear * cp.sum(s)
+        cost = cp.quad_form(dx[:, n_h], params.P) + params.slack_linear * cp.sum(s)
         cost += params.slack_quadratic * cp.sum_squares(s)
         constraints = [x[:, 0] == self.x0, s >= 0]
         constraints += [params.u_min <= u, u <= params.u_max]
         constraints += [cp.abs(cp.diff(cp.hstack([self.u_prev, u]))) <= params.du_max]
         constraints += [cp.abs(x[0, 1:]) <= params.x1_max + s]
+        constraints += [du == u - u_r]
+        for j in range(n_h + 1):
+            constraints.append(dx[:, j] == x[:, j] - x_r)
         for j in range(n_h):
             constraints.append(x[:, j + 1] == params.A_d @ x[:, j] + params.B_d[:, 0] * u[j])
-            cost += cp.quad_form(x[:, j], params.Q) + r * cp.square(u[j])
+            cost += cp.quad_form(dx[:, j], params.Q) + r * cp.square(du[j])
         self.problem = cp.Problem(cp.Minimize(cost), constraints)
 
-    def solve(self, x0, u_prev: float, *, solver: str = "CLARABEL", **options: Any) -> np.ndarray:
-        """The optimal input sequence (N,) at state ``x0`` (n,) after input ``u_prev``.
+    def solve(
+        self, x0, u_prev: float, *, ref: float = 0.0, solver: str = "CLARABEL", **options: Any
+    ) -> np.ndarray:
+        """The optimal input sequence (N,) at state ``x0`` (n,) after input ``u_prev``,
+        tracking ``ref`` = alpha_ref / pi.
 
         Raises:
             RuntimeError: when the solver does not report an optimal solution.
         """
         self.x0.value = np.asarray(x0, dtype=float)
         self.u_prev.value = float(u_prev)
+        self.ref.value = float(ref)
         self.problem.solve(solver=solver, **options)
         if self.problem.status != cp.OPTIMAL:
             raise RuntimeError(f"cvxpy/{solver} returned status {self.problem.status!r}")
@@ -300,14 +315,16 @@ class JaxQp(NamedTuple):
     """The runtime's condensed QP in the structured form :func:`jax_solve` uses (a pytree).
 
     Over z = (v, s) in R^N x R^N: min h |v|^2 + sum(w1 s + w2 s^2) subject to, with
-    w = g v + f @ [x_0, u_prev] (the rows of :func:`runtime.control.mpc.constraint_rows`),
+    w = g v + f @ [x_0, u_prev, r] (the rows of :func:`runtime.control.mpc.constraint_rows`;
+    r = alpha_ref / pi the arm reference),
     lower <= w[:2N] <= upper (u_k and u_k - u_{k-1}), |w[2N:]| <= x1_max + s and s >= 0.
     Stack the leaves of several ``JaxQp`` (same N and n) to vmap over designs.
 
     Attributes:
-        h: scalar Hessian scale R + B' P B. g: (3N, N). f: (3N, n + 1).
+        h: scalar Hessian scale R + B' P B. g: (3N, N). f: (3N, n + 2).
         lower, upper: (2N,). x1_max, slack_linear (w1), slack_quadratic (w2): scalars.
-        k: (n,) pre-stabilising gain, u_0 = -k x_0 + v_0.
+        k: (n,) pre-stabilising gain and ref_gain its feedforward (scalar),
+            u_0 = -k x_0 + ref_gain r + v_0.
         u_min, u_max: scalars; u_prev is clipped to them, as in the runtime.
     """
 
@@ -322,6 +339,7 @@ class JaxQp(NamedTuple):
     k: Any
     u_min: Any
     u_max: Any
+    ref_gain: Any
 
 
 class JaxQpResult(NamedTuple):
@@ -372,6 +390,7 @@ def jax_qp(params: MpcParams) -> JaxQp:
         k=params.K[0],
         u_min=params.u_min,
         u_max=params.u_max,
+        ref_gain=reference_gain(params),
     )
     return JaxQp(*(jnp.asarray(leaf, dtype=jnp.float64) for leaf in arrays))
 
@@ -403,10 +422,10 @@ def _gt_times(qp: JaxQp, y):
     return qp.g.T @ jnp.concatenate([y1 - y2, y3 - y4]), -y3 - y4 - y5
 
 
-def _bounds(qp: JaxQp, x0, u_prev):
-    """Right-hand side b (7N,) of G z <= b at (x0, u_prev)."""
+def _bounds(qp: JaxQp, x0, u_prev, ref):
+    """Right-hand side b (7N,) of G z <= b at (x0, u_prev, ref)."""
     n_h = qp.g.shape[1]
-    offset = qp.f @ jnp.concatenate([x0, jnp.reshape(u_prev, (1,))])
+    offset = qp.f @ jnp.concatenate([x0, jnp.reshape(u_prev, (1,)), jnp.reshape(ref, (1,))])
     o_h, o_x = offset[: 2 * n_h], offset[2 * n_h :]
     bound = jnp.full(n_h, qp.x1_max)
     return jnp.concatenate(
@@ -554,9 +573,15 @@ class _Loop(NamedTuple):
 
 
 def jax_solve(
-    qp: JaxQp, x0, u_prev, *, iterations: int = JAX_ITERATIONS, tolerance: float = JAX_TOLERANCE
+    qp: JaxQp,
+    x0,
+    u_prev,
+    ref=0.0,
+    *,
+    iterations: int = JAX_ITERATIONS,
+    tolerance: float = JAX_TOLERANCE,
 ) -> JaxQpResult:
-    """Solve the MPC QP at (x0 (n,), u_prev): interior point until converged, capped.
+    """Solve the MPC QP at (x0 (n,), u_prev, ref): interior point until converged, capped.
 
     A primal-dual interior-point method (Mehrotra predictor-corrector, infeasible start;
     the slacks s are eliminated, so each step factors one (N, N) matrix, and each Newton
@@ -571,6 +596,7 @@ def jax_solve(
     Args:
         qp: :func:`jax_qp`. x0: (n,) state, normalised. u_prev: scalar, the input applied
             last tick [Delta p / p_bar], clipped to [u_min, u_max] as in the runtime.
+            ref: the arm reference alpha_ref / pi (0: the regulator).
         iterations: cap on the steps (static); measured: median 10, worst 21 over 20,000
             states of eleven designs.
         tolerance: the stopping threshold of ``kkt_error`` (0 runs to the cap, e.g. to
@@ -580,7 +606,7 @@ def jax_solve(
         :class:`JaxQpResult`.
     """
     u_prev = jnp.clip(u_prev, qp.u_min, qp.u_max)
-    b = _bounds(qp, x0, u_prev)
+    b = _bounds(qp, x0, u_prev, ref)
     n_h = qp.g.shape[1]
     lam0 = JAX_INITIAL_MULTIPLIER * (qp.slack_linear + 2.0 * qp.h)
     start = _Iterate(
@@ -609,7 +635,7 @@ def jax_solve(
 
     out = jax.lax.while_loop(running, advance, init)
     return JaxQpResult(
-        u0=-qp.k @ x0 + out.best.v[0],
+        u0=-qp.k @ x0 + qp.ref_gain * ref + out.best.v[0],
         v=out.best.v,
         s=out.best.s,
         lam=out.best.lam,

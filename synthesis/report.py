@@ -18,7 +18,8 @@ P_ATM = 101325.0
 
 
 def plot_traces(traces: dict[str, dict[str, np.ndarray]], disturbances, path: Path) -> None:
-    """Fig. 9 style: alpha and beta [deg] on top, Delta p [bar] below, per candidate."""
+    """Fig. 9 style: alpha and beta [deg] on top (and the arm reference where a trace has
+    ``alpha_ref``), Delta p [bar] below, per candidate."""
     plt = pyplot()
     n = len(traces)
     fig, axes = plt.subplots(
@@ -28,6 +29,8 @@ def plot_traces(traces: dict[str, dict[str, np.ndarray]], disturbances, path: Pa
         ax = axes[0, j]
         ax.plot(tr["t"], np.degrees(tr["alpha"]), label=r"$\alpha$")
         ax.plot(tr["t"], np.degrees(tr["beta"]), label=r"$\beta$")
+        if "alpha_ref" in tr:
+            ax.plot(tr["t"], np.degrees(tr["alpha_ref"]), "k--", lw=0.8, label=r"$\alpha_{ref}$")
         for t in disturbances:
             ax.axvline(t, color="grey", lw=0.6, ls=":")
         ax.set_title(name, fontsize=9)

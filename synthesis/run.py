@@ -49,7 +49,7 @@ from synthesis.select import (
     statistic,
     undefined_reason,
 )
-from synthesis.study import EMITTABLE, METRICS, Candidate, Study
+from synthesis.study import EMITTABLE, METRICS, TRACKING, Candidate, Study
 from synthesis.taskcache import TaskCache
 from synthesis.tasks import (
     DEFAULT_RUNS_PER_TASK,
@@ -477,7 +477,7 @@ def run_study(
         summary_lines=lines,
         ranked=ranked,
         figures=figures,
-        columns=TABLE_COLUMNS,
+        columns=TABLE_COLUMNS + (TRACKING if study.scenarios.setpoint is not None else ()),
         quantile=study.selection.quantile,
     )
     return StudyResult(ranked, chosen, timings, replay_dbeta, verdict, summary)

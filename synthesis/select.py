@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from synthesis.metrics import WHEN_BALANCED
-from synthesis.study import METRICS, Selection, split_metric
+from synthesis.study import METRICS, TRACKING, Selection, split_metric
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 AIR = "air_g_per_s"  # the metric an air budget bounds [g/s]
@@ -62,6 +62,12 @@ def statistic(heldout: dict[str, Aggregate], name: str) -> float:
 
 def undefined_reason(metric: str, agg: Aggregate) -> str:
     """Why ``agg.mean`` (or a percentile) of ``metric`` is NaN (call only when it is)."""
+    if metric in TRACKING:
+        return (
+            f"no finite value in {agg.runs} held-out runs: a set-point metric, defined for a "
+            "run that balanced through [scenarios] setpoint moves (settling_s: and settled "
+            "after every move)"
+        )
     if metric in WHEN_BALANCED:
         return f"no balanced run: fell in all {agg.runs} held-out runs"
     return f"no finite value in {agg.runs} held-out runs"

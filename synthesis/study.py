@@ -18,6 +18,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
+
 from runtime import paper
 from runtime.control.pressure import MAPPINGS
 from runtime.errors import ConfigError
@@ -42,7 +44,15 @@ from synthesis.config import (
 )
 
 CANDIDATE_DESIGNS = ("lqg-paper", "lqg-aware", "mpc", "nmpc")  # a study candidate's `design`
-EMITTABLE = CANDIDATE_DESIGNS  # what the runtime artifact holds: all (LQG; (N)MPC with its LQG)
+TRACKING_DESIGNS = ("lqg-paper", "lqg-aware", "mpc")  # designs a [scenarios] setpoint admits
+EMITTABLE = CANDIDATE_DESIGNS
+TRACKING = (  # the set-point metrics (synthesis.metrics); NaN without [scenarios] setpoint
+    "settled_rate",
+    "settling_s",
+    "overshoot_deg",
+    "tracking_error_deg",
+    "move_beta_peak_deg",
+)  # what the runtime artifact holds: all (LQG; (N)MPC with its LQG)
 METRICS = (
     "balanced_rate",
     "fell_time_s",
@@ -56,6 +66,7 @@ METRICS = (
     "pulses_per_s",
     "p_peak_bar",
     "violation_rate",
+    *TRACKING,
 )
 # candidate settings a sweep may vary: axis (its file unit in its name) -> (Candidate
 # attribute, factor to SI, SI range: the range the candidate key itself admits)
@@ -279,6 +290,30 @@ class Scenarios:
     uncertainty: dict[str, Draw]  # "group.key" -> its uniform draw
     push: float = 0.0  # rad/s added to the arm rate at each disturbance
     supply_drop: tuple[float, float] | None = None  # (time [s], source pressure [Pa abs])
+    setpoint: Setpoint | None = None  # the arm reference; None: regulate to alpha = 0
+
+
+SETPOINT_LIMIT = math.radians(45.0)  # |alpha_ref| inside the artifact's +-50 deg working range
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A piecewise-constant arm reference: ``alpha[i]`` [rad] from ``times[i]`` [s] (strictly
+    increasing) to the next time; 0 before the first."""
+
+    times: tuple[float, ...]
+    alpha: tuple[float, ...]
+
+    def at(self, t):
+        """alpha_ref [rad] at the times ``t`` (numpy array, s)."""
+        index = np.searchsorted(np.asarray(self.times), t, side="right")
+        return np.concatenate([[0.0], self.alpha])[index]
+
+    def moves(self) -> tuple[tuple[float, float], ...]:
+        """(time [s], new alpha_ref [rad]) of each step that changes the reference."""
+        before = (0.0, *self.alpha[:-1])
+        steps = zip(self.times, self.alpha, before, strict=True)
+        return tuple((t, a) for t, a, b in steps if a != b)
 
 
 @dataclass(frozen=True)
@@ -599,6 +634,37 @@ def _supply_drop(sc: dict, plant: PlantParams, duration: float) -> tuple[float, 
     return at, to
 
 
+def _setpoint(sc: dict, duration: float) -> Setpoint | None:
+    """``setpoint = { times = { value = [...], unit = "s" }, alpha = { value = [...],
+    unit = "deg" } }``: the arm reference (:class:`Setpoint`); None when absent."""
+    entry = sc.get("setpoint")
+    if entry is None:
+        return None
+    key = "scenarios.setpoint"
+    example = (
+        '{ times = { value = [1.0, 4.0], unit = "s" }, '
+        'alpha = { value = [30.0, 0.0], unit = "deg" } }'
+    )
+    if not isinstance(entry, dict) or set(entry) != {"times", "alpha"}:
+        got = sorted(entry) if isinstance(entry, dict) else show(entry)
+        raise ConfigError(
+            key, f"give exactly 'times' (s) and 'alpha' (deg), e.g. {example}; got {got}"
+        )
+    times = get_quantity_list(entry, key, "times", "s", lo=0.0, hi=duration)
+    limit = SETPOINT_LIMIT
+    alpha = get_quantity_list(entry, key, "alpha", "rad", lo=-limit, hi=limit, length=len(times))
+    if not times:
+        raise ConfigError(f"{key}.times", f"give at least one time, e.g. {example}")
+    for i in range(1, len(times)):
+        if not times[i] > times[i - 1]:
+            raise ConfigError(
+                f"{key}.times[{i}]",
+                f"{times[i]:g} s is not after times[{i - 1}] = {times[i - 1]:g} s; "
+                "give strictly increasing times",
+            )
+    return Setpoint(times=times, alpha=alpha)
+
+
 def _tuning(data: dict, names: set[str]) -> Tuning:
     table = get_table(
         data,
@@ -666,6 +732,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
             "uncertainty",
             "push",
             "supply_drop",
+            "setpoint",
         },
     )
     duration = get_quantity(st, "study", "duration", "s", lo=1.0, hi=120.0)
@@ -681,6 +748,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         kick=get_quantity(sc, "scenarios", "kick", "rad/s", lo=0.0, hi=10.0, default=0.5),
         push=get_quantity(sc, "scenarios", "push", "rad/s", lo=-10.0, hi=10.0, default=0.0),
         supply_drop=_supply_drop(sc, plant, duration),
+        setpoint=_setpoint(sc, duration),
         train_seeds=get_integer(sc, "scenarios", "train_seeds", lo=1, hi=64, default=4),
         heldout_seeds=get_integer(sc, "scenarios", "heldout_seeds", lo=1, hi=64, default=4),
         train_draws=get_integer(sc, "scenarios", "train_draws", lo=0, hi=MAX_DRAWS, default=2),
@@ -691,6 +759,15 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
     if not isinstance(entries, list) or not entries:
         raise ConfigError("candidate", "a study needs at least one [[candidate]]")
     candidates = [_candidate(e, f"candidate[{i}]", p0) for i, e in enumerate(entries)]
+    if scenarios.setpoint is not None:
+        for i, c in enumerate(candidates):
+            if c.design not in TRACKING_DESIGNS:
+                raise ConfigError(
+                    f"candidate[{i}].design",
+                    f"{c.name!r} is an {c.design!r} candidate, which does not track an arm "
+                    "reference (scenarios.setpoint): its cost has no reference term; remove "
+                    f"the candidate or the set point (designs that track one: {TRACKING_DESIGNS})",
+                )
     by_name: dict[str, Candidate] = {}
     for i, c in enumerate(candidates):
         if c.name in by_name:

@@ -70,6 +70,60 @@ class LqgState(NamedTuple):
     u_prev: Any
 
 
+class Reference(NamedTuple):
+    """An operating point of the design model, the set point a law regulates to (normalised).
+
+    x: (n,) the model's steady state; u: (m,) the input that holds it (see
+    :func:`reference_unit`, :func:`reference_point`).
+    """
+
+    x: Any
+    u: Any
+
+
+def steady_state(a_d, b_d, *, xp: Any) -> Reference:
+    """The steady state of x+ = a_d x + b_d u with x_1 = 1 (unit alpha / pi): (x, u) solving
+    (a_d - I) x + b_d u = 0, x_1 = 1, one square linear system of size n + m (m = 1).
+
+    The pendulum angle x_3 is what the model makes of it, not imposed: the rounding of
+    eq. (7)'s printed entries leaves it slightly off zero (README, "Set-point moves"; the
+    physical equilibrium is upright), and a law regulating to a point that is not a steady
+    state of its model would not come to rest there. Array-namespace generic (numpy, or
+    jax inside a traced design).
+
+    Raises:
+        ConfigError: the model has no unique steady state with alpha free (m != 1, or the
+            system is singular: an integrator in the arm, or alpha not reachable).
+    """
+    n, m = b_d.shape
+    if m != 1:
+        raise ConfigError("lqg.B_d", f"a reference needs one input, the model has {m}")
+    top = xp.concatenate([xp.asarray(a_d) - xp.eye(n), xp.asarray(b_d)], axis=1)
+    system = xp.concatenate([top, xp.eye(1, n + 1)], axis=0)  # last row: x_1 = 1
+    rhs = xp.eye(1, n + 1, k=n)[0]
+    if xp is np and not np.linalg.cond(system) < 1e12:
+        raise ConfigError(
+            "lqg.A_d",
+            "the design model has no unique steady state with alpha held (singular "
+            "steady-state equations): it cannot track an arm reference",
+        )
+    sol = xp.linalg.solve(system, rhs)
+    return Reference(x=sol[:n], u=sol[n:])
+
+
+def reference_unit(params: LqgParams, *, xp: Any = np) -> Reference:
+    """The steady state of ``params``' model per radian of arm reference (normalised x and u:
+    :func:`steady_state` divided by the measurement scale of alpha, ``y_scale[0]`` = pi)."""
+    ss = steady_state(params.A_d, params.B_d, xp=xp)
+    scale = xp.asarray(params.y_scale)[0]
+    return Reference(x=ss.x / scale, u=ss.u / scale)
+
+
+def reference_point(unit: Reference, alpha_ref) -> Reference:
+    """The operating point for an arm reference ``alpha_ref`` [rad] (scalar)."""
+    return Reference(x=unit.x * alpha_ref, u=unit.u * alpha_ref)
+
+
 def lqg_init(params: LqgParams, *, xp: Any) -> LqgState:
     """The law at rest: zero estimate and zero previous input."""
     n, m = params.B_d.shape
@@ -86,15 +140,27 @@ def lqg_estimate(params: LqgParams, state: LqgState, y, *, xp: Any):
     return x_pred + (y - x_pred @ c.T) @ xp.asarray(params.L).T
 
 
-def lqg_update(params: LqgParams, state: LqgState, y, *, xp: Any) -> tuple[LqgState, Any]:
-    """One outer tick: estimate (:func:`lqg_estimate`), then u = sat(-K x_hat).
+def lqg_update(
+    params: LqgParams, state: LqgState, y, *, xp: Any, ref: Reference | None = None
+) -> tuple[LqgState, Any]:
+    """One outer tick: estimate (:func:`lqg_estimate`), then u = sat(-K x_hat), or with an
+    operating point ``ref`` (:func:`reference_point`) u = sat(ref.u - K (x_hat - ref.x)).
 
     Returns:
         (new state, u) with u of shape (..., m) in normalised units.
     """
-    x_hat = lqg_estimate(params, state, y, xp=xp)
-    u_max = xp.asarray(params.u_max)
-    u = clip(-(x_hat @ xp.asarray(params.K).T), -u_max, u_max, xp=xp)
+    return lqg_feedback(params, lqg_estimate(params, state, y, xp=xp), xp=xp, ref=ref)
+
+
+def lqg_feedback(params: LqgParams, x_hat, *, xp: Any, ref: Reference | None = None):
+    """The saturated state feedback of :func:`lqg_update` at the estimate ``x_hat`` (..., n):
+    (the state committing it, u (..., m))."""
+    u_max, k = xp.asarray(params.u_max), xp.asarray(params.K)
+    if ref is None:
+        u = -(x_hat @ k.T)
+    else:
+        u = ref.u - (x_hat - ref.x) @ k.T
+    u = clip(u, -u_max, u_max, xp=xp)
     return LqgState(x_hat=x_hat, u_prev=u), u
 
 

@@ -26,6 +26,13 @@ slacks as variables, dynamics as equality rows): on the same closed-loop states 
 problem needed 35 instead of 5 iterations at the median in a quiet loop, and 1100 instead
 of 410 on average when constraints were active.
 
+An arm reference r = alpha_ref / pi is tracked in deviation coordinates: with (x_r, u_r)
+= r (x_ss, u_ss) the model's steady state (``runtime.control.lqg.steady_state``) the cost
+is the one above on (x_k - x_r, u_k - u_r), pre-stabilised as u_k = u_r - K (x_k - x_r)
++ v_k, and the bounds stay on the absolute u_k and x_{k,1}: every row is then affine in
+(x_0, u_prev, r), so r is one more column of the bound offsets and the QP is otherwise
+the same (r = 0 is the regulator).
+
 :func:`predict` and :func:`condense` are array-namespace generic (``xp``), so the jax QP
 of the synthesis side is built from the same code. The QP variables are z = (v, s) with
 v, s in R^N; the 5 N constraint rows are, in order: u_k (N), u_k - u_{k-1} (N),
@@ -46,6 +53,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sparse
 
+from runtime.control.lqg import steady_state
 from runtime.errors import ConfigError
 
 OSQP_INFINITY = 1e30  # OSQP's own bound for "no bound" (OSQP_INFTY)
@@ -333,8 +341,8 @@ class OsqpData(NamedTuple):
 
     z = (v, s / slack_unit). hessian: (2N, 2N) sparse diagonal, linear: (2N,),
     constraints: (5N, 2N) sparse, each row scaled to unit norm; lower, upper: (5N,) bounds
-    at x_0 = 0, u_prev = 0 (scaled alike); offset: (5N, n + 1) so that the bounds at
-    (x_0, u_prev) are ``lower - offset @ [x_0, u_prev]`` (same for upper). slack_unit:
+    at x_0 = 0, u_prev = 0, r = 0 (scaled alike); offset: (5N, n + 2) so that the bounds at
+    (x_0, u_prev, r) are ``lower - offset @ [x_0, u_prev, r]`` (same for upper). slack_unit:
     the slack's unit, chosen so its cost curvature (or, if w2 = 0, its slope) matches
     the input's. The two scalings precondition ADMM (their effect on the iteration count
     is measured in the README, "Controllers").
@@ -349,11 +357,23 @@ class OsqpData(NamedTuple):
     slack_unit: float
 
 
+def reference_gain(params: MpcParams) -> float:
+    """u_r + K x_r per unit of the reference r (steady state at x_1 = 1): the feedforward of
+    the pre-stabilised input u_0 = -K x_0 + r (u_ss + K x_ss) + v_0."""
+    ss = steady_state(params.A_d, params.B_d, xp=np)
+    return float(ss.u[0] + params.K[0] @ ss.x)
+
+
 def constraint_rows(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
-    """The 3 N constrained quantities w = g v + f @ [x_0, u_prev]: u_k, u_k - u_{k-1}, x_{k+1,1}.
+    """The 3 N constrained quantities w = g v + f @ [x_0, u_prev, r]: u_k, u_k - u_{k-1},
+    x_{k+1,1}, with r = alpha_ref / pi the arm reference (module docstring).
+
+    In deviation coordinates the rows are g v + f0 @ [x_0 - r x_ss, u_prev - r u_ss] plus
+    r (u_ss, 0, x_ss,1) (the absolute input and angle), so the column of r is that
+    constant less f0 @ [x_ss, u_ss].
 
     Returns:
-        (g (3N, N), f (3N, n + 1)).
+        (g (3N, N), f (3N, n + 2)).
     """
     n_h = params.horizon
     c = condense(params.A_d, params.B_d, params.K, n_h, xp=np)
@@ -362,8 +382,12 @@ def constraint_rows(params: MpcParams) -> tuple[np.ndarray, np.ndarray]:
     previous[0, 0] = -1.0
     no_input = np.zeros((n_h, 1))
     g = np.vstack([c.g_u, diff @ c.g_u, c.g_x1])
-    f = np.block([[c.f_u, no_input], [diff @ c.f_u, previous], [c.f_x1, no_input]])
-    return g, f
+    f0 = np.block([[c.f_u, no_input], [diff @ c.f_u, previous], [c.f_x1, no_input]])
+    ss = steady_state(params.A_d, params.B_d, xp=np)
+    ones = np.ones(n_h)
+    level = np.concatenate([ss.u[0] * ones, 0.0 * ones, ss.x[0] * ones])
+    column = level - f0 @ np.concatenate([ss.x, ss.u])
+    return g, np.column_stack([f0, column])
 
 
 def osqp_data(params: MpcParams) -> OsqpData:
@@ -429,8 +453,10 @@ class MpcSolver(abc.ABC):
         validate_mpc_params(params)
         self.params = params
         data = osqp_data(params)
-        self._xu = np.zeros(data.offset.shape[1])
+        self._xu = np.zeros(data.offset.shape[1])  # [x_0, u_prev, r]
         self._k = params.K[0].copy()
+        self._n = params.K.shape[1]
+        self._ref_gain = reference_gain(params)
         self._rows = constraint_rows(params)
         self._z = np.zeros(data.hessian.shape[0])
         self._slack_unit = data.slack_unit
@@ -442,36 +468,39 @@ class MpcSolver(abc.ABC):
 
     @abc.abstractmethod
     def _solve_qp(self, xu: np.ndarray) -> tuple[np.ndarray | None, str, int, bool]:
-        """Solve at xu = [x_0, u_prev] (n + 1,): (z or None on failure, status, iterations,
-        keep the warm start after a failure)."""
+        """Solve at xu = [x_0, u_prev, r] (n + 2,): (z or None on failure, status,
+        iterations, keep the warm start after a failure)."""
 
-    def solve(self, x0, u_prev: float) -> tuple[float, bool, dict[str, Any]]:
-        """One tick: the first input of the MPC plan at state ``x0`` (n,).
+    def solve(self, x0, u_prev: float, ref: float = 0.0) -> tuple[float, bool, dict[str, Any]]:
+        """One tick: the first input of the MPC plan at state ``x0`` (n,), tracking the arm
+        reference ``ref`` = alpha_ref / pi (0: the regulator; module docstring).
 
         ``u_prev`` (the input applied last tick) is clipped to [u_min, u_max], which keeps
         the hard constraints feasible. Never raises on bad values or solver failure.
 
         Returns:
             (u0, ok, info). ``ok`` is True only when the solver reports a solution;
-            otherwise ``u0`` is the saturated LQR input -K x0 (clipped to the bounds and
-            the rate limit; ``u_prev`` held for a non-finite state, NaN for a malformed
-            call) so the caller can fall back to its LQG; the warm start is kept when only
-            OSQP's iteration or time budget ran out, else reset. ``info`` holds ``status``
-            (str), ``iterations`` (int) and ``solve_time_s`` (wall time of this call [s]).
+            otherwise ``u0`` is the saturated LQR input -K x0 + r (u_ss + K x_ss) (clipped
+            to the bounds and the rate limit; ``u_prev`` held for a non-finite state, NaN
+            for a malformed call) so the caller can fall back to its LQG; the warm start is
+            kept when only OSQP's iteration or time budget ran out, else reset. ``info``
+            holds ``status`` (str), ``iterations`` (int) and ``solve_time_s`` (wall time of
+            this call [s]).
         """
         start = time.perf_counter()
         p = self.params
         xu = self._xu
         try:
             u_prev = min(max(float(u_prev), p.u_min), p.u_max)
-            xu[:-1] = x0
-            xu[-1] = u_prev
+            xu[: self._n] = x0
+            xu[self._n] = u_prev
+            xu[-1] = ref
         except (TypeError, ValueError):
             return self._fail(math.nan, "malformed input", 0, start)
         if not math.isfinite(float(xu @ xu)):
             return self._fail(u_prev, "non-finite input", 0, start)
         z, status, iterations, keep = self._solve_qp(xu)
-        lqr = -float(self._k @ xu[:-1])
+        lqr = self._ref_gain * float(xu[-1]) - float(self._k @ xu[: self._n])
         if z is None:
             return self._fail(self._rate_limited(lqr, u_prev), status, iterations, start, keep)
         self._z = z

@@ -15,6 +15,9 @@ Outer laws plug in as ``update(params, state, y, *, xp) -> (state, u, ok)``: ``y
 Delta p_des / p_bar (scalar), ``ok`` False when the law fell back (an MPC whose solve
 failed used the LQG's input). :func:`lqg_law` and :func:`mpc_law` are the two laws; the MPC
 is given its QP solver, which differs by driver (the jax interior point; DAQP or OSQP).
+A law that tracks an arm reference also takes ``ref``, the operating point of its model
+(``runtime.control.lqg.Reference``), which the driver passes to :func:`outer_tick`
+(both laws here do; the NMPC does not).
 """
 
 from __future__ import annotations
@@ -22,7 +25,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
-from runtime.control.lqg import LqgParams, LqgState, lqg_estimate, lqg_update
+from runtime.control.lqg import (
+    LqgParams,
+    LqgState,
+    Reference,
+    lqg_estimate,
+    lqg_feedback,
+    lqg_update,
+)
 from runtime.control.pressure import (
     PressureLoopOutput,
     PressureLoopParams,
@@ -30,7 +40,6 @@ from runtime.control.pressure import (
     pressure_init,
     pressure_update,
 )
-from runtime.xputil import clip
 
 
 class ScheduleState(NamedTuple):
@@ -57,15 +66,25 @@ def schedule_init(
 
 
 def outer_tick(
-    law_update: Callable, law_params, state: ScheduleState, alpha, beta, *, xp: Any
+    law_update: Callable,
+    law_params,
+    state: ScheduleState,
+    alpha,
+    beta,
+    *,
+    xp: Any,
+    ref: Reference | None = None,
 ) -> tuple[ScheduleState, Any]:
     """Run the outer law on (alpha, beta) [rad] and the filtered Delta p; queue its input.
 
-    ``xp`` is the law's namespace. Returns the new state and the law's ``ok``.
+    ``xp`` is the law's namespace; ``ref`` the operating point to regulate to (None: the
+    upright trim, and the law is called without it). Returns the new state and the law's
+    ``ok``.
     """
     p_filt = state.pressure.p_filt
     y = xp.stack([xp.asarray(alpha), xp.asarray(beta), xp.asarray(p_filt[0] - p_filt[1])])
-    law_state, u, ok = law_update(law_params, state.law, y, xp=xp)
+    extra = {} if ref is None else {"ref": ref}
+    law_state, u, ok = law_update(law_params, state.law, y, xp=xp, **extra)
     return ScheduleState(state.pressure, law_state, state.u_next, u), ok
 
 
@@ -90,21 +109,30 @@ def _normalised(params: LqgParams, y):
     return y[: params.C.shape[0]] / params.y_scale
 
 
-def lqg_law(params: LqgParams, state: LqgState, y, *, xp: Any):
+def lqg_law(params: LqgParams, state: LqgState, y, *, xp: Any, ref: Reference | None = None):
     """The LQG (runtime.control.lqg) as an outer law; it never falls back."""
-    state, u = lqg_update(params, state, _normalised(params, y), xp=xp)
+    state, u = lqg_update(params, state, _normalised(params, y), xp=xp, ref=ref)
     return state, u[0], True
 
 
-def mpc_law(params: tuple[LqgParams, Callable], state: LqgState, y, *, xp: Any):
+def mpc_law(
+    params: tuple[LqgParams, Callable],
+    state: LqgState,
+    y,
+    *,
+    xp: Any,
+    ref: Reference | None = None,
+):
     """The MPC on the LQG's current estimate, the LQG's own input when the solve fails.
 
-    ``params`` is (law, solve) with ``solve(x_hat (n,), u_prev) -> (u, ok)``.
+    ``params`` is (law, solve) with ``solve(x_hat (n,), u_prev) -> (u, ok)``, or with a
+    reference ``solve(x_hat, u_prev, r) -> (u, ok)``, r = ``ref.x[0]`` the normalised arm
+    reference (alpha_ref / pi; the solver derives the operating point from its own model).
     """
     law, solve = params
     x_hat = lqg_estimate(law, state, _normalised(law, y), xp=xp)
-    u_mpc, ok = solve(x_hat, state.u_prev[0])
-    u_max = xp.asarray(law.u_max)[0]
-    u_lqg = clip(-(x_hat @ xp.asarray(law.K).T)[0], -u_max, u_max, xp=xp)
+    extra = () if ref is None else (ref.x[0],)
+    u_mpc, ok = solve(x_hat, state.u_prev[0], *extra)
+    u_lqg = lqg_feedback(law, x_hat, xp=xp, ref=ref)[1][0]
     u = xp.where(ok, u_mpc, u_lqg)
     return LqgState(x_hat=x_hat, u_prev=xp.reshape(u, (1,))), u, ok
