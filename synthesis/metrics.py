@@ -13,7 +13,7 @@ new reference and stays there for the move's last ``SETTLE_HOLD`` at least;
 did not settle); ``overshoot_deg`` the largest excursion past a new reference in the
 direction of its move; ``tracking_error_deg`` the mean |alpha - alpha_ref| over the last
 ``SETTLE_HOLD`` of each move; ``move_beta_peak_deg`` the largest |beta| in the
-``RECOVERY_WINDOW`` after a move. All NaN without moves.
+``RECOVERY_WINDOW`` after a move. All NaN without moves, and for a run that fell.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ SETTLE_BAND = jnp.radians(2.0)  # rad: alpha settled once within this of its ref
 SETTLE_HOLD = 1.0  # s: the span at the end of each move alpha must stay in the band
 # metrics defined only for a run that stayed up (NaN for one that fell): a mean of these
 # over runs is a mean over the balanced runs only
-WHEN_BALANCED = ("alpha_p2p_deg", "beta_rms_deg", "beta_peak_deg", "recovery_s", *TRACKING)
+WHEN_BALANCED = ("alpha_p2p_deg", "beta_rms_deg", "beta_peak_deg", "recovery_s")
 
 
 @dataclass(frozen=True)
@@ -100,7 +100,8 @@ def run_metrics(
         "violation_rate": violation,
         **tracking,
     }
-    return {k: jnp.where(balanced, v, nan) if k in WHEN_BALANCED else v for k, v in out.items()}
+    masked = (*WHEN_BALANCED, *TRACKING)  # the set-point metrics too (and NaN without moves)
+    return {k: jnp.where(balanced, v, nan) if k in masked else v for k, v in out.items()}
 
 
 def _tracking(alpha, beta, windows: MetricWindows) -> dict:

@@ -156,12 +156,19 @@ def _value(metric: str, a: Aggregate) -> str:
     return f"{a.mean:.3g} {unit} over {a.n} balanced run{'' if a.n == 1 else 's'}"
 
 
+TIE_RTOL = 1e-6
+"""Means closer than this (relative) compare equal: the jax QP's input is converged to 1e-6
+of u_max (synthesis.mpc), so an MPC whose constraints never bind differs from its LQG by
+solver rounding only (studies/setpoint.toml: 1e-9 deg), not by design."""
+
+
 def _compare(metric: str, c: Aggregate, b: Aggregate) -> tuple[str, str]:
     """(sentence, outcome) for one lower-is-better metric, chosen ``c`` vs baseline ``b``;
-    outcome is "better", "equal", "worse" or "undefined"."""
+    outcome is "better", "equal" (within TIE_RTOL), "worse" or "undefined"."""
     label = COMPARED[metric][0]
     if math.isfinite(c.mean) and math.isfinite(b.mean):
-        outcome = "better" if c.mean < b.mean else "equal" if c.mean == b.mean else "worse"
+        tie = math.isclose(c.mean, b.mean, rel_tol=TIE_RTOL)
+        outcome = "equal" if tie else "better" if c.mean < b.mean else "worse"
         return f"{label} {_value(metric, c)} vs the baseline's {_value(metric, b)}", outcome
     if math.isfinite(c.mean):
         why = undefined_reason(metric, b)

@@ -92,8 +92,9 @@ def steady_state(a_d, b_d, *, xp: Any) -> Reference:
     jax inside a traced design).
 
     Raises:
-        ConfigError: the model has no unique steady state with alpha free (m != 1, or the
-            system is singular: an integrator in the arm, or alpha not reachable).
+        ConfigError: the model has no unique steady state with x_1 = 1 (m != 1, or the
+            equations are singular: the model leaves a state or the input undetermined
+            at rest, e.g. a pure integrator besides the held angle).
     """
     n, m = b_d.shape
     if m != 1:
