@@ -79,7 +79,7 @@ def run_metrics(
         jnp.degrees(jnp.max(jnp.stack(peaks))) if peaks else jnp.degrees(jnp.max(jnp.abs(beta)))
     )
     recovery = jnp.mean(jnp.stack(recoveries)) if recoveries else jnp.asarray(0.0)
-    tracking = _tracking(alpha, beta, windows)
+    tracking = tracking_metrics(alpha, beta, windows)
     p = jnp.stack([x[:, P_A], x[:, P_B]], axis=-1)
     track = jnp.sqrt(jnp.mean((p - p_des) ** 2)) / BAR
     pulses = jnp.sum(duty > 0.0) / (windows.n_ticks / windows.rate)
@@ -104,8 +104,9 @@ def run_metrics(
     return {k: jnp.where(balanced, v, nan) if k in masked else v for k, v in out.items()}
 
 
-def _tracking(alpha, beta, windows: MetricWindows) -> dict:
-    """The set-point metrics of the module docstring from alpha, beta (n,) [rad]."""
+def tracking_metrics(alpha, beta, windows: MetricWindows) -> dict:
+    """The set-point metrics of the module docstring from alpha, beta (n,) [rad] (NaN
+    without moves; :func:`run_metrics` also masks them for a run that fell)."""
     if not windows.moves:
         return {k: jnp.asarray(jnp.nan) for k in TRACKING}
     hold, span = int(SETTLE_HOLD * windows.rate), int(RECOVERY_WINDOW * windows.rate)

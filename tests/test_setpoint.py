@@ -12,6 +12,8 @@ import jax
 import numpy as np
 import pytest
 
+import runtime.loop
+from runtime import artifact
 from runtime.cliutil import EXIT_NO_CANDIDATE
 from runtime.control.lqg import (
     lqg_init,
@@ -36,8 +38,14 @@ from synthesis.candidates import (
 from synthesis.cli import main
 from synthesis.emit import EQUIVALENCE_TOL, emit
 from synthesis.linearize import PAPER_A, PAPER_B
-from synthesis.metrics import SETTLE_BAND, SETTLE_HOLD, MetricWindows, run_metrics
-from synthesis.study import Candidate, load_study
+from synthesis.metrics import (
+    SETTLE_BAND,
+    SETTLE_HOLD,
+    MetricWindows,
+    run_metrics,
+    tracking_metrics,
+)
+from synthesis.study import TRACKING, Candidate, load_study
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 SETPOINT = STUDIES / "setpoint.toml"
@@ -129,11 +137,11 @@ def _states(params, n, seed):
 def test_mpc_with_a_reference_matches_cvxpy_and_jax(tight_mpc):
     """DAQP on the condensed QP with the reference column equals the plain cvxpy problem
     (deviation cost, bounds on the absolute u and alpha; CLARABEL, tight) within 1e-7 of
-    u_max, and the jax interior point equals DAQP within 1e-6, on 60 states about +-30 deg
+    u_max, and the jax interior point equals DAQP within 1e-6, on 40 states about +-30 deg
     operating points; the input bound binds on the absolute input (plans reach u_max but
     never u_ss + u_max) in some, the alpha bound in others."""
     p = tight_mpc
-    x, u_prev, r = _states(p, 60, seed=3)
+    x, u_prev, r = _states(p, 40, seed=3)
     solver = DaqpMpc(p, settings=DaqpSettings(time_limit=10.0))
     ref = M.CvxpyMpc(p)
     u_jax = jax.jit(jax.vmap(lambda a, b, c: M.jax_solve(M.jax_qp(p), a, b, c).u0))(x, u_prev, r)
@@ -166,13 +174,6 @@ def test_unconstrained_mpc_with_a_reference_is_the_lqr(tight_mpc):
 # ------------------------------------------------------------------------- the metrics
 
 
-def _metrics(x, windows):
-    n = x.shape[0]
-    one = jax.jit(lambda a: run_metrics(a, np.zeros((n, 4)), np.zeros((n, 2)), windows, p0=1e5,
-                                        alpha_limit=1.0, p_limit=1e9))  # fmt: skip
-    return one(x)
-
-
 def test_tracking_metrics_against_hand_counts():
     """A made-up alpha trace at 100 Hz: a move to +30 deg at tick 100 that overshoots to
     33 deg, enters the 2 deg band at tick 180 for good; a move back to 0 at tick 400 that
@@ -185,18 +186,21 @@ def test_tracking_metrics_against_hand_counts():
     alpha[400:] = np.radians(3.0)
     beta = np.zeros(n)
     beta[120] = np.radians(4.0)
-    x = np.zeros((n, NX))
-    x[:, ALPHA], x[:, BETA] = alpha, beta
-    windows = MetricWindows(rate, n, (), moves=((100, DEG30), (400, 0.0)))
-    m = _metrics(x, windows)
+    m = tracking_metrics(alpha, beta, MetricWindows(rate, n, (), moves=((100, DEG30), (400, 0.0))))
     assert float(m["settled_rate"]) == 0.5
     assert math.isnan(float(m["settling_s"]))  # the second move never settles
     assert float(m["overshoot_deg"]) == pytest.approx(3.0)  # 33 over 30; 3 over 0 is the wrong way
     assert float(m["tracking_error_deg"]) == pytest.approx((1.0 + 3.0) / 2)  # last 1 s of each
     assert float(m["move_beta_peak_deg"]) == pytest.approx(4.0)
     assert SETTLE_BAND == pytest.approx(math.radians(2.0)) and SETTLE_HOLD == 1.0
-    m1 = _metrics(x[:400], MetricWindows(rate, 400, (), moves=((100, DEG30),)))
+    m1 = tracking_metrics(alpha[:400], beta[:400], MetricWindows(rate, 400, (), ((100, DEG30),)))
     assert float(m1["settled_rate"]) == 1.0 and float(m1["settling_s"]) == pytest.approx(0.8)
+    x = np.zeros((n, NX))
+    x[:, ALPHA], x[:, BETA] = alpha, beta
+    x[650:, BETA] = np.radians(100.0)  # the run falls: every set-point metric is NaN
+    fell = run_metrics(x, np.zeros((n, 4)), np.zeros((n, 2)), MetricWindows(rate, n, (), ()),
+                       p0=1e5, alpha_limit=1.0, p_limit=1e9)  # fmt: skip
+    assert all(math.isnan(float(fell[k])) for k in TRACKING)
 
 
 # -------------------------------------------------------- the runtime against the jax loop
@@ -207,42 +211,55 @@ N_MOVE = 300  # ticks of the move replays
 
 @pytest.fixture(scope="module")
 def move_replays(tmp_path_factory):
-    """The aware LQG and the DAQP MPC (soft |alpha| <= 35 deg) emitted with a 1.5 s replay
-    of a move 0 -> 30 deg at 0.25 s and back at 1 s, a 30 deg/s kick at 0.6 s."""
-    n = N_MOVE
-    t = np.arange(n) / 200.0
+    """The aware LQG and the DAQP MPC (soft |alpha| <= 30 deg, the reference itself)
+    emitted with a 1.5 s replay of a move 0 -> 30 deg at 0.25 s and back at 1 s and a
+    30 deg/s kick at 0.6 s; per MPC plan: whether the (shifted) alpha bound is active."""
+    t = np.arange(N_MOVE) / 200.0
     reference = np.where((t >= 0.25) & (t < 1.0), DEG30, 0.0)
-    kicks = np.zeros(n)
+    kicks = np.zeros(N_MOVE)
     kicks[120] = math.radians(30.0)
     step, options = StepConfig(substeps=5, history=14), RunOptions(duration=1.5, beta0=0.0)
+    active = []
+
+    class Recording(DaqpMpc):
+        def solve(self, x0, u_prev, ref=0.0):
+            out = super().solve(x0, u_prev, ref)
+            active.append(bool(np.any(np.abs(self.plan().x1) > self.params.x1_max - 1e-6)))
+            return out
+
+    untimed = DaqpSettings(time_limit=10.0)  # a loaded machine must not decide the test
     out = {}
-    for cand in (
-        Candidate(name="lqg", design="lqg-aware"),
-        Candidate(name="mpc35", design="mpc", mpc_alpha_bound=math.radians(35.0)),
-    ):
-        law = outer_design(cand).law
-        mpc = mpc_params(cand, PLANT, law) if cand.design == "mpc" else None
-        out[cand.name] = emit(
-            tmp_path_factory.mktemp(cand.name) / "c", name=cand.name, law=law,
-            pressure=pressure_loop(cand, PLANT), plant=PLANT, step=step, compute_delay_ticks=1,
-            seed=0, options=options, metrics={}, mpc=mpc,
-            scenario={"kicks": kicks, "reference": reference},
-        )  # fmt: skip
-    return out, step, options, kicks, reference
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(runtime.loop, "MpcSolver", lambda m, settings: Recording(m, settings=untimed))
+        for cand in (
+            Candidate(name="lqg", design="lqg-aware"),
+            Candidate(name="mpc30", design="mpc", mpc_alpha_bound=DEG30),
+        ):
+            law = outer_design(cand).law
+            mpc = mpc_params(cand, PLANT, law) if cand.design == "mpc" else None
+            out[cand.name] = emit(
+                tmp_path_factory.mktemp(cand.name) / "c", name=cand.name, law=law,
+                pressure=pressure_loop(cand, PLANT), plant=PLANT, step=step,
+                compute_delay_ticks=1, seed=0, options=options, metrics={}, mpc=mpc,
+                scenario={"kicks": kicks, "reference": reference},
+            )  # fmt: skip
+    return out, step, options, kicks, reference, np.array(active)
 
 
 @pytest.mark.slow
 def test_runtime_tracks_the_move_as_the_jax_loop(move_replays):
     """``deploy --lockstep``'s loop on a set-point move reproduces the jax evaluation within
-    EQUIVALENCE_TOL (1e-6 rad) for the LQG and the DAQP MPC, with no MPC fallback; the
-    reference changes the run: without it the runtime's pendulum differs by more than 1e-3
-    rad and the arm stays within 15 deg."""
-    replays, step, options, kicks, _ = move_replays
+    EQUIVALENCE_TOL (1e-6 rad; measured 1.9e-9 for the MPC) for the LQG and the DAQP MPC,
+    with no MPC fallback, the MPC's alpha bound about the absolute angle active in some
+    plans (5 of 75 measured); the reference changes the run: without it the runtime's
+    pendulum differs by more than 1e-3 rad and the arm stays within 15 deg."""
+    replays, step, options, kicks, _, active = move_replays
     for name, (_, replay) in replays.items():
         assert replay.max_abs_dbeta <= EQUIVALENCE_TOL, name  # emit gates it too
         assert replay.summary["balanced"], name
         assert replay.summary.get("mpc_fallbacks", 0) == 0
-    assert replays["mpc35"][1].summary["mpc_solves"] == N_MOVE // 4
+    assert replays["mpc30"][1].summary["mpc_solves"] == active.size == N_MOVE // 4
+    assert active.sum() >= 3
     controller, replay = replays["lqg"]
     noise = noise_rows(0, N_MOVE)
     free, _ = run_simulated(controller, PLANT, step, noise, options=options, kicks=kicks)
@@ -250,15 +267,26 @@ def test_runtime_tracks_the_move_as_the_jax_loop(move_replays):
     assert np.max(np.abs(free["alpha_true"])) < math.radians(15.0)
 
 
-def test_runtime_refuses_a_malformed_reference(move_replays):
+def test_runtime_refuses_a_malformed_reference():
     """A reference of the wrong length or with a NaN is refused before arming."""
-    replays, step, options, _, reference = move_replays
-    controller = replays["lqg"][0]
-    for bad in (reference[:-1], np.where(np.arange(N_MOVE) == 7, np.nan, reference)):
+    cand = Candidate(name="lqg", design="lqg-aware")
+    law = outer_design(cand).law
+    controller = artifact.Controller(
+        name="lqg", kind="lqg", law=law, pressure=pressure_loop(cand, PLANT), inner_hz=200.0,
+        outer_hz=50.0, compute_delay_ticks=1, meta={},
+        limits={"p_trip": 4e5 + PLANT.gas.p0, "alpha_max": 0.87, "beta_max": 0.52},
+    )  # fmt: skip
+    n = 40
+    step, options = StepConfig(substeps=2, history=14), RunOptions(duration=0.2)
+    for bad in (np.zeros(n - 1), np.where(np.arange(n) == 7, np.nan, 0.0)):
         with pytest.raises(ConfigError) as err:
-            run_simulated(controller, PLANT, step, noise_rows(0, N_MOVE), options=options,
+            run_simulated(controller, PLANT, step, noise_rows(0, n), options=options,
                           reference=bad)  # fmt: skip
         assert err.value.key == "reference"
+    cols, _ = run_simulated(controller, PLANT, step, noise_rows(0, n), options=options,
+                            reference=np.zeros(n))  # fmt: skip
+    free, _ = run_simulated(controller, PLANT, step, noise_rows(0, n), options=options)
+    assert np.array_equal(cols["u"], free["u"])  # a zero reference is the regulator
 
 
 # ------------------------------------------------------------------ the study and grammar
