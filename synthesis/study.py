@@ -795,6 +795,13 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
             {c.name for c in candidates if [d.name for d in candidates].count(c.name) > 1}
         )
         raise ConfigError("sweep", f"candidate names {twice} occur twice; give distinct values")
+    tuning = _tuning(data, names)
+    if tuning.enabled and scenarios.setpoint is not None:
+        raise ConfigError(
+            "tuning.enabled",
+            "the tuning cost (synthesis.tune) does not follow [scenarios] setpoint; tune in "
+            "a study without the set point, or set enabled = false",
+        )
     study = Study(
         name=name,
         plant=plant,
@@ -804,7 +811,7 @@ def study_from_mapping(data: dict, *, base_dir: Path, quick: bool = False) -> St
         seed=get_integer(st, "study", "seed", lo=0, hi=2**31 - 1, default=0),
         scenarios=scenarios,
         candidates=tuple(candidates),
-        tuning=_tuning(data, names),
+        tuning=tuning,
         selection=_selection(data, names),
         source=base_dir,
     )

@@ -331,6 +331,8 @@ ALPHAS = 'alpha = { value = [30.0, 0.0, -30.0, 0.0], unit = "deg" }'
          "scenarios.setpoint.times[3]"),
         ([(", " + ALPHAS, "")], "scenarios.setpoint"),
         ([('design = "mpc"', 'design = "nmpc"')], "candidate[1].design"),
+        ([("[selection]", '[tuning]\nenabled = true\nbase = "aware-lqg"\n\n[selection]')],
+         "tuning.enabled"),
     ],
 )  # fmt: skip
 def test_bad_setpoint_study_exits_2_naming_the_key(tmp_path, capsys, edits, key):

@@ -86,10 +86,10 @@ def steady_state(a_d, b_d, *, xp: Any) -> Reference:
     (a_d - I) x + b_d u = 0, x_1 = 1, one square linear system of size n + m (m = 1).
 
     The pendulum angle x_3 is what the model makes of it, not imposed: the rounding of
-    eq. (7)'s printed entries leaves it slightly off zero (README, "Set-point moves"; the
-    physical equilibrium is upright), and a law regulating to a point that is not a steady
-    state of its model would not come to rest there. Array-namespace generic (numpy, or
-    jax inside a traced design).
+    eq. (7)'s printed entries leaves it slightly off zero (docs/studies.md, "Set-point
+    study"; the physical equilibrium is upright), and a law regulating to a point that is
+    not a steady state of its model would not come to rest there. Array-namespace generic
+    (numpy, or jax inside a traced design).
 
     Raises:
         ConfigError: the model has no unique steady state with x_1 = 1 (m != 1, or the
