@@ -3,6 +3,7 @@ model, the laws that regulate to it (LQG, linear MPC against its cvxpy and jax f
 tracking metrics against hand counts, the runtime loop against the jax evaluation on a move,
 the study grammar, and the study in a short quick form."""
 
+import dataclasses
 import json
 import math
 import shutil
@@ -198,9 +199,11 @@ def test_tracking_metrics_against_hand_counts():
     x = np.zeros((n, NX))
     x[:, ALPHA], x[:, BETA] = alpha, beta
     x[650:, BETA] = np.radians(100.0)  # the run falls: every set-point metric is NaN
-    fell = run_metrics(x, np.zeros((n, 4)), np.zeros((n, 2)), MetricWindows(rate, n, (), ()),
-                       p0=1e5, alpha_limit=1.0, p_limit=1e9)  # fmt: skip
-    assert all(math.isnan(float(fell[k])) for k in TRACKING)
+    windows = MetricWindows(rate, n, (), ((100, DEG30), (400, 0.0)))
+    fell = run_metrics(x, np.zeros((n, 4)), np.zeros((n, 2)), windows, p0=1e5, alpha_limit=1.0,
+                       p_limit=1e9)  # fmt: skip
+    assert float(fell["balanced_rate"]) == 0.0
+    assert all(math.isnan(float(fell[k])) for k in TRACKING)  # finite had it stayed up (above)
 
 
 # -------------------------------------------------------- the runtime against the jax loop
@@ -252,8 +255,10 @@ def test_runtime_tracks_the_move_as_the_jax_loop(move_replays):
     EQUIVALENCE_TOL (1e-6 rad; measured 1.9e-9 for the MPC) for the LQG and the DAQP MPC,
     with no MPC fallback, the MPC's alpha bound about the absolute angle active in some
     plans (5 of 75 measured); the reference changes the run: without it the runtime's
-    pendulum differs by more than 1e-3 rad and the arm stays within 15 deg."""
-    replays, step, options, kicks, _, active = move_replays
+    pendulum differs by more than 1e-3 rad and the arm stays within 15 deg; with it the arm
+    passes 25 deg and the default MPC, whose bounds never bind here, gives the LQG's input
+    within 1e-9."""
+    replays, step, options, kicks, reference, active = move_replays
     for name, (_, replay) in replays.items():
         assert replay.max_abs_dbeta <= EQUIVALENCE_TOL, name  # emit gates it too
         assert replay.summary["balanced"], name
@@ -265,6 +270,18 @@ def test_runtime_tracks_the_move_as_the_jax_loop(move_replays):
     free, _ = run_simulated(controller, PLANT, step, noise, options=options, kicks=kicks)
     assert np.max(np.abs(free["beta_true"] - replay.beta_numpy)) > 1e-3
     assert np.max(np.abs(free["alpha_true"])) < math.radians(15.0)
+    # the default MPC (soft |alpha| <= 50 deg) on the same move: no bound binds, so it is
+    # the LQG's state feedback about the operating point (the set-point study's finding)
+    mpc50 = dataclasses.replace(
+        controller, kind="mpc", solver="daqp",
+        mpc=mpc_params(Candidate(name="m", design="mpc"), PLANT, controller.law),
+    )  # fmt: skip
+    lqg, _ = run_simulated(controller, PLANT, step, noise, options=options, kicks=kicks,
+                           reference=reference)  # fmt: skip
+    mpc, summary = run_simulated(mpc50, PLANT, step, noise, options=options, kicks=kicks,
+                                 reference=reference)  # fmt: skip
+    assert summary["mpc_fallbacks"] == 0 and np.max(lqg["alpha_true"]) > math.radians(25.0)
+    np.testing.assert_allclose(mpc["u"], lqg["u"], rtol=0, atol=1e-9)
 
 
 def test_runtime_refuses_a_malformed_reference():
@@ -344,18 +361,19 @@ def test_bad_setpoint_study_exits_2_naming_the_key(tmp_path, capsys, edits, key)
 
 @pytest.mark.slow
 def test_setpoint_study_quick(tmp_path, capsys):
-    """A 3 s cut of the study (one move to +30 deg at 0.5 s and back at 2 s, one kick at
-    1.2 s; --quick: 2 held-out runs; a requirement no candidate meets, settled_rate >= 1,
-    so that nothing is emitted and replayed): both candidates balance through it with the
-    tracking metrics defined, and the MPC, whose bounds do not bind here (|u| well inside
-    3 bar), gives the LQG's numbers (the finding of docs/studies.md)."""
+    """A 3 s cut of the study with its baseline alone (one move to +30 deg at 0.5 s and
+    back at 2 s, one kick at 1.2 s; --quick: 2 held-out runs; a requirement no run meets,
+    settled_rate >= 1, so that nothing is emitted and replayed: the runtime's side is
+    test_runtime_tracks_the_move_as_the_jax_loop): the LQG balances through it, the
+    tracking metrics are defined (none settles: the limit cycle is wider than the band,
+    docs/studies.md) and the report tabulates them."""
     path = _study(
         tmp_path,
         ('value = 13.0, unit = "s"', 'value = 3.0, unit = "s"'),
         ("value = [2.0, 4.7, 8.0]", "value = [1.2]"),
         (TIMES, 'times = { value = [0.5, 2.0], unit = "s" }'),
         (ALPHAS, 'alpha = { value = [30.0, 0.0], unit = "deg" }'),
-        ('[[candidate]]\nname = "mpc-aware-a40"', '[[skipped]]\nname = "mpc-aware-a40"'),
+        ('[[candidate]]\nname = "mpc-aware"', '[[skipped]]\nname = "mpc-aware"'),
         ("[selection]", '[selection]\nrequire = { settled_rate = [">=", 1.0] }'),
     )
     text = path.read_text()
@@ -363,13 +381,12 @@ def test_setpoint_study_quick(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out), "--quick", "--json"]) == EXIT_NO_CANDIDATE
     summary = json.loads(capsys.readouterr().out)
-    rows = {r["name"]: r for r in summary["candidates"]}
-    assert set(rows) == {"aware-lqg", "mpc-aware"} and summary["chosen"] is None
-    for r in rows.values():
-        m = r["metrics"]
-        assert r["balanced_runs"] == 2 and not r["qualified"]
-        assert 0.0 <= m["settled_rate"] < 1.0 and m["overshoot_deg"] >= 0.0
-        assert m["tracking_error_deg"] > 0.0 and m["move_beta_peak_deg"] > 0.0
-    lqg, mpc = rows["aware-lqg"]["metrics"], rows["mpc-aware"]["metrics"]
-    for k in ("tracking_error_deg", "overshoot_deg", "move_beta_peak_deg", "beta_rms_deg"):
-        assert mpc[k] == pytest.approx(lqg[k], abs=1e-6), k
+    (row,) = summary["candidates"]
+    m = row["metrics"]
+    assert row["name"] == "aware-lqg" and summary["chosen"] is None
+    assert row["balanced_runs"] == 2 and not row["qualified"]
+    assert m["settled_rate"] == 0.0 and m["settling_s"] is None and "settling_s_reason" in m
+    assert m["tracking_error_deg"] > 1.0 and m["overshoot_deg"] >= 0.0
+    assert 0.0 < m["move_beta_peak_deg"] < 30.0
+    html = (out / "report.html").read_text()
+    assert all(k in html for k in TRACKING) and (out / "traces.png").stat().st_size > 0
