@@ -111,9 +111,14 @@ def test_envelope_study_quick(tmp_path, capsys):
 @pytest.mark.slow
 def test_a_level_no_candidate_survives_still_reports(tmp_path, capsys):
     """400 and 500 deg/s kicks: every candidate falls at both, the study still reports
-    (exit 0), with no envelope, no best candidate and the reasons."""
+    (exit 0), with no envelope, no best candidate and the reasons (the LQG and the linear
+    MPC: the NMPC's host-side ticks add time and nothing to what is tested here)."""
     levels = "[60.0, 90.0, 120.0, 150.0, 180.0, 210.0, 240.0, 300.0]"
-    summary = _quick(tmp_path, capsys, _study(tmp_path, (levels, "[400.0, 500.0]")))
+    nmpc = ENVELOPE.read_text().split("[[candidate]]")[3].split("\n\n")[0]
+    assert 'design = "nmpc"' in nmpc
+    study = _study(tmp_path, (levels, "[400.0, 500.0]"), ("[[candidate]]" + nmpc, ""))
+    summary = _quick(tmp_path, capsys, study)
+    assert {r["name"] for r in summary["candidates"]} == {"aware-lqg", "mpc-aware"}
     assert summary["levels_deg_s"] == [400.0, 500.0]
     assert all(r["balanced_runs"] == [0, 0] for r in summary["candidates"])
     assert all(r["envelope_deg_s"] is None for r in summary["candidates"])
