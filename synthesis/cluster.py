@@ -6,8 +6,10 @@ comes from ``--cluster`` or the study's ``[cluster]`` table (``address``, and
 ``runs_per_task``, the task size of :mod:`synthesis.tasks`, which is part of the study:
 it fixes the batch shapes and so the numbers' last bits). At connect, every worker's
 versions of this project, jax, jaxlib and numpy are checked against the client's (other
-versions could give other numbers). Each task is one :func:`synthesis.tasks.run_task`
-call; a worker that dies takes its tasks to the others (the scheduler retries each up to
+versions could give other numbers). Each task is one call of the function the executor
+maps: :func:`synthesis.tasks.run_task` (evaluation), or ``synthesis.tune.gradient_task``
+(a chunk of a tuning step's batch; the Adam step stays on the client). A worker that dies
+takes its tasks to the others (the scheduler retries each up to
 ``distributed.scheduler.allowed-failures`` times); a task that raises is reported by
 name and the rest go on.
 """
@@ -21,7 +23,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 
 from runtime.errors import ConfigError
-from synthesis.tasks import DEFAULT_RUNS_PER_TASK, Task, TaskFailure, run_task, task_inputs
+from synthesis.tasks import DEFAULT_RUNS_PER_TASK, Task, failure
 
 CONNECT_TIMEOUT_S = 10.0
 MAX_LOCAL_WORKERS = 256
@@ -155,42 +157,35 @@ def connect(spec: ClusterSpec, *, timeout: float | None = None) -> Iterator:
         yield client
 
 
-def worker_task(study, candidate, runs, task: Task):
-    """:func:`run_task` on a worker, its jax set up first: float64 and the worker's own
+def worker_task(function, *args):
+    """``function(*args)`` on a worker, its jax set up first: float64 and the worker's own
     compilation cache (its ``SOFTARM_JAX_CACHE`` or user cache), idempotent."""
     import jax
 
-    from synthesis.jaxsetup import compilation_cache_dir, enable_compilation_cache
+    from synthesis.jaxsetup import compilation_cache_dir, enable_compilation_cache, enable_float64
 
+    enable_float64()
     if jax.config.jax_compilation_cache_dir is None:
         enable_compilation_cache(compilation_cache_dir())
-    return run_task(study, candidate, runs, task)
+    return function(*args)
 
 
 def dask_executor(client):
     """A :data:`synthesis.tasks.Executor` submitting each task to ``client``."""
 
-    def execute(study, candidates, sets, tasks: list[Task]):
+    def execute(function, jobs: list[tuple[Task, tuple]]):
         import distributed
 
         futures = {}
-        token = uuid.uuid4().hex  # one per study run: keys never collide across runs
-        for task in tasks:
-            future = client.submit(
-                worker_task,
-                *task_inputs(study, candidates, sets, task),
-                key=f"task-{task.name}-{token}",
-            )
+        token = uuid.uuid4().hex  # one per call: keys never collide across runs and steps
+        for task, args in jobs:
+            future = client.submit(worker_task, function, *args, key=f"task-{task.name}-{token}")
             futures[future] = task
         try:
             for future in distributed.as_completed(futures):
                 task = futures[future]
                 if future.status == "error":
-                    exc = future.exception()
-                    yield (
-                        task,
-                        TaskFailure(task.name, task.inputs(), f"{type(exc).__name__}: {exc}"),
-                    )
+                    yield task, failure(task, future.exception())
                 else:
                     yield task, future.result()
         finally:

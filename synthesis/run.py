@@ -58,7 +58,7 @@ from synthesis.tasks import (
     evaluate_tasks,
     in_process,
 )
-from synthesis.tune import tune
+from synthesis.tune import TuningFailed, tune
 
 TABLE_COLUMNS = (
     "balanced_rate",
@@ -357,16 +357,29 @@ def run_study(
     sets = {"train": run_set(study, "train"), "heldout": run_set(study, "heldout")}
     candidates: list[Candidate] = list(study.candidates)
     with Progress(disable=not show_progress, transient=True) as progress:
+        tuning: dict | None = None
+        tuning_failures: list[TaskFailure] = []
         if study.tuning.enabled:
             task = progress.add_task("tuning", total=study.tuning.iterations)
             t0 = time.perf_counter()
             base = next(c for c in candidates if c.name == study.tuning.base)
-            tuned, history = tune(
-                study, base, sets["train"], on_step=lambda: progress.advance(task)
-            )
-            candidates.append(tuned)
+            try:
+                tuned, history = tune(
+                    study,
+                    base,
+                    sets["train"],
+                    runs_per_task=runs_per_task,
+                    executor=executor,
+                    on_step=lambda: progress.advance(task),
+                )
+            except TuningFailed as exc:
+                tuning_failures = exc.failures
+                tuning = _tuning_fields(base, None, [], exc.failures)
+            else:
+                candidates.append(tuned)
+                tuning = _tuning_fields(base, tuned, history, [])
+                timings["tuning_cost_first_last"] = [history[0], history[-1]]
             timings["tuning_s"] = time.perf_counter() - t0
-            timings["tuning_cost_first_last"] = [history[0], history[-1]]
         which_sets = ("heldout",) if study.quick else ("train", "heldout")
         task = progress.add_task("evaluating", total=len(which_sets) * len(candidates))
         t0 = time.perf_counter()
@@ -383,7 +396,7 @@ def run_study(
         traces, first_call = evaluated.traces, evaluated.first_task_per_design_s
         timings["evaluation_s"] = time.perf_counter() - t0
         timings["first_call_per_design_s"] = first_call  # includes compilation
-    failures = evaluated.failures
+    failures = tuning_failures + evaluated.failures
     candidates = [c for c in candidates if c.name in results["heldout"]]
     if study.selection.baseline not in results["heldout"]:
         raise BaselineFailed(failures)
@@ -448,6 +461,8 @@ def run_study(
         f"{', '.join(f'{k} {v:.1f} s' for k, v in first_call.items())}).",
     ]
     lines += _choice_lines(study, ranked, chosen, budget, front)
+    if tuning is not None and tuning["tuned"] is None:
+        lines.append(f"Tuning {tuning['base']}: {tuning['tuned_reason']}.")
     lines += [f"Task {f.name} failed ({f.error}); inputs {f.inputs}." for f in failures]
     if replay_dbeta is not None:
         lines.append(
@@ -470,6 +485,7 @@ def run_study(
             for d in study.scenarios.uncertainty.values()
         ],
         "timings": timings,
+        "tuning": tuning,
         "replay_max_abs_dbeta_rad": replay_dbeta,
         "failed_tasks": [{"task": f.name, "inputs": f.inputs, "error": f.error} for f in failures],
         "tasks_from_cache": evaluated.cached,
@@ -488,6 +504,30 @@ def run_study(
         quantile=study.selection.quantile,
     )
     return StudyResult(ranked, chosen, timings, replay_dbeta, verdict, summary)
+
+
+def _tuning_fields(
+    base: Candidate, tuned: Candidate | None, history: list[float], failed: list[TaskFailure]
+) -> dict:
+    """The tuning for JSON: its base, the tuned candidate and parameters (SI: jitter_amp
+    [Pa], tau_p [s]) and the cost per step; or null with the reason (the failed tasks)."""
+    if tuned is None:
+        why = (
+            f"not tuned: {len(failed)} tuning task(s) failed at step {failed[0].inputs['step']} "
+            f"({', '.join(f.name for f in failed)}; see failed_tasks)"
+        )
+        return {"base": base.name, "tuned": None, "tuned_reason": why, "cost_history": []}
+    return {
+        "base": base.name,
+        "tuned": tuned.name,
+        "parameters": {
+            "q_log": list(tuned.q_log),
+            "r_log": tuned.r_log,
+            "jitter_amp": tuned.jitter_amp,
+            "tau_p": tuned.tau_p,
+        },
+        "cost_history": history,
+    }
 
 
 def _budget_fields(budget: Budget) -> dict:

@@ -9,9 +9,11 @@ shape in their last bits (XLA vectorises reductions by shape), so the split is p
 study: the in-process run and every cluster run evaluate the same tasks, each carrying its
 runs' seeds (the PRNG keys) and plant indices, and give bit-for-bit identical metrics.
 
-:func:`run_task` is what a worker executes; :func:`evaluate_tasks` runs a plan through an
-executor (in-process or ``synthesis.cluster``), skips the tasks a ``TaskCache`` holds and
-reassembles the per-(candidate, set) metrics in ``labels`` order.
+An executor (:data:`Executor`: :func:`in_process` or ``synthesis.cluster``'s) maps tasks
+through a function: :func:`run_task` here, where :func:`evaluate_tasks` runs a plan, skips
+the tasks a ``TaskCache`` holds and reassembles the per-(candidate, set) metrics in
+``labels`` order; ``synthesis.tune.gradient_task`` for the chunks of a tuning step (the
+tuning batch split the same way, :func:`split`).
 """
 
 from __future__ import annotations
@@ -83,19 +85,31 @@ def study_key(study: Study, runs_per_task: int) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
+def split(candidate: str, which: str, labels, runs_per_task: int) -> list[Task]:
+    """``labels`` (seed, plant index) cut into consecutive tasks of ``candidate`` on set
+    ``which``, each of batch size ``min(runs_per_task, len(labels))`` (the last padded)."""
+    size = min(runs_per_task, len(labels))
+    return [
+        Task(candidate, which, index, tuple(labels[start : start + size]), size)
+        for index, start in enumerate(range(0, len(labels), size))
+    ]
+
+
 def plan(
     candidates: Iterable[Candidate], sets: dict[str, RunSet], runs_per_task: int
 ) -> list[Task]:
     """Every task of the evaluation, candidate by candidate, set by set (``sets`` order)."""
-    tasks = []
-    for c in candidates:
-        for which, runs in sets.items():
-            labels = runs.labels
-            size = min(runs_per_task, len(labels))
-            for index, start in enumerate(range(0, len(labels), size)):
-                chunk = tuple(labels[start : start + size])
-                tasks.append(Task(c.name, which, index, chunk, size))
-    return tasks
+    return [
+        task
+        for c in candidates
+        for which, runs in sets.items()
+        for task in split(c.name, which, runs.labels, runs_per_task)
+    ]
+
+
+def padded(task: Task) -> list[tuple[int, int]]:
+    """The task's labels, the last repeated up to its batch size."""
+    return list(task.labels) + [task.labels[-1]] * (task.size - len(task.labels))
 
 
 def task_inputs(
@@ -117,27 +131,32 @@ def run_task(study: Study, candidate: Candidate, runs: RunSet, task: Task) -> Ta
     enable_float64()
     t0 = time.perf_counter()
     n = len(task.labels)
-    padded = list(task.labels) + [task.labels[-1]] * (task.size - n)
-    evaluation = evaluate_candidate(study, candidate, runs, padded)
+    evaluation = evaluate_candidate(study, candidate, runs, padded(task))
     metrics = {k: v[:n] for k, v in evaluation.metrics.items()}
     trace = evaluation.trace if (task.which == "heldout" and task.index == 0) else None
     return TaskResult(metrics, trace, time.perf_counter() - t0)
 
 
 Outcome = TaskResult | TaskFailure
-Executor = Callable[[Study, dict[str, Candidate], dict[str, RunSet], list[Task]], Iterator]
-"""Runs tasks, yielding ``(task, TaskResult | TaskFailure)`` as each ends, in any order."""
+Executor = Callable[[Callable, list[tuple[Task, tuple]]], Iterator[tuple[Task, object]]]
+"""Maps tasks through a function: given ``function`` and ``(task, args)`` pairs, runs
+``function(*args)`` for each and yields ``(task, result | TaskFailure)`` as each ends, in
+any order. ``function`` is a module-level function (a worker imports it by name):
+:func:`run_task` for the evaluation, ``synthesis.tune.gradient_task`` for tuning."""
 
 
-def in_process(
-    study: Study, candidates: dict[str, Candidate], sets: dict[str, RunSet], tasks: list[Task]
-) -> Iterator[tuple[Task, Outcome]]:
+def failure(task: Task, exc: BaseException) -> TaskFailure:
+    """The report of ``task`` raising ``exc``: its name, inputs and the error's text."""
+    return TaskFailure(task.name, task.inputs(), f"{type(exc).__name__}: {exc}")
+
+
+def in_process(function: Callable, jobs: list[tuple[Task, tuple]]) -> Iterator[tuple[Task, object]]:
     """The default executor: the tasks one after another in this process."""
-    for task in tasks:
+    for task, args in jobs:
         try:
-            result = run_task(*task_inputs(study, candidates, sets, task))
+            result = function(*args)
         except Exception as exc:  # reported by name with its inputs; the rest goes on
-            yield task, TaskFailure(task.name, task.inputs(), f"{type(exc).__name__}: {exc}")
+            yield task, failure(task, exc)
         else:
             yield task, result
 
@@ -180,8 +199,8 @@ def evaluate_tasks(
     failures: list[TaskFailure] = []
     failed: set[str] = set()  # candidates
     first: dict[str, float] = {}
-    todo = [t for t in tasks if t not in done]
-    for task, outcome in executor(study, by_name, sets, todo) if todo else ():
+    jobs = [(t, task_inputs(study, by_name, sets, t)) for t in tasks if t not in done]
+    for task, outcome in executor(run_task, jobs) if jobs else ():
         if isinstance(outcome, TaskFailure):
             failures.append(outcome)
             failed.add(task.candidate)

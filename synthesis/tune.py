@@ -15,18 +15,31 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from runtime.physics.params import PlantParams
 from runtime.physics.plant import ALPHA, BETA, M_SRC, initial_state
 from synthesis.candidates import outer_design, plant_for, pressure_loop, weights
 from synthesis.closed_loop import lqg_outer, simulate_closed_loop
 from synthesis.evaluate import RunSet, disturbances, loop_config, source_pressure, stack
 from synthesis.metrics import MetricWindows
 from synthesis.study import Candidate, Study
+from synthesis.tasks import (
+    DEFAULT_RUNS_PER_TASK,
+    Executor,
+    Task,
+    TaskFailure,
+    in_process,
+    padded,
+    split,
+    study_key,
+    task_inputs,
+)
 
 DOUBLING_STEPS = 40  # quadratic convergence: far more than enough for these models
 AIR_WEIGHT = 0.5  # cost per gram of air over the horizon (no absolute air budget)
@@ -78,11 +91,11 @@ def initial_theta(candidate: Candidate) -> dict[str, jnp.ndarray]:
     }
 
 
-def tuning_cost(
-    study: Study, base: Candidate, runs: RunSet
-) -> tuple[Callable[[dict], jnp.ndarray], dict[str, jnp.ndarray]]:
-    """The expected tuning cost over the first ``tuning.batch`` train runs (seeds x plant
-    draws, in ``runs.labels`` order) as a jax function of theta, and theta of ``base``.
+def _run_costs(
+    study: Study, base: Candidate
+) -> Callable[[dict, PlantParams, jnp.ndarray], jnp.ndarray]:
+    """``costs(theta, plants, keys)``: the tuning cost of each run (plants stacked on a
+    leading axis of n, ``keys`` (n, 2) their PRNG keys) -> (n,), as a jax function.
 
     Per run, over the steady window of the metrics (``MetricWindows.steady_start``: 1.5 s
     after the last kick within the horizon, else its second half; where alpha p2p is
@@ -95,9 +108,6 @@ def tuning_cost(
     config = loop_config(study, duration=tuning.horizon)
     law0 = outer_design(base).law
     n = law0.A_d.shape[0]
-    labels = runs.labels[: tuning.batch]
-    plants = stack([plant_for(base, runs.plants[i]) for _, i in labels])
-    keys = jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
     s0 = initial_state(study.plant, config.step, xp=jnp, beta=study.scenarios.beta0)
     scenario = disturbances(study, config)
     pressure0 = pressure_loop(base, study.plant)
@@ -114,7 +124,7 @@ def tuning_cost(
             return AIR_WEIGHT * 1e3 * m_src
         return BUDGET_WEIGHT * jax.nn.relu(m_src / tuning.horizon / budget - 1.0)
 
-    def cost(theta):
+    def costs(theta, plants, keys):
         q_d, r_d = _extended_weights(theta["log_q"], theta["log_r"], n, law0.dt)
         law = dataclasses.replace(
             law0, K=dlqr_gain(jnp.asarray(law0.A_d), jnp.asarray(law0.B_d), q_d, r_d)
@@ -135,31 +145,155 @@ def tuning_cost(
             alpha_term = jnp.var(x[late:, ALPHA]) / ALPHA_REF**2
             return beta_term + alpha_term + air_term(x[-1, M_SRC])
 
-        return jnp.mean(jax.vmap(one)(plants, keys))
+        return jax.vmap(one)(plants, keys)
 
-    return cost, initial_theta(base)
+    return costs
+
+
+def _batch(base: Candidate, runs: RunSet, labels) -> tuple[PlantParams, jnp.ndarray]:
+    """The plants of ``labels`` (seed, plant index into ``runs``), stacked, and their keys."""
+    plants = stack([plant_for(base, runs.plants[i]) for _, i in labels])
+    return plants, jnp.stack([jax.random.PRNGKey(s) for s, _ in labels])
+
+
+def tuning_cost(
+    study: Study, base: Candidate, runs: RunSet
+) -> tuple[Callable[[dict], jnp.ndarray], dict[str, jnp.ndarray]]:
+    """The expected tuning cost over the first ``tuning.batch`` train runs (seeds x plant
+    draws, in ``runs.labels`` order) as one jax function of theta (the mean of
+    :func:`_run_costs`), and theta of ``base``. :func:`tune` computes the same mean as
+    tasks (:func:`gradient_task`); this whole-batch form is for studies of the landscape."""
+    costs = _run_costs(study, base)
+    plants, keys = _batch(base, runs, runs.labels[: study.tuning.batch])
+    return lambda theta: jnp.mean(costs(theta, plants, keys)), initial_theta(base)
+
+
+_PROGRAMS: dict[tuple, Callable] = {}  # this process's jitted chunk programs
+MAX_PROGRAMS = 8  # the oldest is dropped beyond this many (studies x bases x chunk sizes)
+
+
+def _chunk_program(study: Study, base: Candidate, size: int) -> Callable:
+    """The jitted ``value_and_grad`` of a chunk's masked cost sum, ``(theta, plants, keys,
+    mask) -> (sum, grad)``, built once per (study, base, chunk size) in this process (a
+    worker's steps reuse it: no retracing; its compilation persists through the jax
+    cache set up by ``synthesis.cluster.worker_task``)."""
+    key = (study_key(study, size), base, size)
+    if key not in _PROGRAMS:
+        costs = _run_costs(study, base)
+
+        def chunk_sum(theta, plants, keys, mask):
+            return jnp.sum(jnp.where(mask, costs(theta, plants, keys), 0.0))
+
+        if len(_PROGRAMS) >= MAX_PROGRAMS:
+            del _PROGRAMS[next(iter(_PROGRAMS))]
+        _PROGRAMS[key] = jax.jit(jax.value_and_grad(chunk_sum))
+    return _PROGRAMS[key]
+
+
+@dataclasses.dataclass(frozen=True)
+class GradientResult:
+    """A chunk's sum of run costs, the sum of their gradients (theta's keys, numpy) and
+    its wall time [s] where it ran."""
+
+    value: float
+    grad: dict[str, np.ndarray]
+    seconds: float
+
+
+def gradient_task(
+    study: Study, base: Candidate, runs: RunSet, task: Task, theta: dict[str, np.ndarray]
+) -> GradientResult:
+    """The cost and gradient sums of one tuning chunk at ``theta`` (a worker's task; the
+    padded runs masked out of both sums). ``runs``: the chunk's plants only
+    (``synthesis.tasks.task_inputs``)."""
+    from synthesis.jaxsetup import enable_float64
+
+    enable_float64()
+    t0 = time.perf_counter()
+    plants, keys = _batch(base, runs, padded(task))
+    mask = jnp.arange(task.size) < len(task.labels)
+    value, grad = _chunk_program(study, base, task.size)(
+        {k: jnp.asarray(v) for k, v in theta.items()}, plants, keys, mask
+    )
+    grad = {k: np.asarray(g) for k, g in grad.items()}
+    return GradientResult(float(value), grad, time.perf_counter() - t0)
+
+
+class TuningFailed(Exception):
+    """A chunk of a tuning step raised: the base cannot be tuned; ``failures`` name them
+    (their inputs with the step and theta)."""
+
+    def __init__(self, failures: list[TaskFailure]):
+        super().__init__(f"{len(failures)} tuning task(s) failed")
+        self.failures = failures
+
+
+def _value_and_grad(
+    study: Study, base: Candidate, runs: RunSet, tasks: list[Task], executor: Executor, theta,
+    step: int,
+) -> tuple[float, dict[str, np.ndarray]]:  # fmt: skip
+    """The batch mean cost and gradient at ``theta``: every chunk through ``executor``,
+    summed in task order, divided by the batch's runs."""
+    sent = {k: np.asarray(v) for k, v in theta.items()}
+    jobs = [(t, (*task_inputs(study, {base.name: base}, {t.which: runs}, t), sent)) for t in tasks]
+    done, failures = {}, []
+    for task, outcome in executor(gradient_task, jobs):
+        if isinstance(outcome, TaskFailure):
+            shown = {k: v.tolist() for k, v in sent.items()}
+            failures.append(
+                dataclasses.replace(
+                    outcome, inputs={**outcome.inputs, "step": step, "theta": shown}
+                )
+            )
+        else:
+            done[task] = outcome
+    if failures:
+        order = {t.name: i for i, t in enumerate(tasks)}
+        raise TuningFailed(sorted(failures, key=lambda f: order[f.name]))
+    parts = [done[t] for t in tasks]
+    n = sum(len(t.labels) for t in tasks)
+    value, grad = parts[0].value, parts[0].grad
+    for p in parts[1:]:
+        value, grad = value + p.value, {k: grad[k] + p.grad[k] for k in grad}
+    return value / n, {k: g / n for k, g in grad.items()}
 
 
 def tune(
-    study: Study, base: Candidate, runs: RunSet, *, on_step: Callable[[], None] | None = None
+    study: Study,
+    base: Candidate,
+    runs: RunSet,
+    *,
+    runs_per_task: int = DEFAULT_RUNS_PER_TASK,
+    executor: Executor = in_process,
+    on_step: Callable[[], None] | None = None,
 ) -> tuple[Candidate, list[float]]:
-    """Adam on the expected cost (:func:`tuning_cost`); returns the tuned candidate and
-    the cost history."""
+    """Adam on the expected cost over the first ``tuning.batch`` train runs (``runs``,
+    ``labels`` order); returns the tuned candidate and the cost history.
+
+    Each step's cost and gradient are tasks (:func:`gradient_task`): the batch cut into
+    chunks of ``runs_per_task`` (``synthesis.tasks.split``, the last padded), mapped
+    through ``executor``; the chunks' sums are added here in task order, so every
+    executor gives the same numbers, bit for bit.
+
+    Raises:
+        TuningFailed: a chunk raised (no tuned candidate).
+    """
     tuning = study.tuning
     free = set(tuning.parameters)
-    cost, theta = tuning_cost(study, base, runs)
-    value_and_grad = jax.jit(jax.value_and_grad(cost))
+    tasks = split(base.name, "tuning", runs.labels[: tuning.batch], runs_per_task)
+    theta = initial_theta(base)
     m = jax.tree_util.tree_map(jnp.zeros_like, theta)
     v = jax.tree_util.tree_map(jnp.zeros_like, theta)
     history, best = [], (math.inf, theta)
     for step in range(1, tuning.iterations + 1):
-        value, grad = value_and_grad(theta)
-        value = float(value)
+        value, grad = _value_and_grad(study, base, runs, tasks, executor, theta, step)
         history.append(value)
         if value < best[0]:
             best = (value, theta)
         grad = {
-            k: (g if k in free and bool(jnp.all(jnp.isfinite(g))) else jnp.zeros_like(g))
+            k: (
+                jnp.asarray(g) if k in free and np.all(np.isfinite(g)) else jnp.zeros_like(theta[k])
+            )
             for k, g in grad.items()
         }
         m = {k: 0.9 * m[k] + 0.1 * grad[k] for k in theta}

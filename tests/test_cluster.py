@@ -22,7 +22,7 @@ import pytest
 from runtime.cliutil import EXIT_BAD_INPUT, EXIT_PARTIAL, EXIT_SIGINT
 from runtime.errors import ConfigError
 from runtime.tables import read_parquet
-from synthesis import cluster, tasks
+from synthesis import cluster, tasks, tune
 from synthesis.cli import main
 from synthesis.evaluate import run_set
 from synthesis.jaxsetup import CACHE_ENV, compilation_cache_dir, enable_compilation_cache
@@ -414,3 +414,140 @@ def test_cluster_flags_on_a_figure_study_are_refused(tmp_path, capsys):
         assert main(["run", str(fig), "--out", str(out), *flags]) == EXIT_BAD_INPUT
         assert f"{flags[0]}: applies to comparison studies" in capsys.readouterr().err
     assert not out.exists()
+
+
+# --- gradient tuning: each step's batch as tasks -------------------------------------
+
+TUNED = TINY.replace(
+    "[selection]",
+    """[tuning]
+enabled = true
+base = "paper-lqg-jitter"
+iterations = 2
+batch = 9
+horizon = { value = 0.5, unit = "s" }
+
+[selection]""",
+).replace("train_seeds = 2", "train_seeds = 5")
+"""TINY tuned: 9 train runs, 3 tasks of 4 per step (the last padded), 2 steps; the
+evaluation's tasks have the batch shape of TINY's (4), compiled for ``reference``."""
+
+
+@pytest.fixture(scope="module")
+def tiny_tuned(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tuned") / "tuned.toml"
+    path.write_text(TUNED)
+    return path
+
+
+@pytest.fixture(scope="module")
+def tuned_reference(tiny_tuned, jax_cache):
+    """The tuning in-process: (study, base, train runs, (tuned candidate, cost history))."""
+    study = load_study(tiny_tuned)
+    base = next(c for c in study.candidates if c.name == study.tuning.base)
+    train = run_set(study, "train")
+    return study, base, train, tune.tune(study, base, train, runs_per_task=RUNS_PER_TASK)
+
+
+def test_the_tuning_batch_is_split_like_a_set():
+    labels = [(1, 0), (1, 1), (2, 0), (2, 1), (3, 0)]
+    split = tasks.split("c", "tuning", labels, 2)
+    assert [(t.name, t.labels, t.size) for t in split] == [
+        ("c/tuning/0", ((1, 0), (1, 1)), 2),
+        ("c/tuning/1", ((2, 0), (2, 1)), 2),
+        ("c/tuning/2", ((3, 0),), 2),
+    ]
+    assert tasks.padded(split[2]) == [(3, 0), (3, 0)]
+
+
+@pytest.mark.slow
+def test_the_chunked_cost_is_the_whole_batch_mean(tuned_reference):
+    """The chunks' masked sums over the batch size against one vmapped mean over the 9
+    runs (tuning_cost, an independent path): equal to rounding, at theta of the base."""
+    study, base, train, (_, history) = tuned_reference
+    cost, theta = tune.tuning_cost(study, base, train)
+    assert history[0] == pytest.approx(float(cost(theta)), rel=1e-12)
+
+
+def _killing_mid_tuning(real, killed: list[int]):
+    """``dask_executor`` whose first tuning step kills (SIGKILL, by PID) a worker still
+    busy when the step's first chunk is back (its nanny starts a new one)."""
+
+    def dask_executor(client):
+        execute = real(client)
+
+        def run(function, jobs):
+            for task, outcome in execute(function, jobs):
+                if not killed and function is tune.gradient_task:
+                    pids = client.run(os.getpid)
+                    busy = [w for w, keys in client.processing().items() if keys]
+                    assert busy, "no worker was busy: nothing to kill mid-tuning"
+                    os.kill(pids[busy[0]], signal.SIGKILL)
+                    killed.append(pids[busy[0]])
+                yield task, outcome
+
+        return run
+
+    return dask_executor
+
+
+@pytest.mark.slow
+def test_a_study_tuned_on_a_local_cluster_gives_the_in_process_numbers(
+    tiny_tuned, tmp_path, capsys, monkeypatch, tuned_reference, reference
+):
+    """In-process, then on 2 local workers of which one is killed mid-tuning: the same
+    tuned parameters, cost history and metrics, bit for bit."""
+    _, _, _, (tuned, history) = tuned_reference
+    killed: list[int] = []
+    monkeypatch.setattr(
+        cluster, "dask_executor", _killing_mid_tuning(cluster.dask_executor, killed)
+    )
+    runs = []
+    for flags in ([], ["--cluster", "local:2"]):
+        out = tmp_path / f"out{len(flags)}"
+        code = main(["run", str(tiny_tuned), "--out", str(out), "--json", *flags])
+        summary = json.loads(capsys.readouterr().out)
+        runs.append((code, summary, read_parquet(out / "metrics.parquet")))
+    (code, local, local_table), (remote_code, remote, remote_table) = runs
+    assert killed and remote_code == code != EXIT_PARTIAL
+    assert local["tuning"]["cost_history"] == history and len(history) == 2
+    assert local["tuning"]["parameters"]["q_log"] == list(tuned.q_log)
+    assert remote["tuning"] == local["tuning"] and remote["failed_tasks"] == []
+    assert "paper-lqg-jitter-tuned" in {c["name"] for c in remote["candidates"]}
+    assert _same(remote_table, local_table)
+
+
+def _raising_at(step: int, index: int):
+    """gradient_task raising ValueError for chunk ``index`` from step ``step`` on."""
+    real, calls = tune.gradient_task, []
+
+    def gradient_task(study, base, runs, task, theta):
+        calls.append(task.index)
+        if task.index == index and calls.count(index) >= step:
+            raise ValueError("non-finite plant")
+        return real(study, base, runs, task, theta)
+
+    return gradient_task
+
+
+@pytest.mark.slow
+def test_a_tuning_task_that_raises_is_named_and_the_study_is_partial(
+    tiny_tuned, tmp_path, capsys, monkeypatch, tuned_reference, reference
+):
+    monkeypatch.setattr(tune, "gradient_task", _raising_at(step=2, index=1))
+    out = tmp_path / "out"
+    code = main(["run", str(tiny_tuned), "--out", str(out), "--json"])
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert code == EXIT_PARTIAL and "Traceback" not in captured.err
+    (failed,) = summary["failed_tasks"]
+    assert failed["task"] == "paper-lqg-jitter/tuning/1"
+    assert failed["error"] == "ValueError: non-finite plant"
+    inputs = failed["inputs"]
+    assert inputs["step"] == 2  # train runs (seed, plant) from (3, 0): chunk 1 is seeds 5, 6
+    assert inputs["seeds"] == [5, 6] and inputs["plants"] == [0, 1] and inputs["runs"] == 4
+    assert set(inputs["theta"]) == {"log_q", "log_r", "jitter_amp", "tau_p"}
+    assert summary["tuning"]["tuned"] is None
+    assert "tuning/1" in summary["tuning"]["tuned_reason"]
+    assert {c["name"] for c in summary["candidates"]} == {"paper-lqg", "paper-lqg-jitter"}
+    assert "not tuned" in (out / "report.html").read_text()

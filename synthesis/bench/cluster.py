@@ -61,7 +61,7 @@ def _warm_workers(client, study, by_name, sets, warm) -> None:
     for worker in client.scheduler_info()["workers"]:
         futures = [
             client.submit(
-                worker_task, *task_inputs(study, by_name, sets, t), workers=[worker],
+                worker_task, run_task, *task_inputs(study, by_name, sets, t), workers=[worker],
                 allow_other_workers=False, pure=False,
             )
             for t in warm
