@@ -228,18 +228,31 @@ class TuningFailed(Exception):
         self.failures = failures
 
 
+def tuning_tasks(study: Study, base: Candidate, runs: RunSet, runs_per_task: int) -> list[Task]:
+    """A step's chunks: the first ``tuning.batch`` runs of ``runs`` (``labels`` order) in
+    tasks of ``runs_per_task`` (``synthesis.tasks.split``, the last padded), set "tuning"."""
+    return split(base.name, "tuning", runs.labels[: study.tuning.batch], runs_per_task)
+
+
+def chunk_jobs(
+    study: Study, base: Candidate, runs: RunSet, tasks: list[Task], theta: dict
+) -> list[tuple[Task, tuple]]:
+    """``(task, gradient_task arguments)`` of each chunk at ``theta`` (sent as numpy)."""
+    sent = {k: np.asarray(v) for k, v in theta.items()}
+    return [(t, (*task_inputs(study, {base.name: base}, {t.which: runs}, t), sent)) for t in tasks]
+
+
 def _value_and_grad(
     study: Study, base: Candidate, runs: RunSet, tasks: list[Task], executor: Executor, theta,
     step: int,
 ) -> tuple[float, dict[str, np.ndarray]]:  # fmt: skip
     """The batch mean cost and gradient at ``theta``: every chunk through ``executor``,
     summed in task order, divided by the batch's runs."""
-    sent = {k: np.asarray(v) for k, v in theta.items()}
-    jobs = [(t, (*task_inputs(study, {base.name: base}, {t.which: runs}, t), sent)) for t in tasks]
+    jobs = chunk_jobs(study, base, runs, tasks, theta)
     done, failures = {}, []
     for task, outcome in executor(gradient_task, jobs):
         if isinstance(outcome, TaskFailure):
-            shown = {k: v.tolist() for k, v in sent.items()}
+            shown = {k: np.asarray(v).tolist() for k, v in theta.items()}
             failures.append(
                 dataclasses.replace(
                     outcome, inputs={**outcome.inputs, "step": step, "theta": shown}
@@ -280,7 +293,7 @@ def tune(
     """
     tuning = study.tuning
     free = set(tuning.parameters)
-    tasks = split(base.name, "tuning", runs.labels[: tuning.batch], runs_per_task)
+    tasks = tuning_tasks(study, base, runs, runs_per_task)
     theta = initial_theta(base)
     m = jax.tree_util.tree_map(jnp.zeros_like, theta)
     v = jax.tree_util.tree_map(jnp.zeros_like, theta)

@@ -13,6 +13,13 @@ per task: submission, scheduling, transfer and the client's gathering),
 ``identical_results``: whether the three ways gave the same metrics, bit for bit, and the
 machine's 1-minute load average before and after (a speedup needs idle cores). Target
 (issue 15): speedup >= 1.6 with 2 workers on 2 cores.
+
+``--tuning STUDY`` adds the gradient tuning of STUDY (``synthesis.tune``: each Adam step's
+batch cut into tasks of its ``runs_per_task``), warm likewise, in this process and on the
+cluster of ``--workers``: ``tuning_in_process_s``, ``tuning_cluster_N_workers_s``,
+``tuning_speedup_2_workers`` (in-process over cluster wall time), the tasks per step, the
+tasks' own seconds on the workers, summed, and ``tuning_identical`` (the same tuned
+candidate and cost history, bit for bit).
 """
 
 from __future__ import annotations
@@ -26,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.cliutil import add_json_flag, integer, print_json, seed
+from runtime.errors import ConfigError
 from synthesis.cluster import ClusterSpec, cluster_table, connect, dask_executor, worker_task
 from synthesis.tasks import Evaluated, evaluate_tasks, in_process, plan, run_task, task_inputs
 
@@ -42,6 +50,11 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--workers", type=integer(2, 64), default=2, help="workers of the second cluster"
     )
+    parser.add_argument(
+        "--tuning", type=Path, default=None, metavar="STUDY", help="also time the gradient "
+        "tuning of STUDY (e.g. studies/paper.toml; its [cluster] runs_per_task cuts each "
+        "step's batch into tasks), warm, in-process and on the --workers cluster",
+    )  # fmt: skip
     parser.add_argument("--seed", type=seed, default=None, help="study seed (overrides the file)")
     add_json_flag(parser)
 
@@ -57,14 +70,15 @@ def _first_tasks(study, candidates, sets, size):
     return first
 
 
-def _warm_workers(client, study, by_name, sets, warm) -> None:
+def _warm_workers(client, function, argses) -> None:
+    """``function(*args)`` for each of ``argses`` on every worker (what compiles there)."""
     for worker in client.scheduler_info()["workers"]:
         futures = [
             client.submit(
-                worker_task, run_task, *task_inputs(study, by_name, sets, t), workers=[worker],
-                allow_other_workers=False, pure=False,
+                worker_task, function, *args, workers=[worker], allow_other_workers=False,
+                pure=False,
             )
-            for t in warm
+            for args in argses
         ]  # fmt: skip
         client.gather(futures)
 
@@ -88,39 +102,92 @@ def _same(a: Evaluated, b: Evaluated) -> bool:
     )
 
 
+def _recording(client, seconds: list[float]):
+    """``client``'s executor, appending each finished task's own wall time to ``seconds``."""
+    execute = dask_executor(client)
+
+    def recording(function, jobs):
+        for task, outcome in execute(function, jobs):
+            seconds.append(getattr(outcome, "seconds", 0.0))
+            yield task, outcome
+
+    return recording
+
+
 def _on_cluster(spec, study, candidates, sets, size, warm):
     """Warm wall time, Σ task seconds, evaluation; and the empty-task round trip [s]."""
     by_name = {c.name: c for c in candidates}
     with connect(spec) as client:
-        _warm_workers(client, study, by_name, sets, warm)
+        _warm_workers(client, run_task, [task_inputs(study, by_name, sets, t) for t in warm])
         seconds: list[float] = []
-        execute = dask_executor(client)
-
-        def recording(*a):
-            for task, outcome in execute(*a):
-                seconds.append(getattr(outcome, "seconds", 0.0))
-                yield task, outcome
-
-        wall, evaluated = _timed(study, candidates, sets, size, recording)
+        wall, evaluated = _timed(study, candidates, sets, size, _recording(client, seconds))
         t0 = time.perf_counter()
         client.gather(client.map(int, range(EMPTY_TASKS), pure=False))
         round_trip = (time.perf_counter() - t0) / EMPTY_TASKS
     return wall, sum(seconds), evaluated, round_trip
 
 
+def _load(path: Path, seed: int | None):
+    """The study at ``path`` (``seed`` overriding its own) and its task size."""
+    from synthesis.study import read_toml, study_from_mapping
+
+    data = read_toml(path)
+    size = cluster_table(data).runs_per_task
+    study = study_from_mapping(
+        {k: v for k, v in data.items() if k != "cluster"}, base_dir=path.parent
+    )
+    return (study if seed is None else dataclasses.replace(study, seed=seed)), size
+
+
+def _tuning_study(path: Path, seed: int | None):
+    """The study of ``--tuning`` and its task size; ConfigError unless it tunes."""
+    study, size = _load(path, seed)
+    if not study.tuning.enabled:
+        raise ConfigError("--tuning", f"{str(path)!r} does not tune: give a study with [tuning] "
+                          "enabled = true, e.g. studies/paper.toml")  # fmt: skip
+    return study, size
+
+
+def _tuning(study, size: int, workers: int) -> dict:
+    """The study's gradient tuning, warm: in this process, then on ``workers`` local workers
+    (each step's chunks as tasks, ``synthesis.tune``); wall seconds of the whole tuning."""
+    from synthesis.evaluate import run_set
+    from synthesis.tune import chunk_jobs, gradient_task, initial_theta, tune, tuning_tasks
+
+    base = next(c for c in study.candidates if c.name == study.tuning.base)
+    train = run_set(study, "train")
+    chunks = tuning_tasks(study, base, train, size)
+    warm = [args for _, args in chunk_jobs(study, base, train, chunks[:1], initial_theta(base))]
+    gradient_task(*warm[0])
+    t0 = time.perf_counter()
+    local = tune(study, base, train, runs_per_task=size)
+    local_s = time.perf_counter() - t0
+    with connect(ClusterSpec(workers=workers)) as client:
+        _warm_workers(client, gradient_task, warm)
+        seconds: list[float] = []
+        t0 = time.perf_counter()
+        remote = tune(study, base, train, runs_per_task=size, executor=_recording(client, seconds))
+        remote_s = time.perf_counter() - t0
+    return {
+        "tuning_study": study.name,
+        "tuning_steps": study.tuning.iterations,
+        "tuning_tasks_per_step": len(chunks),
+        "tuning_runs_per_task": chunks[0].size,
+        "tuning_in_process_s": local_s,
+        f"tuning_cluster_{workers}_workers_s": remote_s,
+        f"tuning_speedup_{workers}_workers": local_s / remote_s,
+        "tuning_task_seconds_on_workers": sum(seconds),  # their own time, summed
+        "tuning_identical": local == remote,
+    }
+
+
 def run(args) -> int:
     from synthesis.evaluate import run_set
     from synthesis.jaxsetup import compilation_cache_dir, enable_compilation_cache
-    from synthesis.study import read_toml, study_from_mapping
 
     enable_compilation_cache(compilation_cache_dir())
-    data = read_toml(args.study)
-    size = cluster_table(data).runs_per_task
-    study = study_from_mapping(
-        {k: v for k, v in data.items() if k != "cluster"}, base_dir=args.study.parent
-    )
-    if args.seed is not None:
-        study = dataclasses.replace(study, seed=args.seed)
+    tuning = None if args.tuning is None else _tuning_study(args.tuning, args.seed)
+    study, size = _load(args.study, args.seed)
     sets = {w: run_set(study, w) for w in ("train", "heldout")}
     candidates = list(study.candidates)
     load_before = os.getloadavg()[0]
@@ -159,9 +226,12 @@ def run(args) -> int:
         "load_average_1min": [load_before, os.getloadavg()[0]],  # before, after: other work
     }
     summary["meets_target"] = speedup >= TARGET_SPEEDUP
+    if tuning is not None:
+        summary.update(_tuning(*tuning, args.workers))
     if args.workers != 2:
-        summary["speedup_2_workers"] = None
-        summary["speedup_2_workers_reason"] = f"--workers {args.workers}"
+        for key in ("speedup_2_workers", *(("tuning_speedup_2_workers",) if tuning else ())):
+            summary[key] = None
+            summary[f"{key}_reason"] = f"--workers {args.workers}"
     if args.json:
         print_json(summary)
     else:
