@@ -9,6 +9,14 @@ cost over the train seeds and plant draws (a short horizon, disturbances include
 mean beta^2 / (1 deg)^2 + var(alpha) / (2 deg)^2 over the metrics' steady window (where
 alpha p2p is measured), plus a penalty on air use: a hinge on the air rate above an
 absolute air budget, else a price per gram.
+
+Each Adam step's cost and gradient are tasks, as the evaluation's are (``synthesis.tasks``):
+the batch in chunks of the study's ``runs_per_task`` (the last padded, the padding masked
+out), each chunk one :func:`gradient_task` returning the sums of its runs' costs and
+gradients; the client adds them in task order, divides by the batch size and takes the
+step. In-process and on a cluster the chunks and their order are the same, and so is the
+tuning, bit for bit. A process builds the jitted program of a chunk once per (study, base,
+chunk size) and reuses it every step.
 """
 
 from __future__ import annotations

@@ -15,11 +15,11 @@ machine's 1-minute load average before and after (a speedup needs idle cores). T
 (issue 15): speedup >= 1.6 with 2 workers on 2 cores.
 
 ``--tuning STUDY`` adds the gradient tuning of STUDY (``synthesis.tune``: each Adam step's
-batch cut into tasks of its ``runs_per_task``), warm likewise, in this process and on the
-cluster of ``--workers``: ``tuning_in_process_s``, ``tuning_cluster_N_workers_s``,
-``tuning_speedup_2_workers`` (in-process over cluster wall time), the tasks per step, the
-tasks' own seconds on the workers, summed, and ``tuning_identical`` (the same tuned
-candidate and cost history, bit for bit).
+batch cut into tasks of its ``runs_per_task``), warm likewise, in this process and on
+clusters of 1 and ``--workers`` workers: the wall times, ``tuning_speedup_2_workers``
+(1-worker over 2-worker wall time, as ``speedup_2_workers``), ``tuning_speedup_vs_in_process``,
+the tasks per step, the tasks' own seconds on the workers, summed, and ``tuning_identical``
+(the same tuned candidate and cost history, bit for bit, all three ways).
 """
 
 from __future__ import annotations
@@ -148,9 +148,22 @@ def _tuning_study(path: Path, seed: int | None):
     return study, size
 
 
+def _tune_on(spec, study, base, train, size, warm):
+    """Warm wall time [s], the tasks' own seconds summed and the result of the tuning on
+    the cluster ``spec``."""
+    from synthesis.tune import gradient_task, tune
+
+    with connect(spec) as client:
+        _warm_workers(client, gradient_task, warm)
+        seconds: list[float] = []
+        t0 = time.perf_counter()
+        tuned = tune(study, base, train, runs_per_task=size, executor=_recording(client, seconds))
+        return time.perf_counter() - t0, sum(seconds), tuned
+
+
 def _tuning(study, size: int, workers: int) -> dict:
-    """The study's gradient tuning, warm: in this process, then on ``workers`` local workers
-    (each step's chunks as tasks, ``synthesis.tune``); wall seconds of the whole tuning."""
+    """The study's gradient tuning, warm: in this process, then on 1 and ``workers`` local
+    workers (each step's chunks as tasks, ``synthesis.tune``); wall seconds of the tuning."""
     from synthesis.evaluate import run_set
     from synthesis.tune import chunk_jobs, gradient_task, initial_theta, tune, tuning_tasks
 
@@ -162,22 +175,20 @@ def _tuning(study, size: int, workers: int) -> dict:
     t0 = time.perf_counter()
     local = tune(study, base, train, runs_per_task=size)
     local_s = time.perf_counter() - t0
-    with connect(ClusterSpec(workers=workers)) as client:
-        _warm_workers(client, gradient_task, warm)
-        seconds: list[float] = []
-        t0 = time.perf_counter()
-        remote = tune(study, base, train, runs_per_task=size, executor=_recording(client, seconds))
-        remote_s = time.perf_counter() - t0
+    one_s, _, one = _tune_on(ClusterSpec(workers=1), study, base, train, size, warm)
+    many_s, busy_s, many = _tune_on(ClusterSpec(workers=workers), study, base, train, size, warm)
     return {
         "tuning_study": study.name,
         "tuning_steps": study.tuning.iterations,
         "tuning_tasks_per_step": len(chunks),
         "tuning_runs_per_task": chunks[0].size,
         "tuning_in_process_s": local_s,
-        f"tuning_cluster_{workers}_workers_s": remote_s,
-        f"tuning_speedup_{workers}_workers": local_s / remote_s,
-        "tuning_task_seconds_on_workers": sum(seconds),  # their own time, summed
-        "tuning_identical": local == remote,
+        "tuning_cluster_1_worker_s": one_s,
+        f"tuning_cluster_{workers}_workers_s": many_s,
+        f"tuning_speedup_{workers}_workers": one_s / many_s,
+        "tuning_speedup_vs_in_process": local_s / many_s,
+        f"tuning_task_seconds_on_{workers}_workers": busy_s,  # their own time, summed
+        "tuning_identical": local == one == many,
     }
 
 
