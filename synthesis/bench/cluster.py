@@ -53,7 +53,7 @@ def add_arguments(parser) -> None:
     parser.add_argument(
         "--tuning", type=Path, default=None, metavar="STUDY", help="also time the gradient "
         "tuning of STUDY (e.g. studies/paper.toml; its [cluster] runs_per_task cuts each "
-        "step's batch into tasks), warm, in-process and on the --workers cluster",
+        "step's batch into tasks), warm, in-process and on clusters of 1 and --workers workers",
     )  # fmt: skip
     parser.add_argument("--seed", type=seed, default=None, help="study seed (overrides the file)")
     add_json_flag(parser)
