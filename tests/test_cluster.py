@@ -461,12 +461,22 @@ def test_the_tuning_batch_is_split_like_a_set():
 
 
 @pytest.mark.slow
-def test_the_chunked_cost_is_the_whole_batch_mean(tuned_reference):
-    """The chunks' masked sums over the batch size against one vmapped mean over the 9
-    runs (tuning_cost, an independent path): equal to rounding, at theta of the base."""
-    study, base, train, (_, history) = tuned_reference
-    cost, theta = tune.tuning_cost(study, base, train)
-    assert history[0] == pytest.approx(float(cost(theta)), rel=1e-12)
+def test_padded_runs_are_masked_out_of_the_sums(tuned_reference):
+    """One chunk of 4 runs against two of 2 runs each padded to 4 (the same program): the
+    same cost and gradient sums to rounding (1e-9 of the largest: the batch reductions
+    run in another order; measured 1.3e-12), where one padded run counted would add a
+    whole run's share (0.26-66 % of each sum here)."""
+    study, base, train, _ = tuned_reference
+    labels = tuple(train.labels[:4])
+    whole = tasks.Task(base.name, "tuning", 0, labels, 4)
+    halves = [tasks.Task(base.name, "tuning", i, labels[2 * i : 2 * i + 2], 4) for i in (0, 1)]
+    jobs = tune.chunk_jobs(study, base, train, [whole, *halves], tune.initial_theta(base))
+    a, *b = [tune.gradient_task(*args) for _, args in jobs]
+    assert a.value == pytest.approx(b[0].value + b[1].value, rel=1e-9)
+    for k, g in a.grad.items():
+        scale = 1e-9 * float(np.max(np.abs(g)))
+        assert np.allclose(g, b[0].grad[k] + b[1].grad[k], rtol=0.0, atol=scale), k
+    assert b[0].value != b[1].value  # the halves differ: not a degenerate case
 
 
 def _killing_mid_tuning(real, killed: list[int]):
