@@ -503,28 +503,27 @@ def _killing_mid_tuning(real, killed: list[int]):
 
 @pytest.mark.slow
 def test_a_study_tuned_on_a_local_cluster_gives_the_in_process_numbers(
-    tiny_tuned, tmp_path, capsys, monkeypatch, tuned_reference, reference
+    tiny_tuned, tmp_path, capsys, monkeypatch, tuned_reference
 ):
-    """In-process, then on 2 local workers of which one is killed mid-tuning: the same
-    tuned parameters, cost history and metrics, bit for bit."""
+    """On 2 local workers of which one is killed mid-tuning: the tuned parameters and the
+    cost history of the in-process tuning (``tuned_reference``), bit for bit. (That the
+    evaluation of a candidate is bit for bit the in-process one is tested above; the
+    tuned candidate is one more candidate with these parameters.)"""
     _, _, _, (tuned, history) = tuned_reference
     killed: list[int] = []
     monkeypatch.setattr(
         cluster, "dask_executor", _killing_mid_tuning(cluster.dask_executor, killed)
     )
-    runs = []
-    for flags in ([], ["--cluster", "local:2"]):
-        out = tmp_path / f"out{len(flags)}"
-        code = main(["run", str(tiny_tuned), "--out", str(out), "--json", *flags])
-        summary = json.loads(capsys.readouterr().out)
-        runs.append((code, summary, read_parquet(out / "metrics.parquet")))
-    (code, local, local_table), (remote_code, remote, remote_table) = runs
-    assert killed and remote_code == code != EXIT_PARTIAL
-    assert local["tuning"]["cost_history"] == history and len(history) == 2
-    assert local["tuning"]["parameters"]["q_log"] == list(tuned.q_log)
-    assert remote["tuning"] == local["tuning"] and remote["failed_tasks"] == []
+    out = tmp_path / "out"
+    code = main(["run", str(tiny_tuned), "--out", str(out), "--json", "--cluster", "local:2"])
+    remote = json.loads(capsys.readouterr().out)
+    assert killed and code != EXIT_PARTIAL and remote["failed_tasks"] == []
+    assert remote["tuning"]["cost_history"] == history and len(history) == 2
+    assert remote["tuning"]["parameters"]["q_log"] == list(tuned.q_log)
+    assert remote["tuning"]["parameters"]["r_log"] == tuned.r_log
+    assert remote["tuning"]["parameters"]["jitter_amp"] == tuned.jitter_amp
+    assert remote["tuning"]["parameters"]["tau_p"] == tuned.tau_p
     assert "paper-lqg-jitter-tuned" in {c["name"] for c in remote["candidates"]}
-    assert _same(remote_table, local_table)
 
 
 def _raising_at(step: int, index: int):

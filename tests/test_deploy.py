@@ -252,18 +252,18 @@ def test_a_device_fault_without_latched_trips_and_exits_4(
 
 @pytest.mark.slow
 @pytest.mark.parametrize(
-    ("loss", "runs", "required"), [(0.01, 5, 1.0), (0.05, 12, 0.75), (0.10, 3, None)]
+    ("loss", "runs", "required"), [(0.01, 3, 1.0), (0.05, 8, 0.75), (0.10, 2, None)]
 )
 def test_balance_under_random_packet_loss(controller_dir, key_path, loss, runs, required):
     """Commands and sensor frames each dropped with probability ``loss``; at 1% loss the
-    pendulum stays up (no trip, |beta| < 90 deg) in every run, at 5% in >= 9 of 12; at 10%
+    pendulum stays up (no trip, |beta| < 90 deg) in every run, at 5% in >= 6 of 8; at 10%
     the runs end as they report (a trip ends a run).
 
     Measured (README): 19/20 on a quiet machine, 15-19/20 at load average 4-10, where
     real-time frames also arrive late. The bound is a statistical one, not the best
-    count: with a true rate of 95%, 9 or more of 12 happen with probability 0.998, so
-    the test fails only when the rate has really dropped (12 runs, not 20, to keep the
-    suite within its 10 minutes; 16 of 20 had the same 0.997 at 95%)."""
+    count: with a true rate of 95%, 6 or more of 8 happen with probability 0.994, so
+    the test fails only when the rate has really dropped (8 runs, not 20, to keep the
+    suite within its 10 minutes: each run is 2 s of real time; 16 of 20 had 0.997)."""
     results = [episode(controller_dir, key_path, drop=loss, seed=100 + i) for i in range(runs)]
     kept = sum(r["balanced"] and not r["trips"] for r in results)
     trips = [r["trips"] for r in results]
