@@ -87,8 +87,7 @@ def test_bench_sim_json_has_the_summary_keys(capsys):
         "--seconds",
         "0.05",
         "--batches",
-        "1",
-        "4",
+        "2",  # the gradient's batch too: one batch shape (a second costs a compilation)
         "--numpy-seconds",
         "0.02",
         "--scipy-seconds",
