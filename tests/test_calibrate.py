@@ -239,6 +239,12 @@ def test_bad_input_is_refused_naming_file_and_field(simulated, tmp_path, capsys)
     _refused(["calibrate", "--valve", str(path)], out, capsys, "valve_short.csv:dc")
     _refused(["calibrate"], out, capsys, "sources")
     _refused(["calibrate", "--valve", str(path), "--seed", "3"], out, capsys, "--seed")
+    simulate = ["calibrate", "--simulate", str(HIDDEN), "--quick"]
+    _refused([*simulate, "--valve", str(path)], out, capsys, "--valve", "give no sources")
+    broken = tmp_path / "broken_artifact"  # --simulate --artifact: checked before anything runs
+    broken.mkdir()
+    _refused([*simulate, "--artifact", str(broken)], out, capsys, "broken_artifact")
+    _refused([*simulate, "--no-loop", "--artifact", str(broken)], out, capsys, "--no-loop")
 
 
 def test_fit_that_does_not_converge_is_refused(simulated, tmp_path, capsys):

@@ -101,6 +101,7 @@ def test_closed_loop_is_differentiable_in_the_controller_gain():
 
     g = float(jax.jit(jax.grad(cost))(1.0))
     h = 1e-5
-    fd = (float(cost(1.0 + h)) - float(cost(1.0 - h))) / (2 * h)
+    forward = jax.jit(cost)
+    fd = (float(forward(1.0 + h)) - float(forward(1.0 - h))) / (2 * h)
     assert np.isfinite(g) and g != 0.0
     assert g == pytest.approx(fd, rel=1e-3)

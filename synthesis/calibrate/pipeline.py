@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from runtime import artifact
 from runtime.physics.params import PlantParams, load_params
 from synthesis import identify as ident
 from synthesis.calibrate import endtoend
@@ -102,6 +103,7 @@ def simulate_and_calibrate(
     quick: bool = False,
     loop: bool = True,
     study: Path = endtoend.MAIN_STUDY,
+    default_artifact: Path | None = None,
 ) -> tuple[Calibration, dict]:
     """The hidden plant at ``hidden_path`` runs the open-loop experiments and balances
     with the default artifact (``study`` run on its own plant, into ``out/default_study``)
@@ -110,6 +112,8 @@ def simulate_and_calibrate(
     (``out/study``) and its controller deployed against the hidden plant.
 
     ``loop=False``: the open-loop experiments and their calibration only.
+    ``default_artifact``: the controller the robot ran before calibrating, instead of
+    ``study``'s emitted one (its study is then not run, and its prediction is None).
 
     Returns the calibration and the loop's figures: predicted, deployed and default
     artifact alpha p2p [deg] (None where a run fell), the balancing run's summary (empty
@@ -128,7 +132,10 @@ def simulate_and_calibrate(
     if not loop:
         cal = calibrate(paths, out, settings=Settings(arm=arm), truth=hidden, header=header)
         return cal, {}
-    default = endtoend.run_main_study(study, out / "default_study", params=None, quick=quick)
+    if default_artifact is None:
+        default = endtoend.run_main_study(study, out / "default_study", params=None, quick=quick)
+    else:
+        default = {"artifact": default_artifact, "summary": None}
     log_path = data / "balancing.mcap"
     balancing = simulate_balancing(
         hidden, default["artifact"], log_path, seconds=BALANCE_S[quick], seed=seed + 3
@@ -144,14 +151,20 @@ def simulate_and_calibrate(
     )
     new = endtoend.run_main_study(study, out / "study", params=cal.plant_path, quick=quick)
     deployed = endtoend.deploy_p2p(hidden, new["artifact"], new["study"], seed=seed + 4)
-    before = endtoend.deploy_p2p(hidden, default["artifact"], default["study"], seed=seed + 4)
+    before = endtoend.deploy_p2p(hidden, default["artifact"], new["study"], seed=seed + 4)
+    given = default["summary"] is None
     loop = {
         "predicted_alpha_p2p_deg": endtoend.predicted_p2p(new["summary"]),
         "deployed_alpha_p2p_deg": deployed["alpha_p2p_deg"],
         "default_artifact_alpha_p2p_deg": before["alpha_p2p_deg"],
-        "default_artifact_predicted_alpha_p2p_deg": endtoend.predicted_p2p(default["summary"]),
+        "default_artifact_predicted_alpha_p2p_deg": None
+        if given
+        else endtoend.predicted_p2p(default["summary"]),
+        "default_artifact": str(default["artifact"]),
         "chosen": new["summary"]["chosen"],
-        "default_chosen": default["summary"]["chosen"],
+        "default_chosen": artifact.load(default["artifact"]).name
+        if given
+        else default["summary"]["chosen"],
         "balancing_log": {
             "used": "log" in paths,
             "seconds": BALANCE_S[quick],

@@ -47,6 +47,8 @@ noise (--seed), through the numpy plant and the runtime loop (DIR/data); they ar
 calibrated from alone; the study is re-run on DIR/plant.toml (DIR/study) and its
 controller deployed against PLANT.toml. --json adds each parameter's truth and
 predicted_alpha_p2p_deg, deployed_alpha_p2p_deg, default_artifact_alpha_p2p_deg.
+--simulate with --artifact DIR: DIR is the default artifact (the controller the robot ran
+before calibrating; the main study is then run once, on the calibrated plant).
 --quick: shorter experiments (5 s multisine period, 6 periods averaged; 0.5 s pressure
 steps; 6 s balancing log) and the study's --quick form.
 Exit 0 done, 2 bad input (the file and the field named; nothing written)."""
@@ -65,7 +67,11 @@ def add_parser(sub) -> None:
         p.add_argument(f"--{kind.name}", type=Path, default=None, metavar="FILE", help=kind.help)
     p.add_argument("--prior", type=Path, default=None, help="prior plant TOML (reference)")
     p.add_argument(
-        "--artifact", type=Path, default=None, metavar="DIR", help="--log: the controller it ran"
+        "--artifact",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="--log: the controller it ran; --simulate: the default artifact",
     )
     p.add_argument("--simulate", type=Path, default=None, metavar="PLANT.toml")
     p.add_argument("--quick", action="store_true", help="--simulate: shorter experiments")
@@ -142,6 +148,7 @@ def _summary(cal, truth, elapsed: float) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    from runtime import artifact
     from runtime.physics.params import load_params
     from synthesis.calibrate import SOURCE_KINDS, calibrate, simulate_and_calibrate
     from synthesis.calibrate.arm import ArmSettings
@@ -150,13 +157,22 @@ def run(args: argparse.Namespace) -> int:
     paths = {k.name: getattr(args, k.name) for k in SOURCE_KINDS if getattr(args, k.name)}
     began = time.perf_counter()
     if args.simulate is not None:
-        if paths or args.prior is not None or args.artifact is not None:
+        if paths or args.prior is not None:
             given = next(iter(paths), "prior")
             raise ConfigError(f"--{given}", "--simulate writes its own data: give no sources")
+        if args.artifact is not None:
+            if args.no_loop:
+                raise ConfigError("--artifact", "--no-loop runs no balancing log: leave it out")
+            artifact.load(args.artifact)  # refused before anything runs (exit 2)
         truth = load_params(args.simulate)
         with output_stage(args) as stage:
             cal, loop = simulate_and_calibrate(
-                args.simulate, stage, seed=args.seed or 0, quick=args.quick, loop=not args.no_loop
+                args.simulate,
+                stage,
+                seed=args.seed or 0,
+                quick=args.quick,
+                loop=not args.no_loop,
+                default_artifact=args.artifact,
             )
     else:
         if not paths:
