@@ -14,6 +14,7 @@ U_MAX = 3.0  # normalised: +-3 bar, the reachable Delta p with a 3 bar (gauge) s
 # Delay the pressure-aware design accounts for: arm transport delay (eq. (4), 6 ms), one
 # motion-capture frame (5 ms) and one 200 Hz tick of computation delay (5 ms).
 AWARE_DELAY = 0.016
+AWARE_DESIGNS = ("lqg-aware", "mpc", "nmpc")  # designs on the pressure-aware model
 
 
 def weights(candidate: Candidate) -> tuple[np.ndarray, np.ndarray]:
@@ -34,10 +35,15 @@ def outer_design(candidate: Candidate):
     """The candidate's outer design (a ``synthesis.lqg.DesignResult``); for ``mpc`` the
     pressure-aware LQG whose estimator the MPC runs on (and the NMPC, ``nmpc``)."""
     q, r = weights(candidate)
-    if candidate.design in ("lqg-aware", "mpc", "nmpc"):
+    if candidate.design in AWARE_DESIGNS:
         tau = candidate.design_tau_p if candidate.design_tau_p is not None else candidate.tau_p
         return design("lqg-aware", u_max=U_MAX, Q=q, R=r, tau_p=tau, delay=AWARE_DELAY)
     return design(candidate.design, u_max=U_MAX, Q=q, R=r)
+
+
+def model_delay(candidate: Candidate) -> float:
+    """Input delay [s] the candidate's design model accounts for (0: none, eq. (7))."""
+    return AWARE_DELAY if candidate.design in AWARE_DESIGNS else 0.0
 
 
 def pressure_loop(candidate: Candidate, plant: PlantParams) -> PressureLoopParams:

@@ -36,12 +36,17 @@ from rich.progress import Progress
 
 from runtime.errors import ConfigError
 from runtime.fileio import json_ready, write_json
-from synthesis.candidates import du_max, outer_design
+from synthesis.candidates import du_max, model_delay, outer_design
 from synthesis.config import check_number, get_choice, get_quantity, get_quantity_list, show
-from synthesis.evaluate import evaluate_candidate, run_set
+from synthesis.evaluate import evaluate_candidate, loop_config, run_set
 from synthesis.mpc import input_bounds
 from synthesis.plots import pyplot
-from synthesis.reachability import ALPHA_RATE_STATE, BETA_RATE_STATE, impulse_bound
+from synthesis.reachability import (
+    ALPHA_RATE_STATE,
+    BETA_RATE_STATE,
+    KickTiming,
+    impulse_bound,
+)
 from synthesis.report import img_tag
 from synthesis.study import Study, study_from_mapping
 
@@ -135,31 +140,67 @@ def _deg(value: float | None) -> float | None:
     return None if value is None else round(math.degrees(value), 9)
 
 
+def kick_timing(study: Study, candidate) -> KickTiming:
+    """The loop's timing of the study's first disturbance (it meets the balanced plant at
+    rest, the LP's start) against ``candidate``'s design model (see :class:`KickTiming`)."""
+    config = loop_config(study)
+    rate = config.step.tick_rate
+    tick = int(round(study.scenarios.disturbance_times[0] * rate))
+    return KickTiming(
+        dt=config.outer_every / rate,
+        phase=(tick % config.outer_every) / rate,
+        capture_latency=study.plant.sensors.mocap_latency,
+        compute_delay=config.compute_delay_ticks / rate,
+        transport_delay=study.plant.arm.delay,
+        model_delay=model_delay(candidate),
+    )
+
+
 def reach_fields(study: Study, spec: Envelope) -> dict:
     """The linear-model bound on the baseline's design model, with and without arm travel,
     for the input range and valve slew of the source after the scenario's supply drop (the
-    nominal source without one)."""
-    law = outer_design(next(c for c in study.candidates if c.name == spec.baseline)).law
-    plant = study.plant
+    nominal source without one). ``bound_deg_s``: causal (:class:`KickTiming`: the inputs
+    decided before a measurement shows the kick are held at 0); the ``..._same_tick_...``
+    keys: the looser bound in which the input of the kick's own tick already responds."""
+    baseline = next(c for c in study.candidates if c.name == spec.baseline)
+    result = outer_design(baseline)
+    law, plant = result.law, study.plant
     if study.scenarios.supply_drop is not None:
         plant = plant.replace(**{"supply.p_src": study.scenarios.supply_drop[1]})
     u_max = input_bounds("eq15", p0=plant.gas.p0, p_src=plant.supply.p_src)[1]
     slew = du_max(plant, law.dt)
     steps = int(round(REACH_SECONDS / law.dt))
     travel = plant.arm.alpha_stop
+    timing = kick_timing(study, baseline)
+    entry = timing.transition(result.plant.A)
     common = {"state": DISTURBANCES[spec.disturbance][1], "u_max": u_max, "steps": steps}
+
+    def bound(alpha_max: float, start) -> float:
+        return math.degrees(
+            impulse_bound(
+                law.A_d, law.B_d, du_max=slew, alpha_max=alpha_max, entry=start, **common
+            )
+        )
+
     return {
         "model": f"pressure-aware design model of {spec.baseline} ({law.A_d.shape[0]} states)",
         "u_max": u_max,
         "du_max_per_tick": slew,
         "alpha_max_deg": math.degrees(travel),
         "horizon_s": REACH_SECONDS,
-        "bound_deg_s": math.degrees(
-            impulse_bound(law.A_d, law.B_d, du_max=slew, alpha_max=travel, **common)
-        ),
-        "bound_without_arm_travel_deg_s": math.degrees(
-            impulse_bound(law.A_d, law.B_d, du_max=slew, alpha_max=1e3, **common)
-        ),
+        "kick_timing": {
+            "held_inputs": timing.held,
+            "entry_ms": 1e3 * timing.entry,
+            "phase_ms": 1e3 * timing.phase,
+            "capture_latency_ms": 1e3 * timing.capture_latency,
+            "compute_delay_ms": 1e3 * timing.compute_delay,
+            "transport_delay_ms": 1e3 * timing.transport_delay,
+            "model_delay_ms": 1e3 * timing.model_delay,
+        },
+        "bound_deg_s": bound(travel, entry),
+        "bound_without_arm_travel_deg_s": bound(1e3, entry),
+        "bound_same_tick_deg_s": bound(travel, None),
+        "bound_same_tick_without_arm_travel_deg_s": bound(1e3, None),
     }
 
 
