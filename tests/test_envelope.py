@@ -7,6 +7,8 @@ import math
 import shutil
 from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -14,14 +16,15 @@ import runtime.loop
 from runtime.control.mpc import DaqpMpc, DaqpSettings
 from runtime.loop import RunOptions, SimPlant, noise_rows
 from runtime.physics.params import load_params
-from runtime.physics.plant import StepConfig
+from runtime.physics.plant import StepConfig, initial_state
 from synthesis import mpc as synthesis_mpc
 from synthesis.candidates import U_MAX, du_max, mpc_params, outer_design, pressure_loop
 from synthesis.cli import main
+from synthesis.closed_loop import LoopConfig, lqg_outer, simulate_closed_loop
 from synthesis.emit import EQUIVALENCE_TOL, emit
-from synthesis.envelope import load_envelope
+from synthesis.envelope import kick_timing, load_envelope, reach_fields
 from synthesis.linearize import STATE_SCALE
-from synthesis.reachability import BETA_RATE_STATE, impulse_bound
+from synthesis.reachability import BETA_RATE_STATE, KickTiming, impulse_bound
 from synthesis.study import Candidate, read_toml
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
@@ -249,6 +252,77 @@ def test_impulse_bound_on_the_design_model():
     assert bound(1e3) == pytest.approx(free, rel=1e-6)
     tight, loose = bound(math.radians(30.0)), bound(math.radians(55.0))
     assert tight < loose < free
+
+
+def _timing(**changes) -> KickTiming:
+    """The envelope study's loop against the pressure-aware model (kick right after t_j)."""
+    values = dict(
+        dt=0.02, phase=0.0, capture_latency=0.005, compute_delay=0.005, transport_delay=0.001,
+        model_delay=0.016,
+    )  # fmt: skip
+    return KickTiming(**{**values, **changes})
+
+
+def test_kick_timing_of_the_envelope_study():
+    """The study's kicks land right after an outer sample (2, 4.7, 8 s are multiples of
+    20 ms): the input of that tick cannot see them, the next one can (5 ms capture < 20 ms),
+    and they enter the 16 ms-delay model 16 - 5 - 1 = 10 ms after the sample. A kick 15 ms
+    into the period is seen one tick later; a model delay longer than a tick beyond the
+    plant's is refused (the kick would enter after the first input that sees it)."""
+    study, spec = load_envelope(read_toml(ENVELOPE), base_dir=STUDIES, quick=False)
+    baseline = next(c for c in study.candidates if c.name == spec.baseline)
+    assert kick_timing(study, baseline) == _timing()
+    assert (_timing().held, _timing().entry) == (1, pytest.approx(0.010, abs=1e-15))
+    late = _timing(phase=0.015)
+    assert (late.held, late.entry) == (2, pytest.approx(0.025, abs=1e-15))
+    assert _timing(phase=0.010).held == 1
+    with pytest.raises(ValueError, match="too long"):
+        _timing(model_delay=0.040)
+    with pytest.raises(ValueError, match="phase"):
+        _timing(phase=0.02)
+
+
+def test_the_input_of_the_kicks_tick_does_not_see_it():
+    """The jax closed loop (LQG, no noise) with and without a kick right after an outer
+    sample: the applied input is the same until the next outer tick's input takes effect
+    (held = 1 tick of 4, plus the 1-tick compute delay), and differs from then on."""
+    study, spec = load_envelope(read_toml(ENVELOPE), base_dir=STUDIES, quick=False)
+    cand = next(c for c in study.candidates if c.name == spec.baseline)
+    timing = kick_timing(study, cand)
+    config = LoopConfig(step=StepConfig(substeps=2, history=14), n_outer=6)
+    pressure = pressure_loop(cand, PLANT)
+    s0 = initial_state(PLANT, config.step, xp=jnp, beta=0.0)
+    kick_tick = 8  # right after the third outer sample
+    kicks = jnp.zeros(config.n_ticks).at[kick_tick].set(math.radians(180.0))
+    noise = jnp.zeros((config.n_ticks, 5))
+    outer = lqg_outer(outer_design(cand).law)
+
+    def applied(k):
+        return simulate_closed_loop(PLANT, pressure, outer, s0, noise, k, config).u
+
+    u = np.asarray(jax.jit(jax.vmap(applied))(jnp.stack([kicks, 0.0 * kicks])))
+    first = kick_tick + timing.held * config.outer_every + config.compute_delay_ticks
+    assert np.array_equal(u[0, :first], u[1, :first])
+    assert np.all(u[0, first:] != u[1, first:])
+
+
+def test_causal_bound_is_the_same_tick_bound_less_the_unstable_growth():
+    """Without the arm-travel bound only the unstable mode limits the kick, so holding the
+    first input and entering the kick 10 ms into the period scales the bound by exactly
+    exp(-lambda (held dt - entry)), lambda the unstable pole; with the arm bound the causal
+    bound is lower too. On the study: 210 deg/s causal, 221 same-tick (measured)."""
+    study, spec = load_envelope(read_toml(ENVELOPE), base_dir=STUDIES, quick=False)
+    reach = reach_fields(study, spec)
+    result = outer_design(Candidate(name="a", design="lqg-aware"))
+    lam = max(np.linalg.eigvals(np.asarray(result.plant.A)).real)
+    timing = _timing()
+    growth = math.exp(-lam * (timing.held * timing.dt - timing.entry))
+    assert reach["bound_without_arm_travel_deg_s"] == pytest.approx(
+        reach["bound_same_tick_without_arm_travel_deg_s"] * growth, rel=1e-6
+    )
+    assert reach["bound_deg_s"] < reach["bound_same_tick_deg_s"]
+    assert reach["kick_timing"]["held_inputs"] == 1
+    assert reach["kick_timing"]["entry_ms"] == pytest.approx(10.0, abs=1e-9)
 
 
 # ----------------------------------------------------- the scenario in both engines
