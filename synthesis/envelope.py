@@ -323,8 +323,8 @@ def _summary(study: Study, spec: Envelope, rows: list[dict], n_runs: int) -> dic
         sentences.append(
             f"target {target:g} deg/s: "
             + (f"met by {', '.join(met)}" if met else "met by none")
-            + "; the linear-model reachability bound (input range, valve slew, arm travel) "
-            + f"is {reach:.0f} deg/s, so "
+            + "; the linear-model reachability bound (input range, valve slew, arm travel, "
+            + f"the inputs blind to the kick held) is {reach:.0f} deg/s, so "
             + (
                 "no controller can recover from it on that model"
                 if reach < target
@@ -400,9 +400,12 @@ def _write_html(path: Path, study: Study, summary: dict, figure: Path) -> None:
     text = (
         f"Reachability (linear model, {html.escape(reach['model'])}): "
         f"|u| &le; {reach['u_max']:g}, |&Delta;u| &le; {reach['du_max_per_tick']:.3g} per "
-        f"tick, |&alpha;| &le; {reach['alpha_max_deg']:g} deg over {reach['horizon_s']:g} s: "
-        f"no input recovers from more than {reach['bound_deg_s']:.0f} deg/s "
-        f"({reach['bound_without_arm_travel_deg_s']:.0f} deg/s without the arm-travel bound)."
+        f"tick, |&alpha;| &le; {reach['alpha_max_deg']:g} deg over {reach['horizon_s']:g} s, "
+        f"the {reach['kick_timing']['held_inputs']} input(s) decided before a measurement "
+        f"shows the kick held: no input recovers from more than {reach['bound_deg_s']:.0f} "
+        f"deg/s ({reach['bound_without_arm_travel_deg_s']:.0f} deg/s without the arm-travel "
+        f"bound; {reach['bound_same_tick_deg_s']:.0f} deg/s if the kick's own tick could "
+        "respond)."
     )
     title = f"Envelope {html.escape(study.name)}"
     path.write_text(

@@ -33,13 +33,13 @@ reported so that their spread shows how far the optimum is from settled.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
 import scipy.linalg
-from scipy.optimize import linprog
 
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
@@ -60,6 +60,7 @@ from runtime.physics.plant import (
 from runtime.units import BAR
 from synthesis import casadixp
 from synthesis.linearize import STATE_SCALE, linearize
+from synthesis.reachability import BETA_RATE_STATE, impulse_bound
 
 DYNAMIC = 7  # p_a, p_b, alpha, alpha', beta, beta', z: the states that feed back
 # decision-variable units of those states: bar, rad, 10 rad/s, rad, 10 rad/s, mrad
@@ -73,7 +74,9 @@ class ReachSettings:
 
     held_ticks: 200 Hz ticks after the kick with every valve shut (KickTiming.held outer
     ticks of ``outer_every`` ticks, plus the compute delay); horizon_ticks: ticks of the
-    nonlinear phase; substeps: RK4 steps per tick; tail_steps, tail_dt [s]: the linear tail.
+    nonlinear phase; substeps: RK4 steps per tick; tail_steps, tail_dt [s]: the linear tail;
+    terminal: None, or bounds (|alpha| [rad], |alpha'| [rad/s], |beta| [rad], |beta'|
+    [rad/s]) on the end of the nonlinear phase, where the linear tail is then accurate.
     """
 
     held_ticks: int
@@ -81,20 +84,36 @@ class ReachSettings:
     substeps: int = 5
     tail_steps: int = 400
     tail_dt: float = 0.005
+    terminal: tuple[float, float, float, float] | None = None
 
     @property
     def step(self) -> StepConfig:
         """The plant's integration: ``substeps`` per tick, a Delta-p buffer for 3 ms."""
-        return StepConfig(substeps=self.substeps, history=math.ceil(3e-3 * 200 * self.substeps) + 2)
+        return step_config(self.substeps)
+
+
+def step_config(substeps: int) -> StepConfig:
+    """Averaged PWM, ``substeps`` RK4 steps per tick, a Delta-p buffer covering 3 ms."""
+    return StepConfig(substeps=substeps, history=math.ceil(3e-3 * 200 * substeps) + 2)
 
 
 @dataclass(frozen=True)
 class ReachStart:
-    """An initial guess: kick [deg/s], rest pressure [bar_g], constant open fraction."""
+    """An initial guess: kick [deg/s], rest pressure [bar_g], constant open fraction, and
+    optionally the open fractions of the first free ticks ((k, 4); ``duty`` after them)."""
 
     kick_deg_s: float
     rest_bar: float
     duty: float
+    duties: np.ndarray | None = None
+
+    def guess(self, ticks: int) -> np.ndarray:
+        """(ticks, 4) open fractions: ``duties`` then ``duty``."""
+        out = np.full((ticks, 4), self.duty)
+        if self.duties is not None:
+            k = min(ticks, len(self.duties))
+            out[:k] = np.clip(self.duties[:k], 0.0, 1.0)
+        return out
 
 
 @dataclass(frozen=True)
@@ -184,6 +203,28 @@ def kick_reach(
     return [_solve(relaxed, stop, settings, step, tick, s, max_iter) for s in starts]
 
 
+def continued(
+    plant: PlantParams, settings: ReachSettings, start: ReachStart, stages: tuple[int, ...],
+    *, max_iter: int = 300,
+) -> list[ReachResult]:
+    """Continuation in the horizon: solve over each of ``stages`` ticks (ascending, the
+    last ``settings.horizon_ticks``; the terminal bounds on the last only), each started
+    from the one before (its kick, rest pressure and open fractions). Returns every stage's
+    result (the last answers the problem)."""
+    if list(stages) != sorted(stages) or stages[-1] != settings.horizon_ticks:
+        raise ValueError(f"stages {stages} must ascend to horizon_ticks {settings.horizon_ticks}")
+    results = []
+    for i, ticks in enumerate(stages):
+        last = i == len(stages) - 1
+        stage = dataclasses.replace(
+            settings, horizon_ticks=ticks, terminal=settings.terminal if last else None
+        )
+        (result,) = kick_reach(plant, stage, [start], max_iter=max_iter)
+        results.append(result)
+        start = ReachStart(result.kick_deg_s, result.rest_bar, 0.0, result.duties)
+    return results
+
+
 def _solve(
     plant, stop: float, settings: ReachSettings, step, tick, start: ReachStart, max_iter
 ) -> ReachResult:
@@ -212,7 +253,11 @@ def _solve(
         opti.subject_to(opti.bounded(-FALL, xs[4, k + 1], FALL))
     opti.subject_to(opti.bounded(0, duty, 1))
     opti.subject_to(opti.bounded(0, rest, (p_src - p0) / BAR))
-    tail_u = _tail(opti, plant, stop, settings, mechanical_state(si(n)))
+    end = mechanical_state(si(n))
+    if settings.terminal is not None:
+        for value, bound, scale in zip(end, settings.terminal, STATE_SCALE, strict=True):
+            opti.subject_to(opti.bounded(-bound / scale, value, bound / scale))
+    tail_u = _tail(opti, plant, stop, settings, end)
     opti.minimize(-kick)
     _initial_guess(opti, plant, settings, step, tick, start, (kick, rest, xs, hs, duty))
     opti.solver("ipopt", {"print_time": False}, {"max_iter": max_iter, "print_level": 0})
@@ -258,27 +303,31 @@ def _initial_guess(opti, plant, settings: ReachSettings, step, tick, start: Reac
     s = rest_state(plant, step, p_rest, k0)
     x, h = s.x[:DYNAMIC], s.dp_history
     offset = np.array([plant.gas.p0, plant.gas.p0, 0, 0, 0, 0, 0])
-    guess = np.full(4, start.duty)
+    guess = start.guess(n - held)
     for k in range(n + 1):
         opti.set_initial(xs[:, k], (x - offset) / UNITS)
         opti.set_initial(hs[:, k], h / BAR)
         if k == n:
             break
-        d = np.zeros(4) if k < held else guess
+        d = np.zeros(4) if k < held else guess[k - held]
         out = tick(x, h, d)
         x, h = np.asarray(out[0]).ravel(), np.asarray(out[1]).ravel()
     opti.set_initial(kick, k0)
     opti.set_initial(rest, start.rest_bar)
-    opti.set_initial(duty, start.duty)
+    opti.set_initial(duty, guess.T)
 
 
-def replay(plant: PlantParams, settings: ReachSettings, result: ReachResult) -> dict:
+def replay(
+    plant: PlantParams, settings: ReachSettings, result: ReachResult, *, substeps: int | None = None
+) -> dict:
     """An independent check of one result: the numpy plant (``advance_tick_unrolled``, the
     dead band removed) driven by the result's open fractions from its kick, and the tail as
     a scipy LP (HiGHS) from the state it ends in. Returns the largest |alpha| and |beta|
     [deg] over the phase's sub-steps (the NLP bounds alpha at the ticks only: a little
-    more is the stop's spring met between two ticks) and whether the tail LP is feasible."""
-    relaxed, step = relaxed_plant(plant), settings.step
+    more is the stop's spring met between two ticks), the state it ends in and whether the
+    tail LP is feasible from there; ``substeps``: integrate finer than the problem did."""
+    relaxed = relaxed_plant(plant)
+    step = settings.step if substeps is None else step_config(substeps)
     s = rest_state(
         relaxed, step, relaxed.gas.p0 + BAR * result.rest_bar, math.radians(result.kick_deg_s)
     )
@@ -290,11 +339,13 @@ def replay(plant: PlantParams, settings: ReachSettings, result: ReachResult) -> 
             s = plant_substep(relaxed, s, d, j, step, xp=np)
             alpha, beta = max(alpha, abs(s.x[ALPHA])), max(beta, abs(s.x[BETA]))
         s = end_tick(s, d)
+    end = np.array(mechanical_state(s.x))
     return {
         "alpha_max_deg": math.degrees(alpha),
         "beta_max_deg": math.degrees(beta),
+        "end_deg": [round(float(math.degrees(v * c)), 2) for v, c in zip(end, STATE_SCALE, strict=True)],
         "tail_feasible": tail_feasible(
-            relaxed, plant.arm.alpha_stop, settings, np.array(mechanical_state(s.x))
+            relaxed, plant.arm.alpha_stop, settings, end
         ),
     }
 
@@ -302,26 +353,81 @@ def replay(plant: PlantParams, settings: ReachSettings, result: ReachResult) -> 
 def tail_feasible(
     plant: PlantParams, stop: float, settings: ReachSettings, x_end: np.ndarray
 ) -> bool:
-    """The tail (see the module docstring) from the normalised end state, as an LP, with
-    the arm inside +-``stop`` [rad]."""
-    a_d, b_d, w, reach = tail_model(plant, settings.tail_dt)
-    m, u_max = settings.tail_steps, input_range(plant)
-    free = x_end.astype(float)
-    forced = np.zeros((4, m))
-    rows, rhs = [], []
-    alpha_max = stop / STATE_SCALE[0]
-    for j in range(m):
-        free = a_d @ free
-        forced = a_d @ forced
-        forced[:, j] += b_d
-        rows += [forced[0], -forced[0]]
-        rhs += [alpha_max - free[0], alpha_max + free[0]]
-    z_free, z_forced = w @ free, w @ forced
-    rows += [z_forced, -z_forced]
-    rhs += [reach - z_free, reach + z_free]
-    tol = 1e-7  # the NLP's constraint tolerance, in the same units
-    res = linprog(
-        np.zeros(m), A_ub=np.array(rows), b_ub=np.array(rhs) + tol,
-        bounds=[(-u_max, u_max)] * m, method="highs",
+    """The tail (see the module docstring) from the normalised end state ``x_end`` (4,),
+    with the arm inside +-``stop`` [rad]: the linear LP of
+    :func:`synthesis.reachability.impulse_bound` (scipy HiGHS) along the direction of
+    ``x_end``, whose feasible sizes are an interval from 0 (convexity): feasible iff it
+    reaches size 1."""
+    a_d, b_d, _, _ = tail_model(plant, settings.tail_dt)
+    unit = np.zeros(4)
+    unit[BETA_RATE_STATE] = STATE_SCALE[BETA_RATE_STATE]
+    size = impulse_bound(
+        a_d, b_d[:, None], state=BETA_RATE_STATE, u_max=input_range(plant), du_max=math.inf,
+        alpha_max=stop, steps=settings.tail_steps, entry=np.outer(x_end, unit),
     )  # fmt: skip
-    return res.status == 0
+    return size >= 1.0 - 1e-7  # the NLP's constraint tolerance
+
+
+DEFAULT_STARTS = (  # kick [deg/s], rest pressure [bar_g], constant open fraction
+    ReachStart(150.0, 0.0, 0.0),
+    ReachStart(250.0, 1.0, 0.1),
+    ReachStart(200.0, 2.0, 0.0),
+)
+# end of the nonlinear phase: |alpha| <= 30 deg, |alpha'| <= 60 deg/s, |beta| <= 5 deg,
+# |beta'| <= 60 deg/s, where the linearised tail is accurate
+DEFAULT_TERMINAL = tuple(math.radians(v) for v in (30.0, 60.0, 5.0, 60.0))
+FIRST_STAGE_TICKS = 40  # 0.2 s: the first continuation stage, the kick's catch
+
+
+def study_reach(
+    study, spec, *, horizon_s: float, substeps: int, starts=DEFAULT_STARTS, max_iter: int = 300
+) -> dict:
+    """The valve-level reachability of an envelope study's kick (``synthesis.envelope``):
+    the information delay of its loop (:func:`synthesis.envelope.kick_timing`: the blind
+    outer ticks and the compute delay, in 200 Hz ticks), a nonlinear phase of
+    ``horizon_s`` [s] ending inside :data:`DEFAULT_TERMINAL`, each start continued from
+    0.2 s (:func:`continued`) and replayed on the numpy plant with the problem's
+    integration and with twice as many sub-steps. Returns plain data: settings, one row
+    per start, the largest kick whose replay holds (None when none does)."""
+    from synthesis.envelope import kick_timing
+    from synthesis.evaluate import loop_config
+
+    baseline = next(c for c in study.candidates if c.name == spec.baseline)
+    timing, config = kick_timing(study, baseline), loop_config(study)
+    held = timing.held * config.outer_every + config.compute_delay_ticks
+    ticks = int(round(horizon_s * config.step.tick_rate))
+    settings = ReachSettings(
+        held_ticks=held, horizon_ticks=ticks, substeps=substeps, terminal=DEFAULT_TERMINAL
+    )
+    stages = tuple(sorted({min(FIRST_STAGE_TICKS, ticks), ticks}))
+    rows = []
+    for start in starts:
+        result = continued(study.plant, settings, start, stages, max_iter=max_iter)[-1]
+        check = replay(study.plant, settings, result)
+        rows.append(
+            {
+                "start": {"kick_deg_s": start.kick_deg_s, "rest_bar_g": start.rest_bar,
+                          "duty": start.duty},
+                "status": result.status,
+                "kick_deg_s": result.kick_deg_s,
+                "rest_bar_g": result.rest_bar,
+                "replay": check,
+                "replay_finer": replay(study.plant, settings, result, substeps=2 * substeps),
+                "holds": result.status == "Solve_Succeeded" and check["tail_feasible"]
+                and check["beta_max_deg"] < math.degrees(FALL),
+            }
+        )  # fmt: skip
+    held_rows = [r["kick_deg_s"] for r in rows if r["holds"]]
+    return {
+        "plant": "the study's nominal plant, dead band and end stops removed (|alpha| bounded "
+        "at every tick instead), averaged PWM, open fractions free in [0, 1] per 200 Hz tick",
+        "blind_ticks": held,
+        "horizon_s": horizon_s,
+        "substeps": substeps,
+        "terminal_deg": [math.degrees(v) for v in DEFAULT_TERMINAL],
+        "tail_s": settings.tail_steps * settings.tail_dt,
+        "starts": rows,
+        "kick_deg_s": max(held_rows) if held_rows else None,
+        "note": "IPOPT local optima: each a kick some valve sequence brings back on this "
+        "model (replayed), not a proof that no larger kick can be",
+    }

@@ -74,8 +74,8 @@ def test_envelope_study_quick(tmp_path, capsys):
     assert summary["levels_deg_s"] == [60.0, 180.0, 300.0]
     assert summary["held_out_runs"] == 2
     rows = {r["name"]: r for r in summary["candidates"]}
-    assert set(rows) == {"aware-lqg", "mpc-aware", "nmpc-aware"}  # --quick: no sweep points
-    assert rows["nmpc-aware"]["design"] == "nmpc"
+    assert set(rows) == {"aware-lqg", "mpc-aware", "nmpc-aware", "nmpc-fast"}  # no sweeps
+    assert rows["nmpc-aware"]["design"] == rows["nmpc-fast"]["design"] == "nmpc"
     for r in rows.values():
         assert r["envelope_deg_s"] == _largest_passing_prefix(
             summary["levels_deg_s"], r["balanced_runs"], 2, 0.95
@@ -99,7 +99,7 @@ def test_envelope_study_quick(tmp_path, capsys):
     assert 0 < reach["bound_deg_s"] < reach["bound_without_arm_travel_deg_s"] < math.inf
     lqg = rows["aware-lqg"]
     assert [c["mpc"] for c in summary["comparison"]] == [
-        r["name"] for r in summary["candidates"] if r["name"] in ("mpc-aware", "nmpc-aware")
+        r["name"] for r in summary["candidates"] if r["design"] in ("mpc", "nmpc")
     ]
     for comparison in summary["comparison"]:
         mpc = rows[comparison["mpc"]]
@@ -117,9 +117,12 @@ def test_a_level_no_candidate_survives_still_reports(tmp_path, capsys):
     (exit 0), with no envelope, no best candidate and the reasons (the LQG and the linear
     MPC: the NMPC's host-side ticks add time and nothing to what is tested here)."""
     levels = "[60.0, 90.0, 120.0, 150.0, 180.0, 210.0, 240.0, 300.0]"
-    nmpc = ENVELOPE.read_text().split("[[candidate]]")[3].split("\n\n")[0]
-    assert 'design = "nmpc"' in nmpc
-    study = _study(tmp_path, (levels, "[400.0, 500.0]"), ("[[candidate]]" + nmpc, ""))
+    blocks = ENVELOPE.read_text().split("[[candidate]]")
+    nmpcs = [b.split("\n\n")[0] for b in blocks[1:] if 'design = "nmpc"' in b.split("\n\n")[0]]
+    assert len(nmpcs) == 2
+    study = _study(
+        tmp_path, (levels, "[400.0, 500.0]"), *(("[[candidate]]" + b, "") for b in nmpcs)
+    )
     summary = _quick(tmp_path, capsys, study)
     assert {r["name"] for r in summary["candidates"]} == {"aware-lqg", "mpc-aware"}
     assert summary["levels_deg_s"] == [400.0, 500.0]
