@@ -55,7 +55,11 @@ def column(array) -> ca.SX:
 
 
 def _wrap(result):
-    return result.view(SymArray) if isinstance(result, np.ndarray) and result.dtype == object else result
+    return (
+        result.view(SymArray)
+        if isinstance(result, np.ndarray) and result.dtype == object
+        else result
+    )
 
 
 def stack(arrays, axis=0):

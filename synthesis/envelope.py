@@ -17,7 +17,8 @@ envelope is the largest level up to which every level keeps ``required`` of its 
 (None when the first already fails). The summary says which level makes every candidate
 fail (or that the sweep did not reach one), whether the target is met, where each MPC
 candidate beats the baseline LQG and by how much, and the linear-model reachability bound
-(:mod:`synthesis.reachability`) for the level no controller could exceed. ``--quick``:
+(:mod:`synthesis.reachability`, causal: :func:`kick_timing`) for the level no controller
+could exceed on the design model. ``--quick``:
 2 held-out seeds, no draws, the study's own candidates (no sweep points), and three
 levels: the first, the target (when it is one of the levels) and the last.
 """
@@ -177,9 +178,7 @@ def reach_fields(study: Study, spec: Envelope) -> dict:
 
     def bound(alpha_max: float, start) -> float:
         return math.degrees(
-            impulse_bound(
-                law.A_d, law.B_d, du_max=slew, alpha_max=alpha_max, entry=start, **common
-            )
+            impulse_bound(law.A_d, law.B_d, du_max=slew, alpha_max=alpha_max, entry=start, **common)
         )
 
     return {

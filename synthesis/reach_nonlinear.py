@@ -48,8 +48,6 @@ from runtime.physics.plant import (
     BETA,
     BETA_RATE,
     NX,
-    P_A,
-    P_B,
     PlantState,
     StepConfig,
     advance_tick_unrolled,
@@ -119,8 +117,8 @@ class ReachStart:
 @dataclass(frozen=True)
 class ReachResult:
     """One start's local optimum: IPOPT's status, the kick [deg/s], the rest pressure
-    [bar_g], the open fractions (horizon_ticks, 4) and the tail input (tail_steps,)
-    [Delta p / p_bar]."""
+    [bar_g], the open fractions of the free ticks (horizon_ticks - held_ticks, 4) and the
+    tail input (tail_steps,) [Delta p / p_bar]."""
 
     start: ReachStart
     status: str
@@ -148,7 +146,9 @@ def tick_function(plant: PlantParams, step: StepConfig) -> ca.Function:
     h, hs = casadixp.symbols("h", step.history)
     d, ds = casadixp.symbols("duty", 4)
     full = casadixp.concatenate([xs, np.zeros((1, NX - DYNAMIC))], axis=-1)
-    new = advance_tick_unrolled(plant, PlantState(full, hs, np.zeros((1, 4))), ds, step, xp=casadixp)
+    new = advance_tick_unrolled(
+        plant, PlantState(full, hs, np.zeros((1, 4))), ds, step, xp=casadixp
+    )
     out = casadixp.column(new.x)[:DYNAMIC]
     return ca.Function("tick", [x, h, d], [out, casadixp.column(new.dp_history)])
 
@@ -204,8 +204,12 @@ def kick_reach(
 
 
 def continued(
-    plant: PlantParams, settings: ReachSettings, start: ReachStart, stages: tuple[int, ...],
-    *, max_iter: int = 300,
+    plant: PlantParams,
+    settings: ReachSettings,
+    start: ReachStart,
+    stages: tuple[int, ...],
+    *,
+    max_iter: int = 300,
 ) -> list[ReachResult]:
     """Continuation in the horizon: solve over each of ``stages`` ticks (ascending, the
     last ``settings.horizon_ticks``; the terminal bounds on the last only), each started
@@ -343,10 +347,10 @@ def replay(
     return {
         "alpha_max_deg": math.degrees(alpha),
         "beta_max_deg": math.degrees(beta),
-        "end_deg": [round(float(math.degrees(v * c)), 2) for v, c in zip(end, STATE_SCALE, strict=True)],
-        "tail_feasible": tail_feasible(
-            relaxed, plant.arm.alpha_stop, settings, end
-        ),
+        "end_deg": [
+            round(float(math.degrees(v * c)), 2) for v, c in zip(end, STATE_SCALE, strict=True)
+        ],
+        "tail_feasible": tail_feasible(relaxed, plant.arm.alpha_stop, settings, end),
     }
 
 
@@ -377,6 +381,15 @@ DEFAULT_STARTS = (  # kick [deg/s], rest pressure [bar_g], constant open fractio
 # |beta'| <= 60 deg/s, where the linearised tail is accurate
 DEFAULT_TERMINAL = tuple(math.radians(v) for v in (30.0, 60.0, 5.0, 60.0))
 FIRST_STAGE_TICKS = 40  # 0.2 s: the first continuation stage, the kick's catch
+
+
+def _holds(check: dict) -> bool:
+    """A replay stays up, ends inside the terminal bounds (to 1e-3 deg) with a feasible tail."""
+    inside = all(
+        abs(v) <= b + 1e-3
+        for v, b in zip(check["end_deg"], map(math.degrees, DEFAULT_TERMINAL), strict=True)
+    )
+    return check["tail_feasible"] and check["beta_max_deg"] < math.degrees(FALL) and inside
 
 
 def study_reach(
@@ -413,8 +426,7 @@ def study_reach(
                 "rest_bar_g": result.rest_bar,
                 "replay": check,
                 "replay_finer": replay(study.plant, settings, result, substeps=2 * substeps),
-                "holds": result.status == "Solve_Succeeded" and check["tail_feasible"]
-                and check["beta_max_deg"] < math.degrees(FALL),
+                "holds": result.status == "Solve_Succeeded" and _holds(check),
             }
         )  # fmt: skip
     held_rows = [r["kick_deg_s"] for r in rows if r["holds"]]

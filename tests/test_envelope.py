@@ -98,8 +98,9 @@ def test_envelope_study_quick(tmp_path, capsys):
     reach = summary["reachability"]
     assert 0 < reach["bound_deg_s"] < reach["bound_without_arm_travel_deg_s"] < math.inf
     lqg = rows["aware-lqg"]
-    assert [c["mpc"] for c in summary["comparison"]] == [
-        r["name"] for r in summary["candidates"] if r["design"] in ("mpc", "nmpc")
+    study, _ = load_envelope(read_toml(ENVELOPE), base_dir=STUDIES, quick=True)
+    assert [c["mpc"] for c in summary["comparison"]] == [  # in the study's order
+        c.name for c in study.candidates if c.design in ("mpc", "nmpc")
     ]
     for comparison in summary["comparison"]:
         mpc = rows[comparison["mpc"]]

@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
         "information delay, the arm inside its stops and a linear tail: IPOPT local optima "
         "from several starts, each replayed on the numpy plant (synthesis.reach_nonlinear).",
     )
-    p.add_argument("study", type=Path, help="envelope study TOML ([study] kind = \"envelope\")")
+    p.add_argument("study", type=Path, help='envelope study TOML ([study] kind = "envelope")')
     p.add_argument(
         "--horizon", type=number(0.05, 2.0, "s"), default=0.5,
         help="nonlinear phase [s] (default 0.5)",
@@ -36,9 +36,7 @@ def run(args) -> int:
     from synthesis.study import read_toml
 
     study, spec = load_envelope(read_toml(args.study), base_dir=args.study.parent, quick=False)
-    summary = json_ready(
-        study_reach(study, spec, horizon_s=args.horizon, substeps=args.substeps)
-    )
+    summary = json_ready(study_reach(study, spec, horizon_s=args.horizon, substeps=args.substeps))
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         write_json(args.out / "summary.json", summary)
