@@ -39,6 +39,8 @@ SYNTHESIZE_FLAGS = [
     (["bench", "nmpc"], "--solves"),
     (["bench", "nmpc"], "--horizon"),
     (["design", "--controller", "nmpc"], "--horizon"),
+    (["reach", "studies/envelope.toml", "--out", "{tmp}/o"], "--horizon"),
+    (["reach", "studies/envelope.toml", "--out", "{tmp}/o"], "--substeps"),
 ]
 
 

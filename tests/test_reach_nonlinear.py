@@ -13,6 +13,7 @@ import pytest
 from runtime.physics.params import load_params
 from runtime.physics.plant import P_A, P_B, advance_tick_unrolled
 from synthesis import casadixp
+from synthesis.cli import main
 from synthesis.reach_nonlinear import (
     DYNAMIC,
     ReachSettings,
@@ -29,7 +30,8 @@ from synthesis.reach_nonlinear import (
 )
 from synthesis.reachability import BETA_RATE_STATE, impulse_bound
 
-PLANT = load_params(Path(__file__).resolve().parents[1] / "studies" / "calibrated_plant.toml")
+STUDIES = Path(__file__).resolve().parents[1] / "studies"
+PLANT = load_params(STUDIES / "calibrated_plant.toml")
 
 
 @pytest.mark.parametrize("relaxed", [False, True], ids=["plant", "relaxed"])
@@ -126,3 +128,12 @@ def test_small_problem_optimum_replays_and_beats_shut_valves():
     assert check["beta_max_deg"] < 90.0
     assert result.kick_deg_s > _shut_valves_kick(settings) + 1.0
     assert result.duties.shape == (7, 4) and np.all(result.duties >= -1e-7)
+
+
+def test_reach_refuses_a_study_that_is_not_an_envelope(tmp_path, capsys):
+    """Not an envelope study: exit 2 naming the missing table, nothing written (its numeric
+    flags are in tests/test_hostile_flags.py)."""
+    out = tmp_path / "out"
+    assert main(["reach", str(STUDIES / "paper.toml"), "--out", str(out)]) == 2
+    assert "envelope" in capsys.readouterr().err
+    assert not out.exists()
