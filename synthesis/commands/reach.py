@@ -22,7 +22,10 @@ def add_parser(sub) -> None:
         help="nonlinear phase [s] (default 0.5)",
     )  # fmt: skip
     p.add_argument(
-        "--substeps", type=integer(1, 20), default=5, help="RK4 steps per 200 Hz tick (default 5)"
+        "--substeps",
+        type=integer(1, 20),
+        default=10,
+        help="RK4 steps per 200 Hz tick (default 10, as studies/envelope.toml)",
     )
     p.add_argument("--out", type=Path, default=None, help="write summary.json there")
     add_json_flag(p)
