@@ -16,6 +16,8 @@ Only what the plant calls is here; a numeric argument (no symbol in it) goes to 
 
 from __future__ import annotations
 
+import operator
+
 import casadi as ca
 import numpy as np
 
@@ -34,19 +36,19 @@ def _compare(op):
 class SymArray(np.ndarray):
     """An object array of casadi expressions whose comparisons are symbolic, elementwise."""
 
-    __lt__ = _compare(lambda a, b: a < b)
-    __le__ = _compare(lambda a, b: a <= b)
-    __gt__ = _compare(lambda a, b: a > b)
-    __ge__ = _compare(lambda a, b: a >= b)
+    __lt__ = _compare(operator.lt)
+    __le__ = _compare(operator.le)
+    __gt__ = _compare(operator.gt)
+    __ge__ = _compare(operator.ge)
 
 
 def symbols(name: str, n: int) -> tuple[ca.SX, SymArray]:
     """A casadi column of ``n`` symbols and the same as a (1, n) :class:`SymArray`."""
-    column = ca.SX.sym(name, n)
+    symbol = ca.SX.sym(name, n)
     array = np.empty((1, n), dtype=object)
     for i in range(n):
-        array[0, i] = column[i]
-    return column, array.view(SymArray)
+        array[0, i] = symbol[i]
+    return symbol, array.view(SymArray)
 
 
 def column(array) -> ca.SX:
