@@ -44,6 +44,15 @@ def _study(tmp_path, *edits) -> Path:
     return path
 
 
+def _candidate_block(name: str) -> str:
+    """The ``[[candidate]]`` block of ``name`` in the envelope study, as written there."""
+    blocks = [
+        "[[candidate]]" + b.split("\n\n")[0] for b in ENVELOPE.read_text().split("[[candidate]]")
+    ]
+    (block,) = [b for b in blocks[1:] if f'name = "{name}"' in b]
+    return block
+
+
 def _quick(tmp_path, capsys, study: Path) -> dict:
     out = tmp_path / "out"
     assert main(["run", str(study), "--out", str(out), "--quick", "--json"]) == 0
@@ -69,13 +78,14 @@ def test_envelope_study_quick(tmp_path, capsys):
     """The quick envelope (2 held-out runs, 60 / 180 / 300 deg/s kicks) ranks the LQG, the
     linear MPC and the NMPC (issue 14's test list) on the same runs: every candidate
     recovers from 60, all fail at 300; envelopes, the all-fail level, the verdict and each
-    MPC's comparison with the LQG follow from the counts."""
-    summary = _quick(tmp_path, capsys, ENVELOPE)
+    MPC's comparison with the LQG follow from the counts. ``nmpc-fast`` stands for both
+    NMPCs (a second one adds a build and a compilation and tests nothing new)."""
+    summary = _quick(tmp_path, capsys, _study(tmp_path, (_candidate_block("nmpc-aware"), "")))
     assert summary["levels_deg_s"] == [60.0, 180.0, 300.0]
     assert summary["held_out_runs"] == 2
     rows = {r["name"]: r for r in summary["candidates"]}
-    assert set(rows) == {"aware-lqg", "mpc-aware", "nmpc-aware", "nmpc-fast"}  # no sweeps
-    assert rows["nmpc-aware"]["design"] == rows["nmpc-fast"]["design"] == "nmpc"
+    assert set(rows) == {"aware-lqg", "mpc-aware", "nmpc-fast"}  # --quick: no sweep points
+    assert rows["nmpc-fast"]["design"] == "nmpc"
     for r in rows.values():
         assert r["envelope_deg_s"] == _largest_passing_prefix(
             summary["levels_deg_s"], r["balanced_runs"], 2, 0.95
@@ -98,10 +108,7 @@ def test_envelope_study_quick(tmp_path, capsys):
     reach = summary["reachability"]
     assert 0 < reach["bound_deg_s"] < reach["bound_without_arm_travel_deg_s"] < math.inf
     lqg = rows["aware-lqg"]
-    study, _ = load_envelope(read_toml(ENVELOPE), base_dir=STUDIES, quick=True)
-    assert [c["mpc"] for c in summary["comparison"]] == [  # in the study's order
-        c.name for c in study.candidates if c.design in ("mpc", "nmpc")
-    ]
+    assert [c["mpc"] for c in summary["comparison"]] == ["mpc-aware", "nmpc-fast"]  # file order
     for comparison in summary["comparison"]:
         mpc = rows[comparison["mpc"]]
         expected = [
@@ -118,12 +125,8 @@ def test_a_level_no_candidate_survives_still_reports(tmp_path, capsys):
     (exit 0), with no envelope, no best candidate and the reasons (the LQG and the linear
     MPC: the NMPC's host-side ticks add time and nothing to what is tested here)."""
     levels = "[60.0, 90.0, 120.0, 150.0, 180.0, 210.0, 240.0, 300.0]"
-    blocks = ENVELOPE.read_text().split("[[candidate]]")
-    nmpcs = [b.split("\n\n")[0] for b in blocks[1:] if 'design = "nmpc"' in b.split("\n\n")[0]]
-    assert len(nmpcs) == 2
-    study = _study(
-        tmp_path, (levels, "[400.0, 500.0]"), *(("[[candidate]]" + b, "") for b in nmpcs)
-    )
+    nmpcs = [(_candidate_block(name), "") for name in ("nmpc-aware", "nmpc-fast")]
+    study = _study(tmp_path, (levels, "[400.0, 500.0]"), *nmpcs)
     summary = _quick(tmp_path, capsys, study)
     assert {r["name"] for r in summary["candidates"]} == {"aware-lqg", "mpc-aware"}
     assert summary["levels_deg_s"] == [400.0, 500.0]
