@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+
+from threadpoolctl import threadpool_limits
 
 from runtime.cliutil import console_main, run_main
 from synthesis.jaxsetup import enable_float64
@@ -39,8 +42,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one ``synthesize`` command with float64 jax and single-threaded BLAS.
+
+    OpenBLAS's worker threads spin between calls: on a loaded 2-core machine an SVD of
+    the closed-loop calibration's 4,000 x 183 Jacobian took 9.1 s with them and 0.08 s
+    without, and the jax work beside them ran 2-3 times slower (README, "Calibration").
+    The heavy work is jax's, on its own threads; numpy's matrices here are small. An
+    explicit OPENBLAS_NUM_THREADS or OMP_NUM_THREADS in the environment is respected.
+    """
     enable_float64()  # before any jax array is made (see synthesis.jaxsetup)
-    return run_main(build_parser(), argv)
+    if any(os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")):
+        return run_main(build_parser(), argv)
+    import scipy.linalg  # noqa: F401  (loads scipy's own OpenBLAS, so the limit covers it)
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return run_main(build_parser(), argv)
 
 
 def console() -> None:

@@ -153,7 +153,7 @@ def test_simulate_closes_the_loop(tmp_path, capsys):
     assert summary["balancing_log"]["used"] and cl["windows"] >= 10
     optimizer = cl["optimizer"]  # an iteration limit is said, not hidden (README: it binds)
     assert optimizer["iterations"] >= 5 and isinstance(optimizer["converged"], bool)
-    assert optimizer["converged"] or "ITERATIONS" in optimizer["message"]
+    assert optimizer["converged"] or "function evaluations" in optimizer["message"]
     widths, pinned = cl["log_alone_rel_halfwidth_95"], cl["pinned_by_log"]
     assert set(widths) == set(pinned) >= {"valve.a0", "friction.Fs", "T"}
     p = summary["parameters"]

@@ -30,3 +30,35 @@ def test_importing_synthesis_changes_nothing_and_float32_is_refused():
     assert lines[0] == "False"
     assert lines[1].startswith("refused:") and "enable_float64" in lines[1]
     assert lines[2] == "float64"
+
+
+def _blas_threads() -> dict[str, int]:
+    """Threads of each loaded BLAS library, by file."""
+    from threadpoolctl import threadpool_info
+
+    return {p["filepath"]: p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"}
+
+
+@pytest.mark.parametrize("env", [None, "2"])
+def test_synthesize_runs_blas_single_threaded_unless_told(env, monkeypatch):
+    """``synthesize`` runs numpy's and scipy's OpenBLAS on one thread (their spinning
+    threads slowed a loaded machine 100x, synthesis.cli.main), restores them afterwards,
+    and leaves an explicit OPENBLAS_NUM_THREADS alone."""
+    import synthesis.cli as cli
+
+    for name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS"):
+        monkeypatch.delenv(name, raising=False)
+    if env is not None:
+        monkeypatch.setenv("OPENBLAS_NUM_THREADS", env)
+    import scipy.linalg  # noqa: F401  (its OpenBLAS loaded before, to compare after)
+
+    before, seen = _blas_threads(), []
+    monkeypatch.setattr(cli, "run_main", lambda parser, argv: seen.append(_blas_threads()) or 0)
+    assert cli.main(["--help"]) == 0
+    (inside,) = seen
+    if env is None:
+        assert set(inside.values()) == {1}, inside  # any BLAS loaded since as well
+    else:
+        assert {lib: inside[lib] for lib in before} == before
+    after = _blas_threads()
+    assert {lib: after[lib] for lib in before} == before

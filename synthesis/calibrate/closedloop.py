@@ -28,11 +28,14 @@ inner-loop lag is not a plant parameter here: it is the closed pressure loop's r
 set by C/V0, the dead band and tau_p (the artifact's), and is fitted through them.
 
 Earlier sources' estimates enter as Gaussian priors (their 95 % intervals), so the result
-is their posterior with the log; T gets the arm source's interval. The loss is minimised
-by L-BFGS-B on ``jax.value_and_grad``; the interval is the Laplace (Gauss-Newton)
-covariance s^2 (J^T J)^-1 with J in forward mode (``jax.jvp``; the windows are
-independent, so each nuisance column is one tangent for all windows), nuisances
-marginalised.
+is their posterior with the log; T gets the arm source's interval. The residuals (and the
+priors as residuals) are minimised by a Gauss-Newton trust-region method (scipy
+``least_squares``, TRF), the nuisances alone first, with the Jacobian in forward mode
+(``jax.jvp`` vmapped over every coordinate in one call; the windows are independent, so
+each nuisance column is one tangent for all windows). Chosen by measurement over
+L-BFGS-B on ``jax.value_and_grad`` (README, "Calibration"): a lower loss in fewer
+evaluations, ending on its tolerance rather than an iteration limit. The interval is the
+Laplace (Gauss-Newton) covariance s^2 (J^T J)^-1 at the optimum, nuisances marginalised.
 Identifiability: the Fisher matrix of the log alone on THETA (nuisances marginalised by
 the Schur complement), in relative units; its eigenvalues and each parameter's relative
 95 % half-width from the log alone. A parameter the log does not pin down (half-width
@@ -63,11 +66,15 @@ MAX_WINDOWS = 40  # windows used (evenly spread over the log)
 SUBSTEPS = 5  # RK4 steps per tick in the fit
 FIT_STEP = StepConfig.covering(SUBSTEPS, pwm="resolved")  # the dead band as switching delay
 UNPINNED = 0.5  # relative 95 % half-width from the log alone above which it is not pinned
+LSQ_OPTIONS = {"method": "trf", "x_scale": "jac", "ftol": 1e-12, "xtol": 1e-12, "gtol": 1e-10}
+NUISANCE_EVALUATIONS = 100  # residual evaluations of the nuisance-only start
+FIT_EVALUATIONS = 200  # residual evaluations of the full fit
 N_NUISANCE = 7  # per window: d_alpha, alpha_rate, d_beta, beta_rate, z, d_p_A, d_p_B
 NUISANCE_SCALE = np.array([1e-3, 0.1, 1e-3, 0.1, 1e-4, 100.0, 100.0])  # rad, rad/s, rad, Pa
 METHOD = (
     "multiple-shooting fit of the jax plant to the closed-loop log, driven by the logged "
-    "controller's duties (jax.grad, L-BFGS-B; Laplace 95% interval, earlier sources as priors)"
+    "controller's duties (jax.jvp, Gauss-Newton trust region; Laplace 95% interval, earlier "
+    "sources as priors)"
 )
 
 
@@ -186,13 +193,14 @@ def _rollout(plant, config: StepConfig, w, nuisance):
 
 @functools.cache
 def _compiled():
-    """(simulate, loss and gradient, tangent), jitted once per process.
+    """(simulate, jacobian), jitted once per process.
 
     simulate(theta, nuisance (W, N_NUISANCE), plant, inputs) -> (W, WINDOW, 4);
-    tangent(theta, nuisance, d_theta, d_nuisance, plant, inputs): its directional
-    derivative (forward mode), (W, WINDOW, 4);
-    value_and_grad(params, plant, inputs, weights, prior) of the loss
-    0.5 sum r^2 + 0.5 sum ((theta - mean) / sd)^2 over params = (theta, nuisance)."""
+    jacobian(theta, nuisance, plant, inputs) -> (d/d theta (P, W, WINDOW, 4), d/d nuisance
+    (N_NUISANCE, W, WINDOW, 4)): forward mode (``jax.jvp``) along every coordinate at once
+    (vmapped tangents), the derivative of the branch the fit follows (a central difference
+    across a valve that opens at the dead band's edge would see the jump). A nuisance
+    moves only its own window, so one tangent per nuisance coordinate serves all windows."""
     import jax
     import jax.numpy as jnp
 
@@ -205,19 +213,21 @@ def _compiled():
         p = _with_theta(plant, theta)
         return jax.vmap(lambda w, nu: _rollout(p, config, w, nu))(inputs, nuisance)
 
-    def loss(params, plant, inputs, weights, prior):
-        theta, nuisance = params
-        r = (simulate(theta, nuisance, plant, inputs) - inputs["measured"]) * weights
-        mean, sd = prior
-        return 0.5 * jnp.sum(r**2) + 0.5 * jnp.sum(((theta - mean) / sd) ** 2)
+    def jacobian(theta, nuisance, plant, inputs):
+        def along(d_theta, d_nuisance):
+            def f(th, nu):
+                return simulate(th, nu, plant, inputs)
 
-    def tangent(theta, nuisance, d_theta, d_nuisance, plant, inputs):
-        def f(th, nu):
-            return simulate(th, nu, plant, inputs)
+            return jax.jvp(f, (theta, nuisance), (d_theta, d_nuisance))[1]
 
-        return jax.jvp(f, (theta, nuisance), (d_theta, d_nuisance))[1]
+        zeros_t, zeros_n = jnp.zeros_like(theta), jnp.zeros_like(nuisance)
+        d_t = jax.vmap(lambda e: along(e, zeros_n))(jnp.eye(theta.size))
+        d_n = jax.vmap(lambda e: along(zeros_t, jnp.broadcast_to(e, nuisance.shape)))(
+            jnp.eye(N_NUISANCE)
+        )
+        return d_t, d_n
 
-    return jax.jit(simulate), jax.jit(jax.value_and_grad(loss)), jax.jit(tangent)
+    return jax.jit(simulate), jax.jit(jacobian)
 
 
 def _priors(prior: PlantParams, earlier: dict[str, Estimate]) -> tuple[np.ndarray, np.ndarray]:
@@ -276,7 +286,7 @@ def calibrate_log(
             not converge.
     """
     import jax.numpy as jnp
-    from scipy.optimize import minimize
+    from scipy.optimize import least_squares
 
     from synthesis.jaxsetup import require_float64
 
@@ -292,43 +302,56 @@ def calibrate_log(
     inputs = _window_inputs(log, starts, FIT_STEP)
     s = base.sensors
     sigmas = np.array([s.pressure_sigma] * 2 + [s.mocap_sigma] * 2)
-    weights = jnp.asarray(1.0 / sigmas).reshape(1, 1, 4)  # (W, WINDOW, 4) residuals
-    simulate, value_and_grad, jvp = _compiled()
-    prior_j = (jnp.asarray(mean), jnp.asarray(sd))
+    weights = (1.0 / sigmas).reshape(1, 1, 4)  # of the (W, WINDOW, 4) residuals
+    simulate, jacobian = _compiled()
+    measured = np.asarray(inputs["measured"])
     n_t = len(THETA)
-    bounds = [(p.lo, p.hi) for p in THETA] + [(None, None)] * nu0.size
 
-    def fun(v):
-        params = (jnp.asarray(v[:n_t]), jnp.asarray(v[n_t:].reshape(nu0.shape)))
-        value, grad = value_and_grad(params, base, inputs, weights, prior_j)
-        g = np.concatenate([np.asarray(grad[0]), np.asarray(grad[1]).ravel()])
-        return float(value), g
+    def split(v):
+        return jnp.asarray(v[:n_t]), jnp.asarray(v[n_t:].reshape(nu0.shape))
 
-    # the nuisances first (the windows' starts), then everything
-    v0 = np.concatenate([theta0, nu0.ravel()])
-    fixed = [(t, t) for t in theta0] + bounds[n_t:]
-    sol = minimize(fun, v0, jac=True, method="L-BFGS-B", bounds=fixed, options={"maxiter": 200})
-    sol = minimize(fun, sol.x, jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": 400})
-    if not np.isfinite(sol.fun) or (not sol.success and sol.nit < 5):
+    def residuals(v):
+        sim = np.asarray(simulate(*split(v), base, inputs))
+        return np.concatenate([((sim - measured) * weights).ravel(), (v[:n_t] - mean) / sd])
+
+    def blocks(v):
+        d_t, d_n = jacobian(*split(v), base, inputs)
+        return _jacobian_blocks(np.asarray(d_t), np.asarray(d_n), weights)
+
+    def dense(v):
+        return _dense_jacobian(*blocks(v), sd)
+
+    # Gauss-Newton trust region: the nuisances (the windows' starts) first, then everything
+    lo = np.array([p.lo for p in THETA])
+    hi = np.array([p.hi for p in THETA])
+    theta0 = np.clip(theta0, lo + 1e-9 * (hi - lo), hi - 1e-9 * (hi - lo))
+    start = least_squares(
+        lambda n: residuals(np.concatenate([theta0, n])),
+        nu0.ravel(),
+        jac=lambda n: dense(np.concatenate([theta0, n]))[:, n_t:],
+        **LSQ_OPTIONS,
+        max_nfev=NUISANCE_EVALUATIONS,
+    )
+    free = np.full(nu0.size, np.inf)
+    sol = least_squares(
+        residuals,
+        np.concatenate([theta0, start.x]),
+        jac=dense,
+        bounds=(np.concatenate([lo, -free]), np.concatenate([hi, free])),
+        **LSQ_OPTIONS,
+        max_nfev=FIT_EVALUATIONS,
+    )
+    if not np.isfinite(sol.cost) or sol.status < 0:
         raise ConfigError(f"{path}:alpha", f"the closed-loop fit did not converge ({sol.message})")
-    theta, nu = sol.x[:n_t], sol.x[n_t:].reshape(nu0.shape)
-
-    def residual(th, n):
-        sim = np.asarray(simulate(jnp.asarray(th), jnp.asarray(n), base, inputs))
-        return (sim - np.asarray(inputs["measured"])) * np.asarray(weights), sim
-
-    r, sim = residual(theta, nu)
-
-    def tangent(th, n, t_th, t_n):
-        return jvp(
-            jnp.asarray(th), jnp.asarray(n), jnp.asarray(t_th), jnp.asarray(t_n), base, inputs
-        )
-
-    jac_t, jac_n = _jacobian(tangent, theta, nu, np.asarray(weights))
+    theta = sol.x[:n_t]
+    sim = np.asarray(simulate(*split(sol.x), base, inputs))
+    r = (sim - measured) * weights
+    jac_t, jac_n = blocks(sol.x)
     info = _information(r, jac_t, jac_n, sd, theta)
-    info["optimizer"] = {  # L-BFGS-B stopped by its iteration limit is reported, not hidden
-        "iterations": int(sol.nit),
-        "converged": bool(sol.success),
+    info["optimizer"] = {  # an evaluation limit reached is reported, not hidden
+        "method": "scipy least_squares (trf), nuisances first",
+        "iterations": int(start.nfev + sol.nfev),
+        "converged": bool(sol.status > 0),
         "message": str(sol.message),
     }
     estimates = _estimates(path, theta, info)
@@ -339,26 +362,27 @@ def calibrate_log(
     return ClosedLoopCalibration(path, log, starts, sim, measured, values, info, estimates, check)
 
 
-def _jacobian(tangent, theta, nu, weights):
-    """Forward-mode derivatives (``jax.jvp`` through the windows, the derivative of the
-    branch the fit's gradient follows: a central difference across a valve that opens at
-    the dead band's edge would see the jump): (n_res, P) for THETA and (W, WINDOW*4,
-    N_NUISANCE) for each window's own nuisances (a nuisance moves only its own window, so
-    one tangent per coordinate serves every window)."""
-    w = nu.shape[0]
-    cols = []
-    for i in range(theta.size):
-        t_theta = np.zeros(theta.size)
-        t_theta[i] = 1.0
-        cols.append((np.asarray(tangent(theta, nu, t_theta, np.zeros_like(nu))) * weights).ravel())
-    jac_t = np.stack(cols, axis=-1)
-    jac_n = np.zeros((w, WINDOW * 4, N_NUISANCE))
-    for c in range(N_NUISANCE):
-        t_nu = np.zeros_like(nu)
-        t_nu[:, c] = 1.0
-        d = np.asarray(tangent(theta, nu, np.zeros(theta.size), t_nu)) * weights
-        jac_n[:, :, c] = d.reshape(w, -1)
+def _jacobian_blocks(d_theta, d_nuisance, weights):
+    """The weighted residuals' derivatives from ``_compiled``'s jacobian: (n_res, P) for
+    THETA and (W, WINDOW*4, N_NUISANCE), each window's rows for its own nuisances."""
+    w = d_theta.shape[1]
+    jac_t = (d_theta * weights).reshape(d_theta.shape[0], -1).T
+    jac_n = np.moveaxis((d_nuisance * weights).reshape(N_NUISANCE, w, -1), 0, -1)
     return jac_t, jac_n
+
+
+def _dense_jacobian(jac_t, jac_n, prior_sd):
+    """The least-squares Jacobian of [window residuals; prior residuals] in
+    [theta, nuisances (window-major)]: (n_res + P, P + W N_NUISANCE), block diagonal in
+    the nuisances."""
+    w, m, k = jac_n.shape
+    n_t = jac_t.shape[1]
+    out = np.zeros((w * m + n_t, n_t + w * k))
+    out[: w * m, :n_t] = jac_t
+    for j in range(w):
+        out[j * m : (j + 1) * m, n_t + j * k : n_t + (j + 1) * k] = jac_n[j]
+    out[w * m :, :n_t] = np.diag(1.0 / prior_sd)
+    return out
 
 
 def _information(r, jac_t, jac_n, prior_sd, theta) -> dict:
