@@ -72,11 +72,13 @@ ARRAY_RANKS = {
     "A_d": 2, "B_d": 2, "C": 2, "K": 2, "L": 2, "u_max": 1, "y_scale": 1, "u_scale": 1,
     "known_y": 2, "known_u": 1,
 }  # fmt: skip
+STRING_ARRAYS = ("mpc_slew",)  # read by MpcParams.from_arrays, not as numbers
 SIGNALS_Y = [["alpha", "rad"], ["beta", "rad"], ["delta_p", "Pa"]]
 SIGNAL_U = ["delta_p_des", "Pa"]
 MAX_STATES, MAX_KNOWN, MAX_HORIZON = 64, 10_000, 500
 SCALE_PA_MAX = 1e6  # Pa, largest pressure size of one normalised unit
 SLACK_MAX = 1e9  # largest slack weight of an MPC artifact (cost units)
+SUPPLY_MAX = 2e6  # Pa, largest supply pressure of an MPC's flow slew (as SupplyParams.p_src)
 # supervisor limits every artifact must carry, with their admissible ranges (SI units)
 LIMIT_RANGES = {
     "p_trip": (1.02e5, 5.5e5),  # below the 4.5 bar (gauge) bladder rating, paper Sec. II
@@ -340,7 +342,8 @@ def _pressure_from_json(doc: dict) -> PressureLoopParams:
 
 def _load_arrays(path: Path, kind: str) -> dict[str, np.ndarray]:
     """Every array of the npz: real numbers only, finite, of the rank its field has; the
-    law's names, the known answers and (kind ``mpc`` only) ``mpc_*``, nothing else."""
+    law's names, the known answers and (kind ``mpc`` only) ``mpc_*``, nothing else. The
+    one string, ``mpc_slew`` (the MPC's slew mode), is checked by ``MpcParams``."""
     try:
         with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as data:
             raw = {k: np.asarray(data[k]) for k in data.files}
@@ -358,6 +361,8 @@ def _load_arrays(path: Path, kind: str) -> dict[str, np.ndarray]:
             )
     arrays = {}
     for key, value in raw.items():
+        if key in STRING_ARRAYS and kind == "mpc":
+            continue
         if value.dtype.kind not in "fiu":  # bool, complex, strings, bytes, dates
             raise ArtifactError(
                 f"controller.npz:{key}", f"dtype {value.dtype} is not real numbers; give float64"
@@ -492,6 +497,10 @@ def _mpc_ranges(mpc: MpcParams, u_max: float) -> None:
         "x1_max": (mpc.x1_max <= 1.0, "must be <= 1 (|alpha| <= pi)"),
         "slack_linear": (mpc.slack_linear <= SLACK_MAX, f"must be <= {SLACK_MAX:g}"),
         "slack_quadratic": (mpc.slack_quadratic <= SLACK_MAX, f"must be <= {SLACK_MAX:g}"),
+        "slew_p_src": (
+            mpc.slew != "flow" or mpc.slew_p_src <= SUPPLY_MAX,
+            f"must be <= {SUPPLY_MAX:g} Pa (the supply pressure of the flow slew)",
+        ),
     }
     for name, (ok, rule) in checks.items():
         if not ok:

@@ -32,6 +32,7 @@ from runtime import supervisor as sv
 from runtime.artifact import Controller
 from runtime.control.lqg import lqg_init, reference_point, reference_unit
 from runtime.control.mpc import DaqpSettings, MpcSolver
+from runtime.control.slew import flow_slew, flow_slew_model
 from runtime.control.schedule import (
     inner_tick,
     lqg_law,
@@ -761,7 +762,9 @@ def _outer_law(controller: Controller, *, realtime: bool):
     """The artifact's outer law for :mod:`runtime.control.schedule`: (update, params,
     solver, info); the MPC solves with the runtime's QP solver (None for an LQG), and
     ``info`` holds the latest solve's status, iterations and time. An NMPC artifact runs
-    its generated library (runtime.control.nmpc) in the same ``mpc_law`` fallback."""
+    its generated library (runtime.control.nmpc) in the same ``mpc_law`` fallback. An MPC
+    with the flow slew computes its rate bounds each outer tick from the measured bladder
+    pressures and arm angle (``runtime.control.slew``, on floats)."""
     if controller.nmpc is not None:  # the generated NMPC, the LQG input on a failed tick
         limit = controller.nmpc.params.time_limit if realtime else LOCKSTEP_SOLVE_LIMIT_S
         solver = controller.nmpc.solver(time_limit=limit)
@@ -774,12 +777,20 @@ def _outer_law(controller: Controller, *, realtime: bool):
         solver = MpcSolver(controller.mpc, settings=settings)
     info: dict = {}
 
-    def solve(x_hat, u_prev, *ref):
-        u, ok, latest = solver.solve(x_hat, float(u_prev), *(float(r) for r in ref))
+    def solve(x_hat, u_prev, *ref, **slew):
+        u, ok, latest = solver.solve(x_hat, float(u_prev), *(float(r) for r in ref), **slew)
         info.update(latest)
         return u, ok
 
-    return mpc_law, (controller.law, solve), solver, info
+    mpc, law = controller.mpc, controller.law
+    model = None if mpc is None else flow_slew_model(mpc, controller.pressure, law.dt)
+    if model is None:
+        return mpc_law, (controller.law, solve), solver, info
+
+    def slew(y):
+        return flow_slew(model, float(y[3]), float(y[4]), float(y[0]), xp=scalarxp)
+
+    return mpc_law, (controller.law, solve, slew), solver, info
 
 
 def summarize(

@@ -6,6 +6,7 @@ import numpy as np
 
 from runtime import paper
 from runtime.control.pressure import MAPPINGS, PressureLoopParams, default_pressure_params
+from runtime.control.slew import flow_slew_model
 from runtime.physics.params import PlantParams
 from synthesis.lqg import design
 from synthesis.study import Candidate
@@ -85,15 +86,18 @@ def du_max(plant: PlantParams, dt: float) -> float:
 
 def mpc_params(candidate: Candidate, plant: PlantParams, law):
     """The MPC (runtime.control.mpc.MpcParams) on the estimator's model, same weights, so
-    that with no active constraint it is the LQG's state feedback; the candidate's horizon
-    and soft alpha bound (defaults: 25 ticks, 50 deg)."""
+    that with no active constraint it is the LQG's state feedback; the candidate's horizon,
+    soft alpha bound and slew (defaults: 25 ticks, 50 deg, the constant du_max; the flow
+    slew assumes the plant's supply pressure)."""
     from synthesis.mpc import design_mpc
 
     q, r = extended_weights(candidate, law.A_d.shape[0])
+    flow = candidate.mpc_slew == "flow"
     return design_mpc(
         law.A_d, law.B_d, Q=q * law.dt, R=r * law.dt, u_min=-U_MAX, u_max=U_MAX,
         du_max=du_max(plant, law.dt), alpha_max=candidate.mpc_alpha_bound,
-        horizon=candidate.mpc_horizon,
+        horizon=candidate.mpc_horizon, slew=candidate.mpc_slew,
+        slew_p_src=float(plant.supply.p_src) if flow else None,
     )  # fmt: skip
 
 
@@ -119,7 +123,9 @@ def outer_controller(candidate: Candidate, plant: PlantParams):
 
     law = outer_design(candidate).law
     if candidate.design == "mpc":
-        return mpc_outer(law, jax_qp(mpc_params(candidate, plant, law)))
+        mpc = mpc_params(candidate, plant, law)
+        slew = flow_slew_model(mpc, pressure_loop(candidate, plant), law.dt)
+        return mpc_outer(law, jax_qp(mpc), slew)
     if candidate.design == "nmpc":
         from synthesis.nmpc import for_candidate, runtime_params
         from synthesis.nmpc_loop import load_tick, nmpc_outer

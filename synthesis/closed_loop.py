@@ -22,6 +22,7 @@ import jax.numpy as jnp
 from runtime.control.lqg import lqg_init, reference_point, reference_unit
 from runtime.control.pressure import PressureLoopParams, pressure_init, pressure_track
 from runtime.control.schedule import inner_tick, lqg_law, mpc_law, outer_tick, schedule_init
+from runtime.control.slew import flow_slew
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import (
     ALPHA_RATE,
@@ -272,14 +273,22 @@ def simulate_pressure_schedule(
 def _mpc_with_jax_qp(params, state, y, *, xp, **extra):
     """:func:`runtime.control.schedule.mpc_law` with the jax interior point as its solver:
     a solve that does not converge falls back to the LQG's input, as at run time
-    (``extra``: the reference ``ref``, when tracking one)."""
-    law, qp = params
+    (``extra``: the reference ``ref``, when tracking one). ``params`` is (law, qp) or,
+    with the flow slew, (law, qp, FlowSlew): the rate bounds then come from the measured
+    bladder pressures and arm angle in ``y`` (``runtime.control.slew.flow_slew``)."""
+    law, qp, *model = params
 
-    def solve(x_hat, u_prev, ref=0.0):
-        result = jax_solve(qp, x_hat, u_prev, ref)
+    def solve(x_hat, u_prev, ref=0.0, slew=None):
+        result = jax_solve(qp, x_hat, u_prev, ref, slew)
         return result.u0, result.converged
 
-    return mpc_law((law, solve), state, y, xp=xp, **extra)
+    if not model:
+        return mpc_law((law, solve), state, y, xp=xp, **extra)
+
+    def slew(y_):
+        return flow_slew(model[0], y_[3], y_[4], y_[0], xp=jnp)
+
+    return mpc_law((law, solve, slew), state, y, xp=xp, **extra)
 
 
 def _unit(law):
@@ -287,9 +296,12 @@ def _unit(law):
     return reference_unit(law, xp=jnp)
 
 
-def mpc_outer(law, qp) -> OuterController:
-    """The MPC (``synthesis.mpc.jax_qp``) on the LQG's current estimate, as an outer law."""
-    return OuterController((law, qp), lqg_init(law, xp=jnp), _mpc_with_jax_qp, _unit(law))
+def mpc_outer(law, qp, slew=None) -> OuterController:
+    """The MPC (``synthesis.mpc.jax_qp``) on the LQG's current estimate, as an outer law;
+    ``slew``: None (the QP's constant rate bounds) or the flow-slew model
+    (``runtime.control.slew.flow_slew_model``)."""
+    params = (law, qp) if slew is None else (law, qp, slew)
+    return OuterController(params, lqg_init(law, xp=jnp), _mpc_with_jax_qp, _unit(law))
 
 
 def lqg_outer(law) -> OuterController:

@@ -18,6 +18,7 @@ import numpy as np
 
 from runtime import artifact
 from runtime.control.pressure import PressureLoopParams
+from runtime.control.slew import flow_slew_model
 from runtime.loop import RunOptions, noise_rows, run_simulated
 from runtime.physics.params import PlantParams
 from runtime.physics.plant import BETA, StepConfig, initial_state
@@ -90,7 +91,8 @@ def replay(
     elif controller.mpc is None:
         outer = lqg_outer(controller.law)
     else:
-        outer = mpc_outer(controller.law, jax_qp(controller.mpc))
+        slew = flow_slew_model(controller.mpc, controller.pressure, controller.law.dt)
+        outer = mpc_outer(controller.law, jax_qp(controller.mpc), slew)
     beta_jax = np.asarray(sim(outer).x)[:, BETA]
     cols, summary = run_simulated(controller, plant, step, noise, options=options, **scenario)
     beta_np = cols["beta_true"]

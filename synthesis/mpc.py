@@ -34,6 +34,7 @@ from runtime.control.lqg import steady_state
 from runtime.control.mpc import (
     MpcParams,
     check_limits,
+    check_slew,
     constraint_rows,
     hessian_scale,
     reference_gain,
@@ -194,6 +195,8 @@ def design_mpc(
     horizon: int = DEFAULT_HORIZON,
     slack_linear: float = DEFAULT_SLACK_LINEAR,
     slack_quadratic: float = DEFAULT_SLACK_QUADRATIC,
+    slew: str = "constant",
+    slew_p_src: float | None = None,
 ) -> MpcParams:
     """Validate the MPC problem and add the DARE terminal weight and the LQR gain.
 
@@ -205,6 +208,9 @@ def design_mpc(
         alpha_max: soft bound on |alpha| [rad], > 0 (applied to x_1 = alpha / pi).
         horizon: number of predicted inputs N >= 1.
         slack_linear, slack_quadratic: slack weights (see :class:`MpcParams`).
+        slew: ``"constant"`` (|u_k - u_{k-1}| <= du_max) or ``"flow"`` (per-tick bounds
+            from the valve flow, ``runtime.control.slew``); slew_p_src: the supply
+            pressure the flow slew assumes [Pa, absolute] (``"flow"`` only).
 
     Returns:
         The validated :class:`~runtime.control.mpc.MpcParams`, with P from
@@ -227,9 +233,14 @@ def design_mpc(
         "slack_quadratic": slack_quadratic,
     }
     check_limits("mpc", **limits)
+    p_src = math.nan if slew_p_src is None else slew_p_src
+    check_slew("mpc", slew, p_src)
     p, k = _lqr(a_d, b_d, q, r)
     numbers = {name: float(v) for name, v in limits.items() if name != "horizon"}
-    params = MpcParams(A_d=a_d, B_d=b_d, Q=q, R=r, P=p, K=k, horizon=int(horizon), **numbers)
+    params = MpcParams(
+        A_d=a_d, B_d=b_d, Q=q, R=r, P=p, K=k, horizon=int(horizon), **numbers, slew=slew,
+        slew_p_src=float(p_src),
+    )  # fmt: skip
     validate_mpc_params(params)  # the condensed-cost known answer, as the runtime loads it
     return params
 
@@ -257,8 +268,9 @@ def _lqr(a_d, b_d, q, r) -> tuple[np.ndarray, np.ndarray]:
 class CvxpyMpc:
     """The MPC written plainly on states and inputs as a parameterised cvxpy Problem.
 
-    Parameters ``x0`` (n,), ``u_prev`` and ``ref`` (scalars) make it DPP: re-solving with
-    new values reuses the canonicalisation. An oracle for the runtime's condensed problem.
+    Parameters ``x0`` (n,), ``u_prev``, ``ref`` and the rate bounds ``du_up``, ``du_down``
+    (scalars) make it DPP: re-solving with new values reuses the canonicalisation. An
+    oracle for the runtime's condensed problem.
     The reference r = alpha_ref / pi enters as written: the cost weighs the deviations from
     r (x_ss, u_ss), the model's steady state at x_1 = 1, and the bounds are on u and x_1.
     """
@@ -268,6 +280,9 @@ class CvxpyMpc:
         self.x0 = cp.Parameter(n, name="x0")
         self.u_prev = cp.Parameter(name="u_prev")
         self.ref = cp.Parameter(name="ref")
+        self.du_up = cp.Parameter(nonneg=True, name="du_up")
+        self.du_down = cp.Parameter(nonneg=True, name="du_down")
+        self._du_max = params.du_max
         ss = steady_state(params.A_d, params.B_d, xp=np)
         x_r, u_r = self.ref * ss.x, self.ref * ss.u[0]
         self.x = cp.Variable((n, n_h + 1), name="x")
@@ -280,7 +295,8 @@ class CvxpyMpc:
         cost += params.slack_quadratic * cp.sum_squares(s)
         constraints = [x[:, 0] == self.x0, s >= 0]
         constraints += [params.u_min <= u, u <= params.u_max]
-        constraints += [cp.abs(cp.diff(cp.hstack([self.u_prev, u]))) <= params.du_max]
+        rate = cp.diff(cp.hstack([self.u_prev, u]))
+        constraints += [-self.du_down <= rate, rate <= self.du_up]
         constraints += [cp.abs(x[0, 1:]) <= params.x1_max + s]
         constraints += [du == u - u_r]
         for j in range(n_h + 1):
@@ -291,10 +307,18 @@ class CvxpyMpc:
         self.problem = cp.Problem(cp.Minimize(cost), constraints)
 
     def solve(
-        self, x0, u_prev: float, *, ref: float = 0.0, solver: str = "CLARABEL", **options: Any
+        self,
+        x0,
+        u_prev: float,
+        *,
+        ref: float = 0.0,
+        slew: tuple[float, float] | None = None,
+        solver: str = "CLARABEL",
+        **options: Any,
     ) -> np.ndarray:
         """The optimal input sequence (N,) at state ``x0`` (n,) after input ``u_prev``,
-        tracking ``ref`` = alpha_ref / pi.
+        tracking ``ref`` = alpha_ref / pi, with the rate bounds ``slew`` = (du_up, du_down)
+        (None: du_max both ways).
 
         Raises:
             RuntimeError: when the solver does not report an optimal solution.
@@ -302,6 +326,7 @@ class CvxpyMpc:
         self.x0.value = np.asarray(x0, dtype=float)
         self.u_prev.value = float(u_prev)
         self.ref.value = float(ref)
+        self.du_up.value, self.du_down.value = (self._du_max,) * 2 if slew is None else slew
         self.problem.solve(solver=solver, **options)
         if self.problem.status != cp.OPTIMAL:
             raise RuntimeError(f"cvxpy/{solver} returned status {self.problem.status!r}")
@@ -422,15 +447,18 @@ def _gt_times(qp: JaxQp, y):
     return qp.g.T @ jnp.concatenate([y1 - y2, y3 - y4]), -y3 - y4 - y5
 
 
-def _bounds(qp: JaxQp, x0, u_prev, ref):
-    """Right-hand side b (7N,) of G z <= b at (x0, u_prev, ref)."""
+def _bounds(qp: JaxQp, x0, u_prev, ref, slew=None):
+    """Right-hand side b (7N,) of G z <= b at (x0, u_prev, ref); ``slew`` = (du_up,
+    du_down) replaces the rate rows' bounds +-du_max (None keeps them)."""
     n_h = qp.g.shape[1]
     offset = qp.f @ jnp.concatenate([x0, jnp.reshape(u_prev, (1,)), jnp.reshape(ref, (1,))])
     o_h, o_x = offset[: 2 * n_h], offset[2 * n_h :]
     bound = jnp.full(n_h, qp.x1_max)
-    return jnp.concatenate(
-        [qp.upper - o_h, o_h - qp.lower, bound - o_x, bound + o_x, jnp.zeros(n_h)]
-    )
+    lower, upper = qp.lower, qp.upper
+    if slew is not None:
+        lower = jnp.concatenate([qp.lower[:n_h], jnp.full(n_h, -slew[1])])
+        upper = jnp.concatenate([qp.upper[:n_h], jnp.full(n_h, slew[0])])
+    return jnp.concatenate([upper - o_h, o_h - lower, bound - o_x, bound + o_x, jnp.zeros(n_h)])
 
 
 def _residuals(qp: JaxQp, it: _Iterate, b):
@@ -577,11 +605,13 @@ def jax_solve(
     x0,
     u_prev,
     ref=0.0,
+    slew=None,
     *,
     iterations: int = JAX_ITERATIONS,
     tolerance: float = JAX_TOLERANCE,
 ) -> JaxQpResult:
-    """Solve the MPC QP at (x0 (n,), u_prev, ref): interior point until converged, capped.
+    """Solve the MPC QP at (x0 (n,), u_prev, ref[, slew]): interior point until converged,
+    capped.
 
     A primal-dual interior-point method (Mehrotra predictor-corrector, infeasible start;
     the slacks s are eliminated, so each step factors one (N, N) matrix, and each Newton
@@ -597,6 +627,8 @@ def jax_solve(
         qp: :func:`jax_qp`. x0: (n,) state, normalised. u_prev: scalar, the input applied
             last tick [Delta p / p_bar], clipped to [u_min, u_max] as in the runtime.
             ref: the arm reference alpha_ref / pi (0: the regulator).
+            slew: None (the rate bounds +-du_max of ``qp``) or this tick's (du_up, du_down)
+            >= 0, -du_down <= u_k - u_{k-1} <= du_up (``runtime.control.slew``).
         iterations: cap on the steps (static); measured: median 10, worst 21 over 20,000
             states of eleven designs.
         tolerance: the stopping threshold of ``kkt_error`` (0 runs to the cap, e.g. to
@@ -606,7 +638,7 @@ def jax_solve(
         :class:`JaxQpResult`.
     """
     u_prev = jnp.clip(u_prev, qp.u_min, qp.u_max)
-    b = _bounds(qp, x0, u_prev, ref)
+    b = _bounds(qp, x0, u_prev, ref, slew)
     n_h = qp.g.shape[1]
     lam0 = JAX_INITIAL_MULTIPLIER * (qp.slack_linear + 2.0 * qp.h)
     start = _Iterate(

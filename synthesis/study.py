@@ -22,6 +22,7 @@ import numpy as np
 
 from runtime import paper
 from runtime.control.pressure import MAPPINGS
+from runtime.control.slew import SLEW_MODES
 from runtime.errors import ConfigError
 from runtime.physics.params import (
     PlantParams,
@@ -95,8 +96,10 @@ class Candidate:
     inner loop, q_scale / r_scale multiplying the paper's LQR weights; q_log / r_log are
     set by tuning (log-diagonal weights, None for the paper's); design_tau_p, when set, is
     the inner-loop time constant of the pressure-aware design model (tuning changes the
-    loop's tau_p but keeps the model the gains were tuned on). mpc_horizon [outer ticks]
-    and mpc_alpha_bound [rad] (the soft bound on |alpha|) apply to the ``mpc`` design.
+    loop's tau_p but keeps the model the gains were tuned on). mpc_horizon [outer ticks],
+    mpc_alpha_bound [rad] (the soft bound on |alpha|) and mpc_slew (``"constant"``: the
+    rate limit du_max; ``"flow"``: per-tick bounds from the valve flow at the current
+    bladder pressures, ``runtime.control.slew``) apply to the ``mpc`` design.
     """
 
     name: str
@@ -115,6 +118,7 @@ class Candidate:
     design_tau_p: float | None = None
     mpc_horizon: int = 25  # synthesis.mpc.DEFAULT_HORIZON: 0.5 s at 50 Hz
     mpc_alpha_bound: float = math.radians(50.0)  # inside the +-55 deg end stops
+    mpc_slew: str = "constant"
     group: str = "candidate"
 
 
@@ -410,6 +414,7 @@ CANDIDATE_KEYS = {
     "r_scale",
     "horizon",
     "alpha_bound",
+    "slew",
 }
 
 
@@ -434,9 +439,12 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
     if not isinstance(bypass, bool):
         raise ConfigError(f"{key}.bypass", f"{show(bypass)} is not true or false")
     p_bias = get_quantity(entry, key, "p_bias", "Pa", lo=p0, hi=P_BIAS_MAX, default=p0 + BAR)
-    for setting in ("horizon", "alpha_bound"):
+    for setting in ("horizon", "alpha_bound", "slew"):
         if setting in entry and design != "mpc":
             raise ConfigError(f"{key}.{setting}", f"applies to design 'mpc' only, not {design!r}")
+    slew = entry.get("slew", "constant")
+    if not isinstance(slew, str) or slew not in SLEW_MODES:
+        raise ConfigError(f"{key}.slew", f"{show(slew)} is not one of {list(SLEW_MODES)}")
     return Candidate(
         name=name,
         design=design,
@@ -459,6 +467,7 @@ def _candidate(entry: dict, key: str, p0: float) -> Candidate:
             hi=math.radians(55.0),
             default=math.radians(50.0),
         ),
+        mpc_slew=slew,
     )
 
 

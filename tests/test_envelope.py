@@ -361,27 +361,34 @@ def test_sim_plant_sees_the_supply_drop_and_the_push():
 
 @pytest.mark.slow
 def test_runtime_mpc_matches_jax_on_a_scenario_where_bounds_bind(tmp_path, monkeypatch):
-    """The emitted MPC (soft |alpha| <= 30 deg, the valve slew limit) in the runtime's
-    lockstep loop reproduces the jax evaluation within EQUIVALENCE_TOL on a scenario with a
-    1.5 bar_g supply from 0.3 s, a 120 deg/s kick at 0.5 s and a 90 deg/s arm push at
-    1 s: the alpha bound is active in 23 of 100 plans and the rate limit in 3 (measured),
-    and the runtime falls back to the LQG on none."""
+    """The emitted MPC (soft |alpha| <= 30 deg, the flow slew: per-tick rate bounds from
+    the valve flow at the measured bladder pressures) in the runtime's lockstep loop
+    reproduces the jax evaluation within EQUIVALENCE_TOL on a scenario with a 1.5 bar_g
+    supply from 0.3 s, a 120 deg/s kick at 0.5 s and a 90 deg/s arm push at 1 s (measured
+    max |dbeta| 1.2e-9 rad): the alpha bound is active in 23 of 100 plans and the flow
+    slew's fall bound in 3, at 0.63-0.69 per tick where the constant would allow 0.80
+    (measured), and the runtime falls back to the LQG on none. (The constant slew's
+    replay: tests/test_daqp.py.)"""
     records = []
 
     class Recording(DaqpMpc):
-        def solve(self, x0, u_prev):
-            out = super().solve(x0, u_prev)
+        def solve(self, x0, u_prev, *, slew):
+            out = super().solve(x0, u_prev, slew=slew)
             p, plan = self.params, self.plan()
             before = np.concatenate([[np.clip(u_prev, p.u_min, p.u_max)], plan.u[:-1]])
-            rate = np.abs(np.abs(plan.u - before) - p.du_max) < 1e-6
-            records.append((bool(rate.any()), bool(np.any(np.abs(plan.x1) > p.x1_max - 1e-6))))
+            du = plan.u - before
+            up, down = np.abs(du - slew[0]) < 1e-6, np.abs(du + slew[1]) < 1e-6
+            alpha = np.any(np.abs(plan.x1) > p.x1_max - 1e-6)
+            records.append((bool(up.any()), bool(down.any()), bool(alpha), *slew))
             return out
 
     untimed = DaqpSettings(time_limit=10.0)  # a loaded machine must not decide the test
     monkeypatch.setattr(
         runtime.loop, "MpcSolver", lambda m, settings: Recording(m, settings=untimed)
     )
-    cand = Candidate(name="mpc30", design="mpc", mpc_alpha_bound=math.radians(30.0))
+    cand = Candidate(
+        name="mpc30", design="mpc", mpc_alpha_bound=math.radians(30.0), mpc_slew="flow"
+    )
     law = outer_design(cand).law
     options = RunOptions(duration=2.0, beta0=0.0)
     n = 400
@@ -397,7 +404,9 @@ def test_runtime_mpc_matches_jax_on_a_scenario_where_bounds_bind(tmp_path, monke
     plans = np.array(records)
     assert plans.shape[0] == replay.summary["mpc_solves"] == 100
     assert replay.summary["mpc_fallbacks"] == 0 and replay.summary["balanced"]
-    assert plans[:, 0].sum() >= 1 and plans[:, 1].sum() >= 10
+    binding = np.concatenate([plans[plans[:, 0] > 0, 3], plans[plans[:, 1] > 0, 4]])
+    assert np.sum(binding < controller.mpc.du_max - 0.05) >= 1  # tighter than the constant
+    assert plans[:, 2].sum() >= 10
     assert replay.max_abs_dbeta <= EQUIVALENCE_TOL  # emit gates it too
     quiet = noise_rows(0, n)  # the drop matters: without it the runtime's pendulum differs
     cols, _ = runtime.loop.run_simulated(

@@ -7,7 +7,7 @@ The problem, in the paper's normalised units (Sec. III-C: x = (alpha, alpha', be
     min   sum_{k=0}^{N-1} (x_k' Q x_k + R u_k^2) + x_N' P x_N + sum_{k=1}^{N} (w1 s_k + w2 s_k^2)
     s.t.  x_{k+1} = A_d x_k + B_d u_k,            x_0 = the current state estimate
           u_min <= u_k <= u_max,                  (reachable pressure difference)
-          |u_k - u_{k-1}| <= du_max,              (u_{-1} = the input applied last tick)
+          -du_down <= u_k - u_{k-1} <= du_up,     (u_{-1} = the input applied last tick)
           |x_{k,1}| <= x1_max + s_k,  s_k >= 0    (soft limit on alpha / pi)
 
 It is condensed with LQR pre-stabilisation, u_k = -K x_k + v_k. With P the DARE solution and
@@ -15,7 +15,11 @@ K the LQR gain of (A_d, B_d, Q, R), the cost telescopes to x_0' P x_0 + h |v|^2 
 scalar h = R + B_d' P B_d: the Hessian is h I, the linear term is constant, and without an
 active constraint v = 0, i.e. the MPC is the LQR. Every constraint row is affine in
 (x_0, u_prev) through its bounds only, so the QP is set up once and each tick updates
-the bound vectors ``l``, ``u`` and warm starts from the previous tick. Rows are scaled to
+the bound vectors ``l``, ``u`` and warm starts from the previous tick. The rate bounds
+are du_up = du_down = du_max (``slew = "constant"``, the default) or given per tick
+(``slew = "flow"``: from the valve flow at the current bladder pressures,
+:mod:`runtime.control.slew`, held over the horizon); they enter the rate rows' bounds
+alone. Rows are scaled to
 unit norm and the slack gets a unit of its own (:class:`OsqpData`). Two solvers take the
 same QP (:class:`MpcSolver`): DAQP (:class:`DaqpMpc`, the default: a dual active-set
 method, exact, warm-started from the previous active set) and OSQP (:class:`OsqpMpc`,
@@ -54,6 +58,7 @@ import osqp
 import scipy.sparse as sparse
 
 from runtime.control.lqg import steady_state
+from runtime.control.slew import SLEW_MODES
 from runtime.errors import ConfigError
 
 OSQP_INFINITY = 1e30  # OSQP's own bound for "no bound" (OSQP_INFTY)
@@ -66,6 +71,7 @@ _OUT_OF_BUDGET = (
 )
 MATRIX_FIELDS = ("A_d", "B_d", "Q", "R", "P", "K")
 SCALAR_FIELDS = ("u_min", "u_max", "du_max", "x1_max", "slack_linear", "slack_quadratic")
+SLEW_FIELDS = ("slew", "slew_p_src")  # stored for the flow slew only (MpcParams.to_arrays)
 
 
 @dataclass(frozen=True)
@@ -85,6 +91,13 @@ class MpcParams:
         x1_max: soft bound on |x_1| = |alpha| / pi (> 0).
         slack_linear, slack_quadratic: weights w1 (> 0) and w2 (>= 0) of the slack s on
             the x_1 bound, in cost units per normalised unit (squared for w2).
+        slew: how the rate bounds are set (``runtime.control.slew.SLEW_MODES``):
+            ``"constant"`` (the default, and every artifact without the field) bounds
+            |u_k - u_{k-1}| by du_max; ``"flow"`` takes per-tick bounds (du_up, du_down)
+            from the valve flow at the current bladder pressures (``flow_slew``), and
+            du_max then serves only where no pressures are known (unit tests of the QP).
+        slew_p_src: the supply pressure the flow slew assumes [Pa, absolute] (``"flow"``
+            only; NaN, and not stored, for the constant slew).
     """
 
     A_d: np.ndarray
@@ -100,20 +113,28 @@ class MpcParams:
     x1_max: float
     slack_linear: float
     slack_quadratic: float
+    slew: str = "constant"
+    slew_p_src: float = math.nan
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """Every field as a numpy array (scalars 0-d), e.g. for ``np.savez``."""
-        return {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+        """Every field as a numpy array (scalars 0-d, ``slew`` a 0-d string), e.g. for
+        ``np.savez``; the slew fields only for the flow slew, so a constant-slew MPC
+        stores exactly the arrays it stored before the fields existed."""
+        names = [f.name for f in fields(self)]
+        if self.slew == "constant":
+            names = [n for n in names if n not in SLEW_FIELDS]
+        return {name: np.asarray(getattr(self, name)) for name in names}
 
     @classmethod
     def from_arrays(cls, arrays: Mapping[str, Any]) -> MpcParams:
-        """Rebuild and validate (:func:`validate_mpc_params`) from :meth:`to_arrays` output.
+        """Rebuild and validate (:func:`validate_mpc_params`) from :meth:`to_arrays` output
+        (without the slew fields: the constant slew).
 
         Raises:
             ConfigError: on a missing or unknown key, or any check of the validation.
         """
         names = {f.name for f in fields(cls)}
-        missing, unknown = names - set(arrays), set(arrays) - names
+        missing, unknown = names - set(arrays) - set(SLEW_FIELDS), set(arrays) - names
         if missing or unknown:
             raise ConfigError(
                 "mpc",
@@ -129,9 +150,27 @@ class MpcParams:
             if value.shape != ():
                 raise ConfigError(f"mpc.{name}", f"must be a scalar, got shape {value.shape}")
             values[name] = float(value)
+        values.update(_slew_fields(arrays))
         params = cls(horizon=int(horizon), **values)
         validate_mpc_params(params)
         return params
+
+
+def _slew_fields(arrays: Mapping[str, Any]) -> dict[str, Any]:
+    """``slew`` (a 0-d string array) and ``slew_p_src`` of :meth:`MpcParams.from_arrays`,
+    as far as stored (checked by :func:`validate_mpc_params`)."""
+    out: dict[str, Any] = {}
+    if "slew" in arrays:
+        slew = np.asarray(arrays["slew"])
+        if slew.shape != () or slew.dtype.kind != "U":
+            raise ConfigError("mpc.slew", f"must be one of {list(SLEW_MODES)}, got {slew!r}")
+        out["slew"] = str(slew)
+    if "slew_p_src" in arrays:
+        value = _float_array("slew_p_src", arrays["slew_p_src"])
+        if value.shape != ():
+            raise ConfigError("mpc.slew_p_src", f"must be a scalar, got shape {value.shape}")
+        out["slew_p_src"] = float(value)
+    return out
 
 
 def _float_array(name: str, value: Any) -> np.ndarray:
@@ -236,6 +275,28 @@ def check_limits(
         raise ConfigError(f"{prefix}.slack_quadratic", f"must be >= 0, got {slack_quadratic!r}")
 
 
+def check_slew(prefix: str, slew: Any, p_src: Any) -> None:
+    """Check the slew mode and its supply pressure [Pa, absolute]: finite and > 0 for
+    ``"flow"``, NaN (unused) for ``"constant"``.
+
+    Raises:
+        ConfigError: naming ``<prefix>.slew`` or ``<prefix>.slew_p_src``.
+    """
+    if not (isinstance(slew, str) and slew in SLEW_MODES):
+        raise ConfigError(f"{prefix}.slew", f"must be one of {list(SLEW_MODES)}, got {slew!r}")
+    number = isinstance(p_src, int | float | np.floating) and not isinstance(p_src, bool)
+    if slew == "flow" and not (number and math.isfinite(p_src) and p_src > 0):
+        raise ConfigError(
+            f"{prefix}.slew_p_src",
+            f"the flow slew needs the supply pressure in Pa (absolute, > 0), got {p_src!r}",
+        )
+    if slew == "constant" and not (number and math.isnan(p_src)):
+        raise ConfigError(
+            f"{prefix}.slew_p_src",
+            f"applies to the flow slew only (slew is 'constant'), got {p_src!r}",
+        )
+
+
 def validate_mpc_params(params: MpcParams) -> None:
     """Check shapes, finiteness, limits and that (P, K) are the DARE / LQR pair.
 
@@ -256,6 +317,7 @@ def validate_mpc_params(params: MpcParams) -> None:
         if not np.all(np.isfinite(value)):
             raise ConfigError(f"mpc.{name}", f"contains non-finite entries: {value}")
     check_limits("mpc", **{name: getattr(params, name) for name in ("horizon", *SCALAR_FIELDS)})
+    check_slew("mpc", params.slew, params.slew_p_src)
     hessian, cross = condensed_cost(params)
     h = hessian_scale(params)
     scale = h + float(np.max(np.abs(params.P)))
@@ -345,7 +407,8 @@ class OsqpData(NamedTuple):
     (x_0, u_prev, r) are ``lower - offset @ [x_0, u_prev, r]`` (same for upper). slack_unit:
     the slack's unit, chosen so its cost curvature (or, if w2 = 0, its slope) matches
     the input's. The two scalings precondition ADMM (their effect on the iteration count
-    is measured in the README, "Controllers").
+    is measured in the README, "Controllers"). row_scale: (5N,) the factor each row and
+    its bounds were scaled by (a solver writes per-tick rate bounds with it).
     """
 
     hessian: sparse.csc_matrix
@@ -355,6 +418,7 @@ class OsqpData(NamedTuple):
     upper: np.ndarray
     offset: np.ndarray
     slack_unit: float
+    row_scale: np.ndarray
 
 
 def reference_gain(params: MpcParams) -> float:
@@ -416,6 +480,7 @@ def osqp_data(params: MpcParams) -> OsqpData:
         upper=np.minimum(row_scale * upper, OSQP_INFINITY),
         offset=row_scale[:, None] * offset,
         slack_unit=unit,
+        row_scale=row_scale,
     )
 
 
@@ -460,7 +525,24 @@ class MpcSolver(abc.ABC):
         self._rows = constraint_rows(params)
         self._z = np.zeros(data.hessian.shape[0])
         self._slack_unit = data.slack_unit
+        self._constant = (params.du_max, params.du_max)
+        self._rate = self._constant  # (du_up, du_down) now in the rate rows
         return data
+
+    def _rate_rows(self, lower0: np.ndarray, upper0: np.ndarray, first: int, data: OsqpData):
+        """Where the rate rows' bounds sit in a solver's bound vectors at x_0 = 0 (``first``:
+        index of the first of their N rows), for :meth:`_set_rate`."""
+        n_h = self.params.horizon
+        rows = slice(first, first + n_h)
+        self._rate_lower, self._rate_upper = lower0[rows], upper0[rows]  # views
+        self._rate_scale = data.row_scale[n_h : 2 * n_h].copy()
+
+    def _set_rate(self, rate: tuple[float, float]) -> None:
+        """Write -du_down <= u_k - u_{k-1} <= du_up, rate = (du_up, du_down), into the rate
+        rows (in place)."""
+        np.multiply(self._rate_scale, -rate[1], out=self._rate_lower)
+        np.multiply(self._rate_scale, rate[0], out=self._rate_upper)
+        self._rate = rate
 
     @abc.abstractmethod
     def reset(self) -> None:
@@ -471,9 +553,12 @@ class MpcSolver(abc.ABC):
         """Solve at xu = [x_0, u_prev, r] (n + 2,): (z or None on failure, status,
         iterations, keep the warm start after a failure)."""
 
-    def solve(self, x0, u_prev: float, ref: float = 0.0) -> tuple[float, bool, dict[str, Any]]:
+    def solve(
+        self, x0, u_prev: float, ref: float = 0.0, *, slew=None
+    ) -> tuple[float, bool, dict[str, Any]]:
         """One tick: the first input of the MPC plan at state ``x0`` (n,), tracking the arm
-        reference ``ref`` = alpha_ref / pi (0: the regulator; module docstring).
+        reference ``ref`` = alpha_ref / pi (0: the regulator; module docstring), with the
+        rate bounds ``slew`` = (du_up, du_down) >= 0 of this tick (None: du_max both ways).
 
         ``u_prev`` (the input applied last tick) is clipped to [u_min, u_max], which keeps
         the hard constraints feasible. Never raises on bad values or solver failure.
@@ -495,10 +580,15 @@ class MpcSolver(abc.ABC):
             xu[: self._n] = x0
             xu[self._n] = u_prev
             xu[-1] = ref
-        except (TypeError, ValueError):
+            rate = self._constant if slew is None else (float(slew[0]), float(slew[1]))
+        except (TypeError, ValueError, IndexError):
             return self._fail(math.nan, "malformed input", 0, start)
         if not math.isfinite(float(xu @ xu)):
             return self._fail(u_prev, "non-finite input", 0, start)
+        if rate is not self._rate:  # a per-tick slew, or back to the constant after one
+            if not (0.0 <= rate[0] < math.inf and 0.0 <= rate[1] < math.inf):
+                return self._fail(u_prev, f"bad slew bounds {rate}", 0, start)
+            self._set_rate(rate)
         z, status, iterations, keep = self._solve_qp(xu)
         lqr = self._ref_gain * float(xu[-1]) - float(self._k @ xu[: self._n])
         if z is None:
@@ -520,8 +610,8 @@ class MpcSolver(abc.ABC):
         return Plan(u=w[:n_h], x1=w[2 * n_h :], slack=self._slack_unit * self._z[n_h:])
 
     def _rate_limited(self, u: float, u_prev: float) -> float:
-        p = self.params
-        u = min(max(u, u_prev - p.du_max), u_prev + p.du_max)
+        p, (du_up, du_down) = self.params, self._rate
+        u = min(max(u, u_prev - du_down), u_prev + du_up)
         return min(max(u, p.u_min), p.u_max)
 
     def _fail(self, u0: float, status: str, iterations: int, start: float, keep=False):
@@ -606,6 +696,7 @@ class DaqpMpc(MpcSolver):
         self._upper0[self._upper0 >= OSQP_INFINITY / 10] = np.inf
         self._offset = np.vstack([np.zeros((n_h, data.offset.shape[1])), data.offset[order]])
         self._lower, self._upper = self._lower0.copy(), self._upper0.copy()
+        self._rate_rows(self._lower0, self._upper0, 3 * n_h, data)  # after v, s, u_k
         self._shift = np.empty_like(self._lower0)
         self._rows_a = np.ascontiguousarray(data.constraints.toarray()[general])
         self._w = np.empty(4 * n_h)
@@ -668,6 +759,7 @@ class OsqpMpc(MpcSolver):
         self._offset = data.offset
         self._lower0, self._upper0 = data.lower, data.upper
         self._lower, self._upper = data.lower.copy(), data.upper.copy()
+        self._rate_rows(self._lower0, self._upper0, params.horizon, data)  # after u_k
         self._shift = np.empty_like(data.lower)
         self._problem = osqp.OSQP()
         self._problem.setup(

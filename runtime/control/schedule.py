@@ -11,7 +11,9 @@ pacing, the supervisor, I/O and telemetry around it. Array-namespace generic: nu
 jax.numpy, or :mod:`runtime.scalarxp` floats for the pressure loop.
 
 Outer laws plug in as ``update(params, state, y, *, xp) -> (state, u, ok)``: ``y`` is
-(alpha [rad], beta [rad], Delta p [Pa]) as measured, ``u`` the normalised input
+(alpha [rad], beta [rad], Delta p [Pa], p_A [Pa], p_B [Pa]) as measured (pressures
+filtered by the pressure loop; a law reads the first entries its measurement matrix has,
+the MPC with the flow slew the bladder pressures too), ``u`` the normalised input
 Delta p_des / p_bar (scalar), ``ok`` False when the law fell back (an MPC whose solve
 failed used the LQG's input). :func:`lqg_law` and :func:`mpc_law` are the two laws; the MPC
 is given its QP solver, which differs by driver (the jax interior point; DAQP or OSQP).
@@ -75,14 +77,16 @@ def outer_tick(
     xp: Any,
     ref: Reference | None = None,
 ) -> tuple[ScheduleState, Any]:
-    """Run the outer law on (alpha, beta) [rad] and the filtered Delta p; queue its input.
+    """Run the outer law on (alpha, beta) [rad] and the filtered pressures (Delta p, p_A,
+    p_B); queue its input.
 
     ``xp`` is the law's namespace; ``ref`` the operating point to regulate to (None: the
     upright trim, and the law is called without it). Returns the new state and the law's
     ``ok``.
     """
     p_filt = state.pressure.p_filt
-    y = xp.stack([xp.asarray(alpha), xp.asarray(beta), xp.asarray(p_filt[0] - p_filt[1])])
+    p_a, p_b = (xp.asarray(p) for p in p_filt)
+    y = xp.stack([xp.asarray(alpha), xp.asarray(beta), p_a - p_b, p_a, p_b])
     extra = {} if ref is None else {"ref": ref}
     law_state, u, ok = law_update(law_params, state.law, y, xp=xp, **extra)
     return ScheduleState(state.pressure, law_state, state.u_next, u), ok
@@ -128,11 +132,14 @@ def mpc_law(
     ``params`` is (law, solve) with ``solve(x_hat (n,), u_prev) -> (u, ok)``, or with a
     reference ``solve(x_hat, u_prev, r) -> (u, ok)``, r = ``ref.x[0]`` the normalised arm
     reference (alpha_ref / pi; the solver derives the operating point from its own model).
+    With a third entry ``slew(y) -> (du_up, du_down)`` (``runtime.control.slew``, the
+    flow slew) the solve also takes this tick's rate bounds, ``solve(..., slew=...)``.
     """
-    law, solve = params
+    law, solve, *slew = params
     x_hat = lqg_estimate(law, state, _normalised(law, y), xp=xp)
     extra = () if ref is None else (ref.x[0],)
-    u_mpc, ok = solve(x_hat, state.u_prev[0], *extra)
+    bounds = {"slew": slew[0](y)} if slew else {}
+    u_mpc, ok = solve(x_hat, state.u_prev[0], *extra, **bounds)
     u_lqg = lqg_feedback(law, x_hat, xp=xp, ref=ref)[1][0]
     u = xp.where(ok, u_mpc, u_lqg)
     return LqgState(x_hat=x_hat, u_prev=xp.reshape(u, (1,))), u, ok
