@@ -32,7 +32,6 @@ from runtime import supervisor as sv
 from runtime.artifact import Controller
 from runtime.control.lqg import lqg_init, reference_point, reference_unit
 from runtime.control.mpc import DaqpSettings, MpcSolver
-from runtime.control.slew import flow_slew, flow_slew_model
 from runtime.control.schedule import (
     inner_tick,
     lqg_law,
@@ -40,6 +39,7 @@ from runtime.control.schedule import (
     outer_tick,
     schedule_init,
 )
+from runtime.control.slew import flow_slew, flow_slew_model
 from runtime.errors import ConfigError
 from runtime.io.protocol import CONTENT_REJECTS, CommandFlags, DeviceStatus  # not per tick
 from runtime.paper import INNER_RATE_HZ

@@ -26,7 +26,7 @@ from runtime.physics.params import reference_params
 from runtime.physics.plant import StepConfig
 from synthesis import mpc as M
 from synthesis.bench.mpc import bench_params
-from synthesis.candidates import extended_weights, outer_design, pressure_loop
+from synthesis.candidates import extended_weights, mpc_params, outer_design, pressure_loop
 from synthesis.emit import EQUIVALENCE_TOL, emit
 from synthesis.study import Candidate
 
@@ -217,7 +217,7 @@ def _bound_mpc(law) -> MpcParams:
     )  # fmt: skip
 
 
-def _save(out, **solver):
+def _save(out, mpc=None, **solver):
     law = outer_design(CAND).law
     return artifact.save(
         out,
@@ -239,7 +239,7 @@ def _save(out, **solver):
             "metrics": {},
         },
         known_y=0.01 * np.random.default_rng(0).standard_normal((20, law.C.shape[0])),
-        mpc=_bound_mpc(law),
+        mpc=_bound_mpc(law) if mpc is None else mpc,
         **solver,
     )
 
@@ -297,6 +297,28 @@ def test_bad_solver_fields_are_named(tmp_path, edit, key):
     with pytest.raises(ArtifactError) as info:
         artifact.load(path)
     assert info.value.key == key
+
+
+def test_artifact_keeps_the_flow_slew_and_names_an_unknown_one(tmp_path):
+    """``save``/``load`` keep an MPC's flow slew (a string array beside the numbers of the
+    npz); an unknown value is refused naming ``mpc.slew``; a constant-slew artifact stores
+    no slew arrays (as before the field existed) and loads as constant."""
+    law = outer_design(CAND).law
+    cand = dataclasses.replace(CAND, mpc_slew="flow")
+    path = _save(tmp_path / "flow", mpc=mpc_params(cand, PLANT, law))
+    loaded = artifact.load(path)
+    assert (loaded.mpc.slew, loaded.mpc.slew_p_src) == ("flow", PLANT.supply.p_src)
+    npz = path / "controller.npz"
+    with np.load(npz) as data:
+        arrays = dict(data)
+    np.savez(npz, **{**arrays, "mpc_slew": np.asarray("fast")})
+    with pytest.raises(ArtifactError) as info:
+        artifact.load(path)
+    assert info.value.key == "mpc.slew"
+    constant = _save(tmp_path / "constant")
+    with np.load(constant / "controller.npz") as data:
+        assert not {"mpc_slew", "mpc_slew_p_src"} & set(data.files)
+    assert artifact.load(constant).mpc.slew == "constant"
 
 
 def test_save_refuses_inconsistent_solver(tmp_path):

@@ -169,6 +169,8 @@ SUPPLY = 'supply_drop = { at = { value = 1.0, unit = "s" }, to = '
          "scenarios.supply_drop"),
         ([('design = "lqg-aware"', 'design = "lqg-aware"\nhorizon = 10')], "candidate[0].horizon"),
         ([('design = "mpc"', 'design = "mpc"\nhorizon = 0')], "candidate[1].horizon"),
+        ([('design = "mpc"', 'design = "mpc"\nslew = "fast"')], "candidate[1].slew"),
+        ([('design = "lqg-aware"', 'design = "lqg-aware"\nslew = "flow"')], "candidate[0].slew"),
         ([('design = "mpc"', 'design = "mpc"\nalpha_bound = { value = 80.0, unit = "deg" }')],
          "candidate[1].alpha_bound"),
         ([("horizon = [10, 25, 50]", "horizon = [10.5]")], "sweep[0].horizon"),
@@ -202,6 +204,15 @@ def test_candidate_defaults_are_the_main_study_mpc():
     params = mpc_params(c, PLANT, outer_design(c).law)
     assert params.horizon == synthesis_mpc.DEFAULT_HORIZON == 25
     assert params.x1_max == pytest.approx(math.radians(50.0) / STATE_SCALE[0], rel=1e-15)
+    assert params.slew == "constant" and params.du_max == du_max(PLANT, 0.02)
+
+
+def test_study_slew_key(tmp_path):
+    """``slew = "flow"`` on an MPC candidate gives the flow slew; the default is constant."""
+    path = _study(tmp_path, ('design = "mpc"', 'design = "mpc"\nslew = "flow"'))
+    study, _ = load_envelope(read_toml(path), base_dir=tmp_path, quick=False)
+    slews = {c.name: c.mpc_slew for c in study.candidates}
+    assert slews["mpc-aware"] == "flow" and slews["aware-lqg"] == "constant"
 
 
 # ----------------------------------------------------------------- reachability bound
