@@ -79,8 +79,11 @@ def test_envelope_study_quick(tmp_path, capsys):
     linear MPC and the NMPC (issue 14's test list) on the same runs: every candidate
     recovers from 60, all fail at 300; envelopes, the all-fail level, the verdict and each
     MPC's comparison with the LQG follow from the counts. ``nmpc-fast`` stands for both
-    NMPCs (a second one adds a build and a compilation and tests nothing new)."""
-    summary = _quick(tmp_path, capsys, _study(tmp_path, (_candidate_block("nmpc-aware"), "")))
+    NMPCs (a second one adds a build and a compilation and tests nothing new); the
+    flow-slew MPC is left out (its compilation doubled the test's time; its closed loop is
+    tested in the lockstep replay below)."""
+    cut = [(_candidate_block(name), "") for name in ("nmpc-aware", "mpc-flow")]
+    summary = _quick(tmp_path, capsys, _study(tmp_path, *cut))
     assert summary["levels_deg_s"] == [60.0, 180.0, 300.0]
     assert summary["held_out_runs"] == 2
     rows = {r["name"]: r for r in summary["candidates"]}
@@ -123,10 +126,10 @@ def test_envelope_study_quick(tmp_path, capsys):
 def test_a_level_no_candidate_survives_still_reports(tmp_path, capsys):
     """400 and 500 deg/s kicks: every candidate falls at both, the study still reports
     (exit 0), with no envelope, no best candidate and the reasons (the LQG and the linear
-    MPC: the NMPC's host-side ticks add time and nothing to what is tested here)."""
+    MPC: the NMPC's host-side ticks and a second MPC add time and nothing here)."""
     levels = "[60.0, 90.0, 120.0, 150.0, 180.0, 210.0, 240.0, 300.0]"
-    nmpcs = [(_candidate_block(name), "") for name in ("nmpc-aware", "nmpc-fast")]
-    study = _study(tmp_path, (levels, "[400.0, 500.0]"), *nmpcs)
+    cut = [(_candidate_block(name), "") for name in ("nmpc-aware", "nmpc-fast", "mpc-flow")]
+    study = _study(tmp_path, (levels, "[400.0, 500.0]"), *cut)
     summary = _quick(tmp_path, capsys, study)
     assert {r["name"] for r in summary["candidates"]} == {"aware-lqg", "mpc-aware"}
     assert summary["levels_deg_s"] == [400.0, 500.0]

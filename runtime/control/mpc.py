@@ -19,11 +19,11 @@ the bound vectors ``l``, ``u`` and warm starts from the previous tick. The rate 
 are du_up = du_down = du_max (``slew = "constant"``, the default) or given per tick
 (``slew = "flow"``: from the valve flow at the current bladder pressures,
 :mod:`runtime.control.slew`, held over the horizon); they enter the rate rows' bounds
-alone. Rows are scaled to
-unit norm and the slack gets a unit of its own (:class:`OsqpData`). Two solvers take the
-same QP (:class:`MpcSolver`): DAQP (:class:`DaqpMpc`, the default: a dual active-set
-method, exact, warm-started from the previous active set) and OSQP (:class:`OsqpMpc`,
-ADMM to a tolerance); an artifact names its solver (``runtime.artifact``).
+alone. Rows are scaled to unit norm and the slack gets a unit of its own
+(:class:`OsqpData`). Two solvers take the same QP (:class:`MpcSolver`): DAQP
+(:class:`DaqpMpc`, the default: a dual active-set method, exact, warm-started from the
+previous active set) and OSQP (:class:`OsqpMpc`, ADMM to a tolerance); an artifact names
+its solver (``runtime.artifact``).
 
 The condensed form was chosen by measurement over the sparse one (states, inputs and
 slacks as variables, dynamics as equality rows): on the same closed-loop states the sparse
@@ -94,8 +94,8 @@ class MpcParams:
         slew: how the rate bounds are set (``runtime.control.slew.SLEW_MODES``):
             ``"constant"`` (the default, and every artifact without the field) bounds
             |u_k - u_{k-1}| by du_max; ``"flow"`` takes per-tick bounds (du_up, du_down)
-            from the valve flow at the current bladder pressures (``flow_slew``), and
-            du_max then serves only where no pressures are known (unit tests of the QP).
+            from the valve flow at the current bladder pressures (``flow_slew``), which
+            the MPC law passes to every solve (a solve given none keeps +-du_max).
         slew_p_src: the supply pressure the flow slew assumes [Pa, absolute] (``"flow"``
             only; NaN, and not stored, for the constant slew).
     """
