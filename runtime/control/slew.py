@@ -17,11 +17,13 @@ when u crosses 0 under eq. (15) the bladder that was pressurised vents while the
 fills, at the same time; with the bias mapping both bladders sit above ambient and both
 valves of a direction work too. The measured pressures carry the mapping: a bladder at
 ambient vents nothing, and its exhaust adds nothing to the bound. Each bladder is one
-isothermal-or-polytropic volume (eq. (1), the arm held at its angle, dV/dt = 0) filled
+volume (eq. (1) on the controller's gas model, the arm held at its angle, dV/dt = 0) filled
 or vented through an ISO 6358 valve (``runtime.physics.valve.iso6358_flow``,
 ``runtime.physics.chamber``), integrated with :data:`SLEW_STEPS` RK4 steps
-(``runtime.physics.integrate.rk4_step``). The bypass throttle and the arm's motion during
-the tick are left out (README, "Disturbance envelope", gives their size).
+(``runtime.physics.integrate.rk4_step``). Left out: the bypass throttle (off in the
+studies' candidates) and the arm's motion during the tick (with the arm free the plant's
+change over one tick differed by 5-25 %, README "Disturbance envelope"); the supply is
+the stored nominal one, not the measured p_src.
 
 Array-namespace generic (``xp``): :mod:`runtime.scalarxp` on floats in the runtime loop,
 ``jax.numpy`` in the vmapped closed loop, numpy in tests; the same arithmetic in each.
