@@ -203,3 +203,33 @@ def test_marginal_information_matches_the_full_inverse():
     assert info["s2"] == pytest.approx(s2, rel=1e-12)
     oracle = s2 * np.linalg.inv(full.T @ full)[:p, :p]
     np.testing.assert_allclose(info["cov"], oracle, rtol=1e-6)
+
+
+def test_sigma1_is_fitted_and_a_collinear_pair_is_not_pinned():
+    """The sigma0 mechanism (README, coverage): the log sees the bristle stiffness sigma0
+    nearly only together with the damping sigma1, so sigma1 is a fitted coordinate that
+    reaches the plant, and the log-alone half-width is marginal over it: with the two
+    Jacobian columns nearly collinear neither is pinned, with independent columns of the
+    same size both are (the other coordinates pinned throughout)."""
+    from synthesis.calibrate import closedloop as cl
+
+    plant = load_params(HIDDEN)
+    i0, i1 = cl.NAMES.index("friction.sigma0"), cl.NAMES.index("friction.sigma1")
+    theta = np.array([cl._si_values(plant)[p.name] / p.scale for p in cl.THETA])
+    theta[i1] *= 2.0
+    moved = cl._with_theta(plant, theta)
+    assert moved.friction.sigma1 == pytest.approx(2.0 * plant.friction.sigma1, rel=1e-12)
+    assert moved.friction.sigma0 == pytest.approx(plant.friction.sigma0, rel=1e-12)
+    assert moved.arm.delay == pytest.approx(plant.arm.delay, rel=1e-12)
+
+    rng = np.random.default_rng(2)
+    w, m, p, q = 6, cl.WINDOW * 4, len(cl.THETA), cl.N_NUISANCE
+    jac_n = rng.standard_normal((w, m, q))
+    r = rng.standard_normal(w * m)
+    for collinear in (True, False):
+        jac_t = rng.standard_normal((w * m, p))
+        if collinear:
+            jac_t[:, i1] = jac_t[:, i0] + 0.01 * rng.standard_normal(w * m)
+        pinned = cl._information(r, jac_t, jac_n, np.full(p, 1e12), np.ones(p))["pinned"]
+        pair = {cl.NAMES[i0], cl.NAMES[i1]}
+        assert all(pinned[n] != (collinear and n in pair) for n in cl.NAMES), (collinear, pinned)

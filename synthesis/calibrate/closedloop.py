@@ -19,8 +19,12 @@ and beta through the capture latency) minus the logged ones, each over its senso
 sigma. Whether the fitted plant with the artifact in the loop reproduces the limit cycle
 (amplitude, frequency) is checked by the free-running closed loop (``validate``).
 
-Fitted (THETA): the dead band line valve.a0, valve.a1; friction.Fc, Fs, sigma0; bladder
-V0; the arm's total delay T = arm.delay + sensors.mocap_latency and the latency itself.
+Fitted (THETA): the dead band line valve.a0, valve.a1; friction.Fc, Fs, sigma0, sigma1;
+bladder V0; the arm's total delay T = arm.delay + sensors.mocap_latency and the latency
+itself. The bristle damping sigma1 is fitted beside the stiffness sigma0 because the log
+sees them nearly only together: with sigma1 held at the arm's estimate, sigma0 took up
+that estimate's error (arm sigma1 +16 % and +39 % on two seeds, log sigma0 +18 % and +45 %,
+intervals of 3-6 %); fitted jointly, neither is pinned by the log.
 Both delays are fractional: the plant interpolates its Delta-p history linearly between
 sub-steps and the capture between tick states, so the loss is piecewise smooth in them and
 jax differentiates it (one-sided at whole sub-steps); no integer grid is needed. The
@@ -95,6 +99,7 @@ THETA = (
     Parameter("friction.Fc", 1e-3 * BAR, 0.1, 500.0),
     Parameter("friction.Fs", 1e-3 * BAR, 0.1, 500.0),
     Parameter("friction.sigma0", BAR, 0.5, 500.0),
+    Parameter("friction.sigma1", 1e3, 0.5, 500.0),
     Parameter("bladder.V0", 1e-4, 0.05, 50.0),
     Parameter("T", 1e-3, 0.0, 10.0),  # arm.delay + sensors.mocap_latency
     Parameter("sensors.mocap_latency", 1e-3, 0.0, 5.0),
