@@ -226,10 +226,15 @@ def test_sigma1_is_fitted_and_a_collinear_pair_is_not_pinned():
     w, m, p, q = 6, cl.WINDOW * 4, len(cl.THETA), cl.N_NUISANCE
     jac_n = rng.standard_normal((w, m, q))
     r = rng.standard_normal(w * m)
-    for collinear in (True, False):
+    pair = {cl.NAMES[i0], cl.NAMES[i1]}
+    for case in ("collinear", "independent", "sigma0 weak"):
         jac_t = rng.standard_normal((w * m, p))
-        if collinear:
+        if case == "collinear":
             jac_t[:, i1] = jac_t[:, i0] + 0.01 * rng.standard_normal(w * m)
-        pinned = cl._information(r, jac_t, jac_n, np.full(p, 1e12), np.ones(p))["pinned"]
-        pair = {cl.NAMES[i0], cl.NAMES[i1]}
-        assert all(pinned[n] != (collinear and n in pair) for n in cl.NAMES), (collinear, pinned)
+        if case == "sigma0 weak":  # sigma1 alone would be pinned: not without sigma0
+            jac_t[:, i0] *= 1e-3
+        info = cl._information(r, jac_t, jac_n, np.full(p, 1e12), np.ones(p))
+        alone = info["log_alone_rel_halfwidth"]
+        assert (alone[cl.NAMES[i1]] <= cl.UNPINNED) == (case != "collinear"), (case, alone)
+        pinned = info["pinned"]
+        assert all(pinned[n] != (case != "independent" and n in pair) for n in cl.NAMES), case

@@ -44,7 +44,8 @@ Identifiability: the Fisher matrix of the log alone on THETA (nuisances marginal
 the Schur complement), in relative units; its eigenvalues and each parameter's relative
 95 % half-width from the log alone. A parameter the log does not pin down (half-width
 above UNPINNED of its value) is reported as such (``pinned``) and not estimated from the
-log: its earlier estimate, or the prior, stands. arm.delay is pinned when T is.
+log: its earlier estimate, or the prior, stands. arm.delay is pinned when T is; sigma0
+and sigma1 only both at once (PINNED_TOGETHER).
 """
 
 from __future__ import annotations
@@ -73,6 +74,11 @@ UNPINNED = 0.5  # relative 95 % half-width from the log alone above which it is 
 LSQ_OPTIONS = {"method": "trf", "x_scale": "jac", "ftol": 1e-12, "xtol": 1e-12, "gtol": 1e-10}
 NUISANCE_EVALUATIONS = 100  # residual evaluations of the nuisance-only start
 FIT_EVALUATIONS = 200  # residual evaluations of the full fit
+# Pinned only together: the log sees sigma0 nearly only with sigma1, and their earlier
+# estimates (the arm multisine's one fit) share their error (within 10 points on 10 seeds),
+# so one taken from the log with the other's estimate as an independent prior would count
+# the arm's information twice (measured: sigma1 pinned alone in 4 of 10, covered in 2).
+PINNED_TOGETHER = (("friction.sigma0", "friction.sigma1"),)
 N_NUISANCE = 7  # per window: d_alpha, alpha_rate, d_beta, beta_rate, z, d_p_A, d_p_B
 NUISANCE_SCALE = np.array([1e-3, 0.1, 1e-3, 0.1, 1e-4, 100.0, 100.0])  # rad, rad/s, rad, Pa
 METHOD = (
@@ -410,13 +416,16 @@ def _information(r, jac_t, jac_n, prior_sd, theta) -> dict:
     scale = np.abs(theta) + 1e-12
     rel = f_log / s2 * np.outer(scale, scale)  # the log's Fisher in relative units
     half = t_quantile(dof) * np.sqrt(np.maximum(np.diag(np.linalg.pinv(rel)), 0.0))
+    pinned = {n: bool(h <= UNPINNED) for n, h in zip(NAMES, half, strict=True)}
+    for group in PINNED_TOGETHER:
+        pinned |= dict.fromkeys(group, all(pinned[n] for n in group))
     return {
         "s2": s2,
         "dof": dof,
         "cov": np.linalg.inv(f_post),
         "relative_eigenvalues": np.linalg.eigvalsh(rel).tolist(),
         "log_alone_rel_halfwidth": dict(zip(NAMES, half.tolist(), strict=True)),
-        "pinned": {n: bool(h <= UNPINNED) for n, h in zip(NAMES, half, strict=True)},
+        "pinned": pinned,
     }
 
 
