@@ -157,10 +157,12 @@ def test_simulate_closes_the_loop(tmp_path, capsys):
     widths, pinned = cl["log_alone_rel_halfwidth_95"], cl["pinned_by_log"]
     assert set(widths) == set(pinned) >= {"valve.a0", "friction.Fs", "T"}
     p = summary["parameters"]
+    bristles = ("friction.sigma0", "friction.sigma1")  # pinned only both at once
     for key, yes in pinned.items():
+        together = bristles if key in bristles else (key,)
         key = "arm.delay" if key == "T" else key
         assert yes == p[key]["source"].startswith("identified from balancing.mcap"), key
-        assert yes == (widths.get(key, widths["T"]) <= 0.5)
+        assert yes == all(widths.get(k, widths["T"]) <= 0.5 for k in together), key
     assert pinned["sensors.mocap_latency"]  # the log separates latency from delay
     h = load_params(HIDDEN).as_dict()
     assert abs(p["arm.delay"]["value"] - h["arm.delay"]) < 1e-3

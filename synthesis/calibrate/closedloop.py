@@ -77,7 +77,8 @@ FIT_EVALUATIONS = 200  # residual evaluations of the full fit
 # Pinned only together: the log sees sigma0 nearly only with sigma1, and their earlier
 # estimates (the arm multisine's one fit) share their error (within 10 points on 10 seeds),
 # so one taken from the log with the other's estimate as an independent prior would count
-# the arm's information twice (measured: sigma1 pinned alone in 4 of 10, covered in 2).
+# the arm's information twice (measured with the earlier L-BFGS-B fit: sigma1 pinned
+# alone in 4 of 10 seeds, its interval covering the truth in 2 of those 4).
 PINNED_TOGETHER = (("friction.sigma0", "friction.sigma1"),)
 N_NUISANCE = 7  # per window: d_alpha, alpha_rate, d_beta, beta_rate, z, d_p_A, d_p_B
 NUISANCE_SCALE = np.array([1e-3, 0.1, 1e-3, 0.1, 1e-4, 100.0, 100.0])  # rad, rad/s, rad, Pa
