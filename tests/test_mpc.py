@@ -458,7 +458,7 @@ def test_bench_json(capsys):
     summary = json.loads(capsys.readouterr().out)
     for key in ("osqp_p50_us", "osqp_p99_us", "cvxpy_p50_us", "speedup_vs_cvxpy"):
         assert summary[key] > 0
-    for key in ("daqp_p50_us", "daqp_p99_us", "daqp_speedup_vs_cvxpy", "osqp_over_daqp_p99"):
+    for key in ("daqp_p50_us", "daqp_p99_us", "daqp_alone_p99_us", "daqp_speedup_vs_cvxpy"):
         assert summary[key] > 0
     assert 0 <= summary["max_input_error_rel"] <= 1e-3
     assert 0 <= summary["daqp_max_input_error_rel"] <= 1e-6

@@ -200,6 +200,19 @@ def cvxpy_compare(params: MpcParams, loop: ClosedLoop, *, count: int) -> dict[st
     }
 
 
+def replay_alone(params: MpcParams, loop: ClosedLoop) -> np.ndarray:
+    """Wall time [s] of each solve (S,) when a fresh DAQP MPC solves the loop's states in
+    order with nothing in between: the runtime's situation, where no OSQP solve evicts
+    DAQP's data from the caches between its ticks (the shadow solves follow one each)."""
+    solver = MpcSolver(params, settings=DaqpSettings())
+    seconds = np.zeros(loop.u0.size)
+    for i, (x, u_prev) in enumerate(zip(loop.x, loop.u_prev, strict=True)):
+        start = time.perf_counter()
+        solver.solve(x, u_prev)
+        seconds[i] = time.perf_counter() - start
+    return seconds
+
+
 def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
     """The benchmark summary (see the module docstring); keys as printed by ``--json``."""
     params = bench_params()
@@ -212,6 +225,7 @@ def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
     )
     micro, daqp = loop.seconds * 1e6, loop.shadow
     daqp_micro = daqp.seconds * 1e6
+    alone_micro = replay_alone(params, loop) * 1e6
     summary = {
         "solves": solves,
         "seed": seed,
@@ -229,6 +243,8 @@ def run_benchmark(*, solves: int, cvxpy_solves: int, seed: int) -> dict:
         "daqp_p50_us": float(np.percentile(daqp_micro, 50)),
         "daqp_p99_us": float(np.percentile(daqp_micro, 99)),
         "daqp_max_us": float(daqp_micro.max()),
+        "daqp_alone_p50_us": float(np.percentile(alone_micro, 50)),
+        "daqp_alone_p99_us": float(np.percentile(alone_micro, 99)),
         "daqp_iterations_p50": float(np.percentile(daqp.iterations, 50)),
         "daqp_iterations_p99": float(np.percentile(daqp.iterations, 99)),
         "daqp_iterations_max": float(daqp.iterations.max()),
@@ -263,6 +279,11 @@ def _table(summary: dict) -> str:
         ("DAQP p50 per solve", f"{summary['daqp_p50_us']:.1f} us", ""),
         ("DAQP p99 per solve", f"{summary['daqp_p99_us']:.1f} us", "<= 100 us", met["daqp_p99_us"]),
         ("DAQP max per solve", f"{summary['daqp_max_us']:.1f} us", ""),
+        (
+            "DAQP alone p50 / p99 (same states)",
+            f"{summary['daqp_alone_p50_us']:.1f} / {summary['daqp_alone_p99_us']:.1f} us",
+            "",
+        ),
         (
             "DAQP iterations p50 / p99 / max",
             f"{summary['daqp_iterations_p50']:.0f} / {summary['daqp_iterations_p99']:.0f} / "
