@@ -368,7 +368,6 @@ def calibrate_log(
     }
     estimates = _estimates(path, theta, info)
     values = {p.name: float(theta[i] * p.scale) for i, p in enumerate(THETA)}
-    measured = np.asarray(inputs["measured"])
     fitted = base.replace(**{e.key: e.value for e in estimates})
     check = validate(log, {"before": base, "fitted": fitted})
     return ClosedLoopCalibration(path, log, starts, sim, measured, values, info, estimates, check)
