@@ -8,12 +8,15 @@ cover the truth (measured over 20 seeds in the README; a few seeds here).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 from pathlib import Path
 
 import numpy as np
 import pytest
+from loopcheck import check_loop
 
 from runtime.errors import ConfigError
 from runtime.physics.params import ci95_of, load_params, params_from_mapping
@@ -24,6 +27,7 @@ from synthesis.calibrate.valve import calibrate_valve
 from synthesis.cli import main
 
 HIDDEN = Path(__file__).parent / "data" / "hidden_plant.toml"
+ARTIFACT = Path(__file__).parent / "data" / "lqg-aware-artifact"
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -103,16 +107,38 @@ def test_step_intervals_cover_the_truth_over_seeds(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def simulated(tmp_path_factory):
-    """``calibrate --simulate hidden --quick --json`` once: (out dir, JSON summary)."""
+def loop(tmp_path_factory):
+    """The whole quick loop once, the robot running the stored artifact: ``calibrate
+    --simulate hidden --quick --artifact ARTIFACT --json``: (out dir, JSON summary)."""
     out = tmp_path_factory.mktemp("cal") / "out"
-    code = main(["calibrate", "--simulate", str(HIDDEN), "--quick", "--no-loop", "--out", str(out)])
+    argv = ["calibrate", "--simulate", str(HIDDEN), "--quick", "--artifact", str(ARTIFACT)]
+    stdout = io.StringIO()  # --json captured without capsys (a module-scope fixture)
+    with contextlib.redirect_stdout(stdout):
+        code = main([*argv, "--json", "--out", str(out)])
     assert code == 0
-    return out
+    return out, json.loads(stdout.getvalue())
+
+
+@pytest.fixture(scope="module")
+def simulated(loop):
+    """The loop's output directory (its data, plant file and report)."""
+    return loop[0]
+
+
+@pytest.mark.slow
+def test_simulate_closes_the_loop_from_the_running_artifact(loop):
+    """The experiments and the artifact's balancing log calibrate the plant, the main study
+    runs once on it (the artifact's own prediction is not re-run) and its controller,
+    deployed on the hidden plant, meets issue 12's loop targets (``loopcheck``)."""
+    out, summary = loop
+    assert summary["default_artifact_predicted_alpha_p2p_deg"] is None
+    assert summary["default_artifact"] == str(ARTIFACT)
+    check_loop(summary, out, HIDDEN)
 
 
 @pytest.mark.slow
 def test_simulate_meets_the_targets(simulated, capsys):
+    """The calibrated file from all four sources (the log's estimates over the others')."""
     out = simulated
     plant = load_params(out / "plant.toml")
     hidden = load_params(HIDDEN)
@@ -130,14 +156,15 @@ def test_simulate_meets_the_targets(simulated, capsys):
     assert p["bypass.C"] == pytest.approx(h["bypass.C"], rel=0.05)
     intervals = ci95_of(plant)
     covered = [lo <= h[k] <= hi for k, (lo, hi) in intervals.items()]
-    assert len(intervals) == 15 and sum(covered) >= 13, intervals
+    assert len(intervals) == 16 and sum(covered) >= 14, intervals  # 15 + the latency (log)
     assert "friction.Fs" not in intervals  # derived from the prior ratio: no interval
     prov = dict(plant.provenance)
     assert prov["arm.k"].startswith("identified from arm.csv by")
+    assert prov["sensors.mocap_latency"].startswith("identified from balancing.mcap by")
     assert prov["pendulum.J2"] == "prior (reference plant): not identified by the given data"
     page = (out / "report.html").read_text()
-    assert page.count("data:image/png;base64,") == 3 and "bladder.V0" in page
-    for kind in ("valve", "arm", "steps"):
+    assert page.count("data:image/png;base64,") == 4 and "bladder.V0" in page
+    for kind in ("valve", "arm", "steps", "log"):
         assert (out / f"{kind}_fit.png").stat().st_size > 10_000
 
 
@@ -158,7 +185,8 @@ def test_calibrate_from_files_and_json(simulated, tmp_path, capsys):
     for v in summary["parameters"].values():
         assert v["ci_low"] <= v["value"] <= v["ci_high"]
     first, again = load_params(simulated / "plant.toml"), load_params(out / "plant.toml")
-    assert again.bladder.V0 == first.bladder.V0
+    assert again.bypass.C == first.bypass.C  # steps alone (the log refits V0)
+    assert again.supply.p_src == first.supply.p_src
     assert again.arm.k == load_params(None).arm.k
 
 

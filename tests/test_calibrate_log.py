@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from loopcheck import check_loop
 
 from runtime.physics.params import load_params
 from runtime.telemetry import TelemetryWriter, read_log
@@ -142,34 +143,14 @@ def test_bad_logs_are_refused_naming_file_and_field(balancing, tmp_path, capsys)
 @pytest.mark.slow
 @pytest.mark.loop
 def test_simulate_closes_the_loop(tmp_path, capsys):
-    """``--simulate --quick``: the closed-loop fit runs, what the log pins comes from it
-    and what it does not is said with its number, and the loop's three alpha p2p figures
-    are in the JSON with the prediction held to 1.5x by the deployment (issue 12 target)."""
+    """``--simulate --quick``: the default study's artifact is the robot's controller first
+    (the main study runs twice); the same targets (``loopcheck.check_loop``)."""
     out = tmp_path / "loop"
     code = main(["calibrate", "--simulate", str(HIDDEN), "--quick", "--json", "--out", str(out)])
     summary = json.loads(capsys.readouterr().out)
     assert code == 0
-    cl = summary["closed_loop"]
-    assert summary["balancing_log"]["used"] and cl["windows"] >= 10
-    optimizer = cl["optimizer"]  # an iteration limit is said, not hidden (README: it binds)
-    assert optimizer["iterations"] >= 5 and isinstance(optimizer["converged"], bool)
-    assert optimizer["converged"] or "function evaluations" in optimizer["message"]
-    widths, pinned = cl["log_alone_rel_halfwidth_95"], cl["pinned_by_log"]
-    assert set(widths) == set(pinned) >= {"valve.a0", "friction.Fs", "T"}
-    p = summary["parameters"]
-    bristles = ("friction.sigma0", "friction.sigma1")  # pinned only both at once
-    for key, yes in pinned.items():
-        together = bristles if key in bristles else (key,)
-        key = "arm.delay" if key == "T" else key
-        assert yes == p[key]["source"].startswith("identified from balancing.mcap"), key
-        assert yes == all(widths.get(k, widths["T"]) <= 0.5 for k in together), key
-    assert pinned["sensors.mocap_latency"]  # the log separates latency from delay
-    h = load_params(HIDDEN).as_dict()
-    assert abs(p["arm.delay"]["value"] - h["arm.delay"]) < 1e-3
-    predicted, deployed = summary["predicted_alpha_p2p_deg"], summary["deployed_alpha_p2p_deg"]
-    assert summary["default_artifact_alpha_p2p_deg"] is not None
-    assert deployed is not None and deployed <= 1.5 * predicted and predicted <= 1.5 * deployed
-    assert (out / "log_fit.png").stat().st_size > 10_000
+    assert summary["default_artifact_predicted_alpha_p2p_deg"] is not None
+    check_loop(summary, out, HIDDEN)
 
 
 def test_limit_cycle_figures_of_a_known_sine():

@@ -73,7 +73,7 @@ FIT_STEP = StepConfig.covering(SUBSTEPS, pwm="resolved")  # the dead band as swi
 UNPINNED = 0.5  # relative 95 % half-width from the log alone above which it is not pinned
 LSQ_OPTIONS = {"method": "trf", "x_scale": "jac", "ftol": 1e-12, "xtol": 1e-12, "gtol": 1e-10}
 NUISANCE_EVALUATIONS = 100  # residual evaluations of the nuisance-only start
-FIT_EVALUATIONS = 200  # residual evaluations of the full fit
+FIT_EVALUATIONS = 1000  # of the full fit: 23-65 on 17 of 20 seeds, 381-863 on the other 3 (README)
 # Pinned only together: the log sees sigma0 nearly only with sigma1, and their earlier
 # estimates (the arm multisine's one fit) share their error (within 10 points on 10 seeds),
 # so one taken from the log with the other's estimate as an independent prior would count
@@ -362,7 +362,7 @@ def calibrate_log(
     info = _information(r, jac_t, jac_n, sd, theta)
     info["optimizer"] = {  # an evaluation limit reached is reported, not hidden
         "method": "scipy least_squares (trf), nuisances first",
-        "iterations": int(start.nfev + sol.nfev),
+        "evaluations": int(start.nfev + sol.nfev),  # residual evaluations
         "converged": bool(sol.status > 0),
         "message": str(sol.message),
     }

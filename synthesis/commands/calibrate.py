@@ -31,10 +31,12 @@ Sources (any subset, each at most once):
                 A->ambient, source->B, B->ambient), bypass (0/1); one row per PWM period.
   --log FILE    closed-loop balancing log (the MCAP of deploy --log, or CSV: t, p_src,
                 p_a, p_b, alpha, beta, dc_1..dc_4), with --artifact DIR, the controller
-                it ran: the jax closed loop running that controller is fitted to it over
-                0.2 s windows from the logged state (multiple shooting, jax.grad): dead
-                band a0, a1, friction Fc, Fs, sigma0, V0, arm.delay and
-                sensors.mocap_latency, combined with the other sources' estimates;
+                it ran (its replay must reproduce the logged duties): the jax plant,
+                driven by those duties, is fitted to it over 0.2 s windows from the
+                logged state (multiple shooting; Gauss-Newton trust region on a jax.jvp
+                Jacobian): dead band a0, a1, friction Fc, Fs, sigma0, sigma1, V0,
+                arm.delay and sensors.mocap_latency, with the other sources' estimates
+                as priors; what the log does not pin keeps the earlier estimate;
                 refused (exit 2, file and field named) for gaps, stuck sensors, a
                 supervisor trip, a missing or mismatching artifact, too short a log.
 Every other entry keeps the prior's value (--prior, default the reference plant), and
