@@ -16,9 +16,8 @@ def check_loop(summary: dict, out: Path, hidden: Path) -> None:
     the default artifact's."""
     cl = summary["closed_loop"]
     assert summary["balancing_log"]["used"] and cl["windows"] >= 10
-    optimizer = cl["optimizer"]  # an evaluation limit is said, not hidden
-    assert optimizer["evaluations"] >= 5 and isinstance(optimizer["converged"], bool)
-    assert optimizer["converged"] or "function evaluations" in optimizer["message"]
+    optimizer = cl["optimizer"]  # a fit that stops at its evaluation limit is refused
+    assert optimizer["evaluations"] >= 5 and optimizer["converged"] is True
     widths, pinned = cl["log_alone_rel_halfwidth_95"], cl["pinned_by_log"]
     assert set(widths) == set(pinned) >= {"valve.a0", "friction.Fs", "T"}
     p = summary["parameters"]

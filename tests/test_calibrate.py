@@ -275,6 +275,16 @@ def test_bad_input_is_refused_naming_file_and_field(simulated, tmp_path, capsys)
     _refused([*simulate, "--no-loop", "--artifact", str(broken)], out, capsys, "--no-loop")
 
 
+def test_log_fit_that_does_not_converge_is_refused(simulated, tmp_path, monkeypatch, capsys):
+    """The closed-loop fit stopped at its evaluation limit: refused, no plant file."""
+    from synthesis.calibrate import closedloop
+
+    monkeypatch.setattr(closedloop, "FIT_EVALUATIONS", 2)
+    log = simulated / "data" / "balancing.mcap"
+    argv = ["calibrate", "--log", str(log), "--artifact", str(ARTIFACT)]
+    _refused(argv, tmp_path / "never", capsys, "balancing.mcap:alpha", "did not converge in 2")
+
+
 def test_fit_that_does_not_converge_is_refused(simulated, tmp_path, capsys):
     """Pressures that do not respond to the logged duties: no volume explains them."""
     rng = np.random.default_rng(0)

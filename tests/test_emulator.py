@@ -428,8 +428,10 @@ def _run_with_host(tmp_path, duration, faults, config=TEST_CONFIG, emulator_s=No
 
 def test_lost_commands_vent_within_100_ms(tmp_path):
     def attempt():
+        # the emulator runs 1.2 s past the blackout: the vent's completion (a few hundred
+        # ms of emptying) still falls inside it when the loaded machine stretches its ticks
         state, trace, summary = _run_with_host(
-            tmp_path, 1.5, ["blackout:0.025@0.8", "blackout:inf@1.2"], emulator_s=1.9
+            tmp_path, 1.5, ["blackout:0.025@0.8", "blackout:inf@1.2"], emulator_s=2.4
         )
         ok = _kept_real_time(summary, _fault_ns(summary), trace)  # up to the short blackout
         stages = [e for e in summary["watchdog"]["events"] if e["event"].startswith("watch")]

@@ -353,8 +353,12 @@ def calibrate_log(
         **LSQ_OPTIONS,
         max_nfev=FIT_EVALUATIONS,
     )
-    if not np.isfinite(sol.cost) or sol.status < 0:
-        raise ConfigError(f"{path}:alpha", f"the closed-loop fit did not converge ({sol.message})")
+    if not np.isfinite(sol.cost) or sol.status <= 0:  # 0: the evaluation limit reached
+        raise ConfigError(
+            f"{path}:alpha",
+            f"the closed-loop fit did not converge in {FIT_EVALUATIONS} evaluations "
+            f"({sol.message}); a longer or steadier balancing log may pin it",
+        )
     theta = sol.x[:n_t]
     sim = np.asarray(simulate(*split(sol.x), base, inputs))
     r = (sim - measured) * weights

@@ -155,7 +155,9 @@ def run(args: argparse.Namespace) -> int:
     from synthesis.calibrate import SOURCE_KINDS, calibrate, simulate_and_calibrate
     from synthesis.calibrate.arm import ArmSettings
     from synthesis.calibrate.sources import Settings
+    from synthesis.jaxsetup import compilation_cache_dir, enable_compilation_cache
 
+    enable_compilation_cache(compilation_cache_dir())  # the fits and the studies it runs
     paths = {k.name: getattr(args, k.name) for k in SOURCE_KINDS if getattr(args, k.name)}
     began = time.perf_counter()
     if args.simulate is not None:
