@@ -364,7 +364,7 @@ def calibrate_log(
     r = (sim - measured) * weights
     jac_t, jac_n = blocks(sol.x)
     info = _information(r, jac_t, jac_n, sd, theta)
-    info["optimizer"] = {  # an evaluation limit reached is reported, not hidden
+    info["optimizer"] = {  # how the fit ended (one at its evaluation limit is refused above)
         "method": "scipy least_squares (trf), nuisances first",
         "evaluations": int(start.nfev + sol.nfev),  # residual evaluations
         "converged": bool(sol.status > 0),
