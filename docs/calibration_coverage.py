@@ -49,21 +49,17 @@ def seed_range(text: str) -> list[int]:
 def simulate_data(folder: Path, seed: int) -> dict[str, Path]:
     """Write the seed's three quick experiments and its balancing log under ``folder``."""
     from runtime.physics.params import load_params
-    from synthesis import identify as ident
-    from synthesis.calibrate.experiments import simulate_arm, simulate_balancing, simulate_steps
-    from synthesis.calibrate.pipeline import QUICK_ARM, QUICK_STEPS
+    from synthesis.calibrate.experiments import simulate_balancing
+    from synthesis.calibrate.pipeline import QUICK_ARM, QUICK_STEPS, write_experiments
 
-    hidden, prior = load_params(HIDDEN), load_params(None)
-    paths = {k: folder / f"{k}.csv" for k in ("valve", "arm", "steps")}
-    paths["log"] = folder / "balancing.mcap"
+    log = folder / "balancing.mcap"
+    paths = {k: folder / f"{k}.csv" for k in ("valve", "arm", "steps")} | {"log": log}
     if all(p.exists() for p in paths.values()):
         return paths
-    folder.mkdir(parents=True, exist_ok=True)
-    ident.write_csv(paths["valve"], ident.simulate_valve_experiment(hidden, seed=seed).columns())
-    ident.write_csv(paths["arm"], simulate_arm(hidden, QUICK_ARM, seed=seed + 1).columns())
-    steps = simulate_steps(hidden, prior, QUICK_STEPS, seed=seed + 2)
-    ident.write_csv(paths["steps"], steps.columns())
-    summary = simulate_balancing(hidden, ARTIFACT, paths["log"], seconds=LOG_SECONDS, seed=seed + 3)
+    hidden, prior = load_params(HIDDEN), load_params(None)
+    paths = write_experiments(hidden, prior, folder, seed=seed, arm=QUICK_ARM, steps=QUICK_STEPS)
+    paths["log"] = log
+    summary = simulate_balancing(hidden, ARTIFACT, log, seconds=LOG_SECONDS, seed=seed + 3)
     if not (summary["end_reason"] == "completed" and summary["balanced"]):
         raise RuntimeError(f"seed {seed}: the balancing log did not balance: {summary}")
     return paths

@@ -95,6 +95,26 @@ def _truth_mapping(truth: PlantParams, mapping: dict) -> dict:
 BALANCE_S = {False: 10.0, True: 6.0}  # balancing log [s], full and --quick
 
 
+def write_experiments(
+    hidden: PlantParams,
+    prior: PlantParams,
+    folder: Path,
+    *,
+    seed: int,
+    arm: ArmSettings,
+    steps: StepSettings,
+) -> dict[str, Path]:
+    """The three open-loop experiments on ``hidden`` with sensor noise (valve seed ``seed``,
+    arm multisine ``seed`` + 1, pressure steps ``seed`` + 2, tracked with ``prior``'s
+    models), written as ``folder/{valve,arm,steps}.csv``; returns the paths by kind."""
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {kind: folder / f"{kind}.csv" for kind in ("valve", "arm", "steps")}
+    ident.write_csv(paths["valve"], ident.simulate_valve_experiment(hidden, seed=seed).columns())
+    ident.write_csv(paths["arm"], simulate_arm(hidden, arm, seed=seed + 1).columns())
+    ident.write_csv(paths["steps"], simulate_steps(hidden, prior, steps, seed=seed + 2).columns())
+    return paths
+
+
 def simulate_and_calibrate(
     hidden_path: Path,
     out: Path,
@@ -123,11 +143,7 @@ def simulate_and_calibrate(
     arm = QUICK_ARM if quick else ArmSettings()
     steps = QUICK_STEPS if quick else StepSettings()
     data = out / "data"
-    data.mkdir(parents=True, exist_ok=True)
-    paths = {"valve": data / "valve.csv", "arm": data / "arm.csv", "steps": data / "steps.csv"}
-    ident.write_csv(paths["valve"], ident.simulate_valve_experiment(hidden, seed=seed).columns())
-    ident.write_csv(paths["arm"], simulate_arm(hidden, arm, seed=seed + 1).columns())
-    ident.write_csv(paths["steps"], simulate_steps(hidden, prior, steps, seed=seed + 2).columns())
+    paths = write_experiments(hidden, prior, data, seed=seed, arm=arm, steps=steps)
     header = f"Data simulated on the hidden plant {hidden_path.name} (seed {seed})."
     if not loop:
         cal = calibrate(paths, out, settings=Settings(arm=arm), truth=hidden, header=header)
